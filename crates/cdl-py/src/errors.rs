@@ -1,0 +1,22 @@
+//! Mapping of engine errors to Python exceptions.
+//!
+//! Engine errors already name the offending argument and shape; here they only choose the
+//! Python exception type. Every engine error type gets one `From` impl below.
+
+use pyo3::PyErr;
+use pyo3::exceptions::PyValueError;
+
+/// Wraps engine errors so that `?` converts them into Python exceptions.
+pub struct CoreError(PyErr);
+
+impl From<CoreError> for PyErr {
+    fn from(err: CoreError) -> PyErr {
+        err.0
+    }
+}
+
+impl From<cdl_graph::GraphError> for CoreError {
+    fn from(err: cdl_graph::GraphError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}

@@ -1,0 +1,27 @@
+"""Type stubs for the compiled extension ``cdl._core`` (built from ``crates/cdl-py``).
+
+The Python modules of ``cdl`` wrap these functions; prefer those public APIs.
+"""
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+# --- cdl-graph -------------------------------------------------------------------------------
+
+def graph_from_scores(scores: npt.NDArray[np.float64], threshold: float) -> npt.NDArray[np.bool_]:
+    """Boolean ``(d, d + 1)`` graph with an edge wherever ``score >= threshold``."""
+
+def graph_partition(
+    graph: npt.NDArray[np.bool_],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """``(controllable, action_relevant, action_irrelevant)`` sorted index arrays."""
+
+def graph_abstraction(
+    graph: npt.NDArray[np.bool_],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Kept variables (ascending) and the ``(k, k + 1)`` graph restricted to them."""
+
+def graph_influence(graph: npt.NDArray[np.bool_], steps: int) -> npt.NDArray[np.bool_]:
+    """``(steps, d, d + 1)``: which ``s_j(t + k)`` each ``s_i(t)`` / ``a(t)`` can affect."""

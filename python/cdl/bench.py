@@ -1,0 +1,76 @@
+"""Benchmarks (``cdl bench TARGET``). They print numbers and ratios; tests never time anything.
+
+Each target is a function registered in ``TARGETS``; it receives the parsed arguments and prints
+a small table. Ratios are always against a baseline measured in the same process, or against
+the reference figures of the authors' release measured on this kind of machine (named in the
+output).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+Target = Callable[[argparse.Namespace], None]
+
+
+def best_time(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Best wall time of ``repeats`` calls of ``fn`` in seconds (after one warm-up call)."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _bench_graph(args: argparse.Namespace) -> None:
+    from cdl import graph
+
+    rng = np.random.default_rng(0)
+    print(f"{'d':>6} {'density':>8} {'partition ms':>13} {'python BFS ms':>14} {'ratio':>7}")
+    for d in (100, 1000, 2000):
+        g = rng.random((d, d + 1)) < args.density
+        t_rust = best_time(lambda g=g: graph.partition(g))
+        t_py = best_time(lambda g=g: _python_partition(g), repeats=1)
+        print(
+            f"{d:>6} {args.density:>8.2f} {1e3 * t_rust:>13.3f} {1e3 * t_py:>14.3f} "
+            f"{t_py / t_rust:>6.0f}x"
+        )
+
+
+def _python_partition(g: np.ndarray) -> tuple[set[int], set[int]]:
+    """Baseline: breadth-first search in pure Python over adjacency lists."""
+    d = g.shape[0]
+    children = [np.flatnonzero(g[:, i]).tolist() for i in range(d)]
+    parents = [np.flatnonzero(g[j, :d]).tolist() for j in range(d)]
+
+    def closure(start: list[int], nxt: list[list[int]]) -> set[int]:
+        seen, stack = set(start), list(start)
+        while stack:
+            for w in nxt[stack.pop()]:
+                if w not in seen:
+                    seen.add(w)
+                    stack.append(w)
+        return seen
+
+    controllable = closure(np.flatnonzero(g[:, d]).tolist(), children)
+    return controllable, closure(sorted(controllable), parents) - controllable
+
+
+TARGETS: dict[str, Target] = {"graph": _bench_graph}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("target", choices=sorted(TARGETS), help="what to benchmark")
+    p.add_argument("rest", nargs="*", help="target-specific positional arguments")
+    p.add_argument("--density", type=float, default=0.05, help="edge density (graph)")
+
+
+def run(args: argparse.Namespace) -> int:
+    TARGETS[args.target](args)
+    return 0

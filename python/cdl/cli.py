@@ -1,0 +1,92 @@
+"""The ``cdl`` command line.
+
+Each subcommand is one ``_add_<name>`` function below that declares its flags and points at a
+handler; handlers import heavy modules (torch, robosuite) lazily so that ``cdl --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _add_graph(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "graph",
+        help="partition a causal graph into controllable / action-relevant / irrelevant variables",
+        description="Print the paper's state partition and abstraction of a (d, d + 1) causal "
+        "graph: row = effect, column = cause, last column = the action. Without --file, uses "
+        "the example of the paper's Fig. 2.",
+    )
+    p.add_argument("--file", help=".npy file with a boolean or score (d, d + 1) matrix")
+    p.add_argument("--threshold", type=float, help="edge threshold for a score matrix")
+    p.set_defaults(func=_run_graph)
+
+
+def _run_graph(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from cdl import graph
+
+    if args.file:
+        g = np.load(args.file)
+        names = None
+    else:
+        g, names = graph.paper_example()
+        print("Causal graph of the paper's Fig. 2 (rows = effect at t+1, columns = cause at t):")
+    g = graph.as_graph(g, args.threshold)
+    names = list(names) if names else [f"s{i}" for i in range(g.shape[0])]
+    print(_format_graph(g, names))
+    print(graph.partition(g).describe(names))
+    kept = graph.abstraction(g).kept
+    print(f"      abstraction: phi(s) = ({', '.join(names[i] for i in kept)})")
+    return 0
+
+
+def _format_graph(g: object, names: Sequence[str]) -> str:
+    import numpy as np
+
+    g = np.asarray(g)
+    columns = [*names, "a"]
+    width = max(len(n) for n in columns) + 1
+    header = " " * width + "".join(f"{c:>{width}}" for c in columns)
+    rows = [
+        f"{names[j]:>{width}}" + "".join(f"{'x' if e else '.':>{width}}" for e in g[j])
+        for j in range(g.shape[0])
+    ]
+    return "\n".join([header, *rows])
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    from cdl import bench
+
+    p = sub.add_parser("bench", help="run a benchmark and print its numbers")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.run)
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_graph, _add_bench]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cdl",
+        description="Causal Dynamics Learning: learn causal dynamics models, their causal graph "
+        "and state abstraction, on fast benchmark environments.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler: Handler = args.func
+    return handler(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

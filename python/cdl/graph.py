@@ -1,0 +1,158 @@
+"""Causal-graph analysis: the paper's state partition and abstraction (Sec. 3.2).
+
+Convention (used by the whole project): a causal dynamics graph over ``d`` state variables and
+the action is a matrix ``G`` of shape ``(d, d + 1)``. ``G[j, i]`` means ``s_i(t) -> s_j(t+1)`` for
+``i < d`` and ``G[j, d]`` means ``a(t) -> s_j(t+1)``: row = effect, column = cause, last column =
+the action. Every function accepts a boolean matrix, or a float score matrix (for example CMI
+values) together with ``threshold=``, in which case an edge is ``score >= threshold``.
+
+The one-step graph repeats at every time step. Ancestors and descendants are taken over this
+time-unrolled graph (Definitions 1-3):
+
+* controllable ``C``: descendants of the action;
+* action-relevant ``R``: ancestors of controllable variables that are not controllable;
+* action-irrelevant ``I``: the rest.
+
+The abstraction keeps ``phi(s) = (s^C, s^R)``. The algorithms run in Rust (``cdl-graph``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from cdl import _core
+
+__all__ = [
+    "Abstraction",
+    "Partition",
+    "abstraction",
+    "as_graph",
+    "influence",
+    "paper_example",
+    "partition",
+]
+
+CONTROLLABLE = "controllable"
+ACTION_RELEVANT = "action_relevant"
+ACTION_IRRELEVANT = "action_irrelevant"
+
+
+def as_graph(graph: npt.ArrayLike, threshold: float | None = None) -> npt.NDArray[np.bool_]:
+    """Return ``graph`` as a boolean ``(d, d + 1)`` matrix.
+
+    Boolean input is checked and returned; numeric input needs ``threshold`` and becomes
+    ``graph >= threshold``. Raises ``ValueError`` for a wrong shape, NaN scores or a missing
+    threshold, and ``TypeError`` for non-numeric input.
+    """
+    array = np.asarray(graph)
+    if array.ndim != 2:
+        raise ValueError(f"graph must be a 2-D (d, d + 1) matrix, got shape {array.shape}")
+    rows, cols = array.shape
+    if rows < 1 or cols != rows + 1:
+        raise ValueError(f"graph must have shape (d, d + 1) with d >= 1, got shape {array.shape}")
+    if array.dtype == np.bool_:
+        if threshold is not None:
+            raise ValueError("threshold= only applies to float score matrices, got a boolean graph")
+        return np.ascontiguousarray(array)
+    if not (np.issubdtype(array.dtype, np.number)):
+        raise TypeError(f"graph must be boolean or numeric, got dtype {array.dtype}")
+    if threshold is None:
+        raise ValueError(
+            f"a numeric score matrix of shape {array.shape} needs threshold= "
+            "(edges are scores >= threshold); pass a boolean matrix otherwise"
+        )
+    return _core.graph_from_scores(np.ascontiguousarray(array, dtype=np.float64), float(threshold))
+
+
+@dataclass(frozen=True)
+class Partition:
+    """The split of the state variables into the paper's three kinds (sorted int64 indices)."""
+
+    controllable: npt.NDArray[np.int64]
+    action_relevant: npt.NDArray[np.int64]
+    action_irrelevant: npt.NDArray[np.int64]
+    labels: tuple[str, ...]
+    """One of ``"controllable"``, ``"action_relevant"``, ``"action_irrelevant"`` per variable."""
+
+    def to_dict(self) -> dict[str, list[int]]:
+        return {
+            CONTROLLABLE: self.controllable.tolist(),
+            ACTION_RELEVANT: self.action_relevant.tolist(),
+            ACTION_IRRELEVANT: self.action_irrelevant.tolist(),
+        }
+
+    def describe(self, names: Sequence[str] | None = None) -> str:
+        """A human-readable summary, using variable ``names`` when given."""
+        names = list(names) if names is not None else [f"s{i}" for i in range(len(self.labels))]
+        if len(names) != len(self.labels):
+            raise ValueError(f"expected {len(self.labels)} names, got {len(names)}")
+        lines = []
+        for title, index in (
+            ("controllable", self.controllable),
+            ("action-relevant", self.action_relevant),
+            ("action-irrelevant", self.action_irrelevant),
+        ):
+            members = ", ".join(names[i] for i in index) or "-"
+            lines.append(f"{title:>17}: {members}")
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Abstraction:
+    """The kept variables ``C + R`` (ascending) and the graph restricted to them."""
+
+    kept: npt.NDArray[np.int64]
+    graph: npt.NDArray[np.bool_]
+    """Shape ``(k, k + 1)``; the last column is the action."""
+
+
+def partition(graph: npt.ArrayLike, threshold: float | None = None) -> Partition:
+    """Split the state variables into controllable / action-relevant / action-irrelevant."""
+    g = as_graph(graph, threshold)
+    controllable, relevant, irrelevant = _core.graph_partition(g)
+    labels = [ACTION_IRRELEVANT] * g.shape[0]
+    for i in controllable:
+        labels[i] = CONTROLLABLE
+    for i in relevant:
+        labels[i] = ACTION_RELEVANT
+    return Partition(controllable, relevant, irrelevant, tuple(labels))
+
+
+def abstraction(graph: npt.ArrayLike, threshold: float | None = None) -> Abstraction:
+    """The state abstraction ``phi(s) = (s^C, s^R)`` and its causal graph."""
+    kept, sub = _core.graph_abstraction(as_graph(graph, threshold))
+    return Abstraction(kept, sub)
+
+
+def influence(
+    graph: npt.ArrayLike, steps: int, threshold: float | None = None
+) -> npt.NDArray[np.bool_]:
+    """Multi-step influence, shape ``(steps, d, d + 1)``.
+
+    ``out[k - 1, j, i]`` says that ``s_i(t)`` (``a(t)`` for ``i == d``) can affect
+    ``s_j(t + k)``: the unrolled graph has a path of exactly ``k`` steps. Self-loops are used as
+    given; set the diagonal first to apply Assumption A3 (then "exactly k" means "within k").
+    """
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)):
+        raise TypeError(f"steps must be an int, got {type(steps).__name__}")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    return _core.graph_influence(as_graph(graph, threshold), int(steps))
+
+
+def paper_example() -> tuple[npt.NDArray[np.bool_], tuple[str, ...]]:
+    """The causal dynamics model of the paper's Fig. 2 and its variable names.
+
+    Five state variables with self-loops; ``a -> s1``, ``s1 -> s2``, ``s3 -> s2``, ``s4 -> s3``
+    and the dashed ``s4 -> s5``. So ``s1, s2`` are controllable, ``s3, s4`` action-relevant (``s4``
+    reaches ``s2`` through ``s4(t) -> s3(t+1) -> s2(t+2)``) and ``s5`` action-irrelevant.
+    """
+    d = 5
+    g = np.eye(d, d + 1, dtype=bool)
+    for effect, cause in [(0, d), (1, 0), (1, 2), (2, 3), (4, 3)]:
+        g[effect, cause] = True
+    return g, ("s1", "s2", "s3", "s4", "s5")
