@@ -62,7 +62,17 @@ def _python_partition(g: np.ndarray) -> tuple[set[int], set[int]]:
     return controllable, closure(sorted(controllable), parents) - controllable
 
 
-TARGETS: dict[str, Target] = {"graph": _bench_graph}
+ENV_BENCHES: dict[str, Target] = {}
+"""``cdl bench env NAME``: one entry per environment, registered by the environment's module."""
+
+
+def _bench_env(args: argparse.Namespace) -> None:
+    if not args.rest or args.rest[0] not in ENV_BENCHES:
+        raise SystemExit(f"usage: cdl bench env {{{','.join(sorted(ENV_BENCHES))}}}")
+    ENV_BENCHES[args.rest[0]](args)
+
+
+TARGETS: dict[str, Target] = {"graph": _bench_graph, "env": _bench_env}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
