@@ -102,7 +102,7 @@ class VariableSpec:
 
     @property
     def graph_column_names(self) -> tuple[str, ...]:
-        """Names of the ``d + 1`` causes of a ``(d, d + 1)`` graph: the variables, then the action."""
+        """Names of the ``d + 1`` causes of a ``(d, d + 1)`` graph: the variables, then action."""
         return (*self.names, "action")
 
     def to_dict(self) -> dict[str, object]:

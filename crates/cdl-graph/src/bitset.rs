@@ -7,7 +7,9 @@ pub struct BitSet {
 
 impl BitSet {
     pub fn new(bits: usize) -> Self {
-        Self { words: vec![0; bits.div_ceil(64)] }
+        Self {
+            words: vec![0; bits.div_ceil(64)],
+        }
     }
 
     pub fn insert(&mut self, i: usize) {
@@ -15,7 +17,9 @@ impl BitSet {
     }
 
     pub fn contains(&self, i: usize) -> bool {
-        self.words.get(i / 64).is_some_and(|w| w & (1 << (i % 64)) != 0)
+        self.words
+            .get(i / 64)
+            .is_some_and(|w| w & (1 << (i % 64)) != 0)
     }
 
     /// `self |= other`; both sets must have the same capacity.

@@ -30,10 +30,19 @@ pub enum GraphError {
     Shape { rows: usize, cols: usize },
     /// The flat buffer does not hold `rows * cols` entries.
     #[error("graph buffer has {len} entries, expected {rows} * {cols} = {}", rows * cols)]
-    BufferLength { rows: usize, cols: usize, len: usize },
+    BufferLength {
+        rows: usize,
+        cols: usize,
+        len: usize,
+    },
     /// A score is NaN.
     #[error("score matrix of shape ({rows}, {cols}) contains NaN at [{row}, {col}]")]
-    NanScore { rows: usize, cols: usize, row: usize, col: usize },
+    NanScore {
+        rows: usize,
+        cols: usize,
+        row: usize,
+        col: usize,
+    },
     /// The threshold is NaN.
     #[error("threshold must be a number, got NaN")]
     NanThreshold,
@@ -123,7 +132,12 @@ impl CausalGraph {
             return Err(GraphError::NanThreshold);
         }
         if let Some(pos) = scores.iter().position(|s| s.is_nan()) {
-            return Err(GraphError::NanScore { rows, cols, row: pos / cols, col: pos % cols });
+            return Err(GraphError::NanScore {
+                rows,
+                cols,
+                row: pos / cols,
+                col: pos % cols,
+            });
         }
         let edges: Vec<bool> = scores.iter().map(|&s| s >= threshold).collect();
         Self::from_dense(rows, cols, &edges)
@@ -162,8 +176,16 @@ impl CausalGraph {
         children
     }
 
-    /// Variables reachable from `start` by following `next` (breadth-first), `start` included.
-    fn closure(&self, start: Vec<usize>, next: impl Fn(usize) -> Vec<usize>) -> BitSet {
+    /// Parent lists over state variables only: `parents[j]` holds every `i < d` with `G[j, i]`.
+    fn state_parents(&self) -> Vec<Vec<usize>> {
+        self.parents
+            .iter()
+            .map(|row| row.iter().filter(|&i| i < self.d).collect())
+            .collect()
+    }
+
+    /// Variables reachable from `start` along `next` adjacency lists, `start` included.
+    fn closure(&self, start: impl IntoIterator<Item = usize>, next: &[Vec<usize>]) -> BitSet {
         let mut seen = BitSet::new(self.d);
         let mut queue = Vec::with_capacity(self.d);
         for v in start {
@@ -173,7 +195,7 @@ impl CausalGraph {
             }
         }
         while let Some(v) = queue.pop() {
-            for w in next(v) {
+            for &w in &next[v] {
                 if !seen.contains(w) {
                     seen.insert(w);
                     queue.push(w);
@@ -187,12 +209,10 @@ impl CausalGraph {
     pub fn partition(&self) -> Partition {
         let d = self.d;
         let children = self.children();
-        let action_children: Vec<usize> = (0..d).filter(|&j| self.has_edge(j, d)).collect();
-        let controllable = self.closure(action_children, |v| children[v].clone());
+        let action_children = (0..d).filter(|&j| self.has_edge(j, d));
+        let controllable = self.closure(action_children, &children);
         // Ancestors of controllable variables: walk parent edges backwards from them.
-        let ancestors = self.closure(controllable.iter().collect(), |v| {
-            self.parents[v].iter().filter(|&i| i < d).collect()
-        });
+        let ancestors = self.closure(controllable.iter(), &self.state_parents());
         let mut partition = Partition::default();
         for v in 0..d {
             if controllable.contains(v) {
@@ -213,7 +233,9 @@ impl CausalGraph {
         let mut kept = partition.controllable;
         kept.extend(partition.action_relevant);
         kept.sort_unstable();
-        let sub = self.restrict(&kept).expect("kept indices come from this graph");
+        let sub = self
+            .restrict(&kept)
+            .expect("kept indices come from this graph");
         (kept, sub)
     }
 
@@ -373,7 +395,10 @@ mod tests {
             CausalGraph::from_scores(1, 2, &[0.5, 0.1], f64::NAN),
             Err(GraphError::NanThreshold)
         );
-        assert!(matches!(paper_example().restrict(&[7]), Err(GraphError::Index { index: 7, d: 5 })));
+        assert!(matches!(
+            paper_example().restrict(&[7]),
+            Err(GraphError::Index { index: 7, d: 5 })
+        ));
     }
 
     #[test]
@@ -384,6 +409,7 @@ mod tests {
     }
 
     /// Reference: Floyd-Warshall style transitive closure on a dense matrix.
+    #[allow(clippy::needless_range_loop)]
     fn reference_partition(g: &CausalGraph) -> Partition {
         let d = g.num_variables();
         // reach[i][j]: walk of length >= 1 from i to j over state edges.

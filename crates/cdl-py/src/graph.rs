@@ -38,17 +38,23 @@ fn graph_from_scores<'py>(
     Ok(to_array(py, &graph))
 }
 
+type IndexArray<'py> = Bound<'py, PyArray1<i64>>;
+
 /// Partition of the variables as three sorted index arrays
 /// `(controllable, action_relevant, action_irrelevant)`.
 #[pyfunction]
-#[allow(clippy::type_complexity)]
 fn graph_partition<'py>(
     py: Python<'py>,
     graph: PyReadonlyArray2<'py, bool>,
-) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>)> {
+) -> PyResult<(IndexArray<'py>, IndexArray<'py>, IndexArray<'py>)> {
     let graph = to_graph(&graph)?;
     let partition = py.detach(|| graph.partition());
-    let to_py = |v: Vec<usize>| v.into_iter().map(|i| i as i64).collect::<Vec<_>>().into_pyarray(py);
+    let to_py = |v: Vec<usize>| {
+        v.into_iter()
+            .map(|i| i as i64)
+            .collect::<Vec<_>>()
+            .into_pyarray(py)
+    };
     Ok((
         to_py(partition.controllable),
         to_py(partition.action_relevant),
@@ -61,10 +67,14 @@ fn graph_partition<'py>(
 fn graph_abstraction<'py>(
     py: Python<'py>,
     graph: PyReadonlyArray2<'py, bool>,
-) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray2<bool>>)> {
+) -> PyResult<(IndexArray<'py>, Bound<'py, PyArray2<bool>>)> {
     let graph = to_graph(&graph)?;
     let (kept, sub) = py.detach(|| graph.abstraction());
-    let kept = kept.into_iter().map(|i| i as i64).collect::<Vec<_>>().into_pyarray(py);
+    let kept = kept
+        .into_iter()
+        .map(|i| i as i64)
+        .collect::<Vec<_>>()
+        .into_pyarray(py);
     Ok((kept, to_array(py, &sub)))
 }
 
@@ -78,7 +88,11 @@ fn graph_influence<'py>(
     let graph = to_graph(&graph)?;
     let d = graph.num_variables();
     let data = py.detach(|| {
-        graph.influence(steps).iter().flat_map(|g| g.to_dense()).collect::<Vec<bool>>()
+        graph
+            .influence(steps)
+            .iter()
+            .flat_map(|g| g.to_dense())
+            .collect::<Vec<bool>>()
     });
     Ok(Array3::from_shape_vec((steps, d, d + 1), data)
         .expect("influence has steps * d * (d + 1) entries")

@@ -1,4 +1,4 @@
-"""Evaluation: graph metrics against a ground truth, prediction accuracy in and out of distribution."""
+"""Evaluation: graph metrics against a ground truth, prediction in and out of distribution."""
 
 from cdl.eval.metrics import graph_metrics, score_metrics
 
