@@ -1,0 +1,23 @@
+"""Dynamics models: CDL (:mod:`cdl.models.cdl`) and the baselines, behind one interface.
+
+Every model subclasses :class:`~cdl.models.base.DynamicsModel` and is listed in :data:`METHODS`
+under its ``--method`` name; ``METHODS[name](spec, METHODS[name].Config.for_env(env, graph))``
+builds one. Shared vectorised building blocks live in :mod:`cdl.models.layers`.
+"""
+
+from __future__ import annotations
+
+from cdl.models.base import DynamicsModel, ModelConfig
+
+__all__ = ["METHODS", "DynamicsModel", "ModelConfig", "register"]
+
+METHODS: dict[str, type[DynamicsModel]] = {}
+"""``--method`` name -> model class."""
+
+
+def register(cls: type[DynamicsModel]) -> type[DynamicsModel]:
+    """Class decorator: add ``cls`` to :data:`METHODS` under ``cls.name``."""
+    if cls.name in METHODS and METHODS[cls.name] is not cls:
+        raise ValueError(f"method name {cls.name!r} is already registered")
+    METHODS[cls.name] = cls
+    return cls

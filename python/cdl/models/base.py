@@ -1,0 +1,263 @@
+"""The interface every dynamics model implements (CDL and the baselines).
+
+A dynamics model learns ``p(s_{t+1} | s_t, a_t)`` over the state variables of a
+:class:`~cdl.spec.VariableSpec`. Observations are float tensors ``[B, d]`` (categorical values as
+float class indices); discrete actions are int64 ``[B]``, continuous ones float ``[B, n]``.
+Training uses ``H``-step segments from single episodes: ``obs [B, H + 1, d]`` and
+``actions [B, H]`` (or ``[B, H, n]``).
+
+Methods that learn a causal graph return ``(d, d + 1)`` edge scores from :meth:`graph_scores`
+(row = effect, column = cause, last column = the action, as everywhere in :mod:`cdl.graph`) and a
+``threshold``; :meth:`causal_graph` is ``scores >= threshold`` with the diagonal switched on
+(Assumption A3). The training loop (:mod:`cdl.train`), evaluation and planning only use the
+methods below, so every model in :data:`cdl.models.METHODS` is trained and evaluated the same way.
+
+Models are saved as two files: ``<stem>.safetensors`` (parameters and buffers) and
+``<stem>.json`` (method name, variable spec and config), see :meth:`DynamicsModel.save`.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor
+
+from cdl.spec import VariableSpec
+
+__all__ = ["DynamicsModel", "ModelConfig", "check_config_fields"]
+
+C = TypeVar("C", bound="ModelConfig")
+M = TypeVar("M", bound="DynamicsModel")
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Base of every model's ``Config`` dataclass (hyperparameters of one method).
+
+    Subclasses add fields (all with defaults) and override :meth:`for_env` to return the paper's
+    settings for an environment. ``validate`` raises ``ValueError`` naming the bad field.
+    """
+
+    @classmethod
+    def for_env(cls: type[C], env_name: str, graph_name: str | None = None) -> C:
+        """The default configuration for ``env_name`` (and chemical ``graph_name``)."""
+        return cls()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` for an invalid field value (subclasses extend this)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls: type[C], data: dict[str, Any]) -> C:
+        """Build from :meth:`to_dict` output; unknown keys raise ``ValueError``."""
+        check_config_fields(cls, data)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for key, value in data.items():
+            # JSON turns tuples into lists; restore the declared container type.
+            if isinstance(value, list) and "tuple" in str(fields[key].type):
+                value = tuple(value)
+            kwargs[key] = value
+        return cls(**kwargs)
+
+
+def check_config_fields(cls: type, data: dict[str, Any]) -> None:
+    """Raise ``ValueError`` when ``data`` has keys that are not fields of dataclass ``cls``."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(
+            f"unknown {cls.__qualname__} field(s) {unknown}; known fields: {sorted(known)}"
+        )
+
+
+class DynamicsModel(torch.nn.Module, abc.ABC):
+    """A learned dynamics model over the variables of ``spec``.
+
+    Subclasses set ``name`` (the ``--method`` name) and ``Config``, and implement :meth:`loss`,
+    :meth:`log_prob` and :meth:`predict`; methods with a causal graph also override
+    :meth:`graph_scores` and set ``threshold``.
+    """
+
+    name: ClassVar[str]
+    Config: ClassVar[type[ModelConfig]]
+
+    spec: VariableSpec
+    config: ModelConfig
+    threshold: float | None
+    """Edge threshold on :meth:`graph_scores`; ``None`` for methods without a graph."""
+
+    def __init__(self, spec: VariableSpec, config: ModelConfig) -> None:
+        super().__init__()
+        if not isinstance(spec, VariableSpec):
+            raise TypeError(f"spec must be a cdl.spec.VariableSpec, got {type(spec).__name__}")
+        if not isinstance(config, self.Config):
+            raise TypeError(
+                f"config must be a {type(self).__name__}.Config, got {type(config).__name__}"
+            )
+        config.validate()
+        self.spec = spec
+        self.config = config
+        self.threshold = None
+
+    # ------------------------------------------------------------------ training / prediction
+    @abc.abstractmethod
+    def loss(self, obs: Tensor, actions: Tensor, step: int) -> tuple[Tensor, dict[str, float]]:
+        """Training objective (minimised) for one update and scalars to log.
+
+        ``obs [B, H + 1, d]`` float, ``actions [B, H]`` int64 or ``[B, H, n]`` float: ``H``-step
+        segments from one episode each. ``step`` is the update index (0-based).
+        """
+
+    @abc.abstractmethod
+    def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        """``[B, d]`` per-variable log-likelihood of ``next_obs`` under the inference-time
+        predictor (for CDL the parents-only, i.e. causal, model)."""
+
+    @abc.abstractmethod
+    def predict(self, obs: Tensor, action: Tensor) -> Tensor:
+        """``[B, d]`` most likely next state (class index of categorical variables, mean of
+        continuous ones) under the inference-time predictor."""
+
+    def rollout(self, obs: Tensor, actions: Tensor) -> Tensor:
+        """Predict ``H`` steps ahead for a batch of candidate action sequences.
+
+        ``obs [B, d]``, ``actions [B, H]`` (or ``[B, H, n]``) -> ``[B, H, d]``: entry ``k`` is
+        the prediction after ``actions[:, : k + 1]``. A planner passes population x candidates
+        flattened into ``B``.
+        """
+        if actions.ndim < 2:
+            raise ValueError(
+                f"actions must be [B, H] or [B, H, n], got shape {tuple(actions.shape)}"
+            )
+        states = []
+        state = obs
+        for t in range(actions.shape[1]):
+            state = self.predict(state, actions[:, t])
+            states.append(state)
+        return torch.stack(states, dim=1)
+
+    # ------------------------------------------------------------------ causal graph
+    def graph_scores(self) -> npt.NDArray[np.float64] | None:
+        """``(d, d + 1)`` float edge scores, or ``None`` for methods without a graph."""
+        return None
+
+    def causal_graph(self) -> npt.NDArray[np.bool_] | None:
+        """Boolean ``(d, d + 1)`` graph: ``scores >= threshold``, the diagonal on (A3)."""
+        scores = self.graph_scores()
+        if scores is None or self.threshold is None:
+            return None
+        graph = np.asarray(scores) >= self.threshold
+        d = graph.shape[0]
+        graph[np.arange(d), np.arange(d)] = True
+        return graph
+
+    def on_eval(self, obs: Tensor, action: Tensor, next_obs: Tensor, step: int) -> dict[str, float]:
+        """Periodic hook on a held-out batch of one-step transitions (CDL: update the CMI EMA).
+
+        Returns scalars to log; the default does nothing.
+        """
+        return {}
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write ``<path>.safetensors`` and ``<path>.json`` (each atomically).
+
+        ``path`` may end in ``.safetensors``; the suffix is replaced.
+        """
+        from safetensors.torch import save_file
+
+        stem = _stem(path)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        meta = {
+            "method": self.name,
+            "spec": self.spec.to_dict(),
+            "config": self.config.to_dict(),
+            "threshold": self.threshold,
+        }
+        weights = _with(stem, ".safetensors")
+        save_file(tensors, str(weights) + ".tmp")
+        os.replace(str(weights) + ".tmp", weights)
+        _atomic_write_text(_with(stem, ".json"), json.dumps(meta, indent=2))
+
+    @classmethod
+    def load(cls: type[M], path: str | os.PathLike[str]) -> M:
+        """Load a model written by :meth:`save`.
+
+        Called on :class:`DynamicsModel` it dispatches on the saved method name; called on a
+        subclass it checks the name. Raises ``ValueError`` for a missing file, another method or
+        weights that do not fit the saved spec and config.
+        """
+        from safetensors.torch import load_file
+
+        from cdl.models import METHODS
+
+        stem = _stem(path)
+        meta_path, weights = _with(stem, ".json"), _with(stem, ".safetensors")
+        for p in (meta_path, weights):
+            if not p.exists():
+                raise ValueError(f"no saved model at {stem}: {p} does not exist")
+        meta = json.loads(meta_path.read_text())
+        method = meta.get("method")
+        if method not in METHODS:
+            raise ValueError(f"{meta_path}: unknown method {method!r}; known: {sorted(METHODS)}")
+        klass = METHODS[method]
+        if cls is not DynamicsModel and not issubclass(klass, cls):
+            raise ValueError(f"{meta_path} holds a {method!r} model, not a {cls.__name__}")
+        spec = VariableSpec.from_dict(meta["spec"])
+        model = klass(spec, klass.Config.from_dict(meta["config"]))
+        try:
+            model.load_state_dict(load_file(str(weights)))
+        except RuntimeError as exc:
+            raise ValueError(f"{weights} does not fit the saved spec and config: {exc}") from exc
+        model.threshold = meta.get("threshold")
+        return model  # type: ignore[return-value]
+
+    # ------------------------------------------------------------------ input checks
+    def check_batch(self, obs: Tensor, action: Tensor, next_obs: Tensor | None = None) -> None:
+        """Raise ``ValueError`` unless ``obs [B, d]``, ``action`` and ``next_obs`` fit the spec."""
+        d = len(self.spec)
+        if obs.ndim != 2 or obs.shape[1] != d:
+            raise ValueError(f"obs must have shape [B, {d}], got {tuple(obs.shape)}")
+        b = obs.shape[0]
+        if self.spec.action.is_discrete:
+            if action.shape != (b,):
+                raise ValueError(
+                    f"discrete action must have shape [{b}], got {tuple(action.shape)}"
+                )
+        elif action.shape != (b, self.spec.action.n):
+            raise ValueError(
+                f"continuous action must have shape [{b}, {self.spec.action.n}], "
+                f"got {tuple(action.shape)}"
+            )
+        if next_obs is not None and next_obs.shape != obs.shape:
+            raise ValueError(
+                f"next_obs must have the shape of obs {tuple(obs.shape)}, "
+                f"got {tuple(next_obs.shape)}"
+            )
+
+
+def _stem(path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    return p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
+
+
+def _with(stem: Path, suffix: str) -> Path:
+    return stem.with_name(stem.name + suffix)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
