@@ -219,3 +219,131 @@ def test_kstep_and_learning_curves(tmp_path) -> None:
     assert len(fig.axes[0].lines) == 1  # mlp has no graph F1
     assert len(fig.axes[1].lines) == 2
     assert (tmp_path / "lc.png").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# k-step prediction, ID and OOD
+
+
+def _toy_spec():
+    from cdl.spec import ActionSpec, Variable, VariableSpec
+
+    return VariableSpec(
+        [Variable("c0", "categorical", 3), Variable("x0", "continuous")],
+        ActionSpec("discrete", 3),
+    )
+
+
+def _toy_model(position_sensitive: bool):
+    """A hand-made model of the toy dynamics ``c' = action``, ``x' ~ N(0, 1)``: it predicts the
+    color exactly, unless ``position_sensitive`` and ``|x| > 5`` (a spurious dependence)."""
+    import torch
+
+    from cdl.models.base import DynamicsModel, ModelConfig
+
+    class Toy(DynamicsModel):
+        name = "toy"
+        Config = ModelConfig
+
+        def loss(self, obs, actions, step):
+            raise NotImplementedError
+
+        def predict(self, obs, action):
+            color = action.to(obs.dtype)
+            if position_sensitive:
+                color = torch.where(obs[:, 1].abs() > 5, (color + 1) % 3, color)
+            return torch.stack([color, torch.zeros_like(color)], dim=1)
+
+        def log_prob(self, obs, action, next_obs):
+            hit = self.predict(obs, action)[:, 0] == next_obs[:, 0]
+            lp_c = torch.where(hit, np.log(0.9), np.log(0.05))
+            lp_x = -0.5 * next_obs[:, 1] ** 2 - 0.5 * np.log(2 * np.pi)
+            return torch.stack([lp_c, lp_x], dim=1)
+
+    return Toy(_toy_spec(), ModelConfig())
+
+
+def _toy_data(num_episodes: int = 20, length: int = 10, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = num_episodes * length
+    action = rng.integers(0, 3, size=n)
+    obs = np.zeros((n, 2), np.float32)
+    next_obs = np.zeros((n, 2), np.float32)
+    next_obs[:, 0] = action
+    next_obs[:, 1] = rng.normal(size=n)
+    episode = np.repeat(np.arange(num_episodes), length)
+    for t in range(1, n):
+        if episode[t] == episode[t - 1]:
+            obs[t] = next_obs[t - 1]
+    return obs, action, next_obs, episode
+
+
+def test_sample_segments_stay_in_one_episode() -> None:
+    from cdl.eval.prediction import sample_segments
+
+    obs, action, next_obs, episode = _toy_data(num_episodes=4, length=7)
+    seg = sample_segments(obs, action, next_obs, episode, num_starts=1000, horizon=5)
+    # 3 valid starts per episode of 7 steps; fewer than asked, so all of them.
+    assert seg.obs.shape == (12, 2) and seg.actions.shape == (12, 5)
+    assert seg.targets.shape == (12, 5, 2)
+    assert (episode[seg.index] == episode[seg.index + 4]).all()
+    np.testing.assert_array_equal(seg.targets[:, 0], next_obs[seg.index])
+    np.testing.assert_array_equal(seg.actions[:, 4], action[seg.index + 4])
+    few = sample_segments(obs, action, next_obs, episode, num_starts=5, horizon=5, seed=3)
+    again = sample_segments(obs, action, next_obs, episode, num_starts=5, horizon=5, seed=3)
+    assert few.obs.shape[0] == 5 and len(set(few.index.tolist())) == 5
+    np.testing.assert_array_equal(few.index, again.index)
+    with pytest.raises(ValueError, match="no episode has 8 consecutive steps"):
+        sample_segments(obs, action, next_obs, episode, horizon=8)
+    with pytest.raises(ValueError, match="must agree"):
+        sample_segments(obs, action[:-1], next_obs, episode)
+
+
+def test_ood_hurts_only_the_spuriously_dependent_model() -> None:
+    from cdl.eval.prediction import PredictionProtocol, evaluate_prediction, sample_segments
+
+    seg = sample_segments(*_toy_data(num_episodes=100), num_starts=500, horizon=3)
+    protocol = PredictionProtocol(
+        scored=(0,), metric="accuracy", perturbed=(1,), sigmas=(1.0, 1000.0)
+    )
+    causal = evaluate_prediction(_toy_model(False), seg, protocol)
+    spurious = evaluate_prediction(_toy_model(True), seg, protocol)
+    assert causal["num_starts"] == 500 and causal["horizon"] == 3
+    assert causal["id"]["accuracy"] == [1.0, 1.0, 1.0]
+    assert causal["ood"]["1000"]["accuracy"] == [1.0, 1.0, 1.0]
+    assert spurious["id"]["accuracy"] == [1.0, 1.0, 1.0]
+    # sigma = 1000: P(|x| <= 5) = 0.004, so the first step is wrong but for ~2 of 500 starts
+    # (< 15 has probability 1 - 1e-9); the model's own predicted position (0) is in
+    # distribution again, so steps 2 and 3 recover.
+    assert spurious["ood"]["1000"]["accuracy"][0] < 0.03
+    assert spurious["ood"]["1000"]["accuracy"][1:] == [1.0, 1.0]
+    # sigma = 1: P(|x| > 5) ~ 6e-7, nothing changes.
+    assert spurious["ood"]["1"]["accuracy"][0] == 1.0
+    # Log-likelihood of the scored color only: log 0.9 when right, log 0.05 when wrong.
+    assert causal["id"]["log_likelihood"][0] == pytest.approx(np.log(0.9))
+    assert spurious["ood"]["1000"]["log_likelihood"][0] < np.log(0.06)
+    assert evaluate_prediction(_toy_model(True), seg, protocol) == spurious
+
+
+def test_protocols_follow_the_paper() -> None:
+    from cdl.eval.prediction import protocol_for
+    from cdl.spec import ActionSpec, Variable, VariableSpec
+
+    chem = VariableSpec(
+        [Variable("o0.color", "categorical", 5), Variable("o0.x", "continuous")] * 2,
+        ActionSpec("discrete", 10),
+    )
+    p = protocol_for("chemical", chem)
+    assert p.scored == (0, 2) and p.perturbed == (1, 3) and p.metric == "accuracy"
+    assert p.sigmas == (1.0, 10.0, 100.0, 1000.0) and p.figure_sigma == 1000.0
+    phys = protocol_for("physical", chem)
+    assert phys.scored == (0, 1, 2, 3) and phys.sigmas == ()
+    manip = VariableSpec(
+        [Variable("eef_x", "continuous"), Variable("mkr1_x", "continuous")],
+        ActionSpec("continuous", 4),
+    )
+    m = protocol_for("manipulation", manip)
+    assert m.scored == (0,) and m.perturbed == (1,) and m.metric == "log_likelihood"
+    assert m.sigmas == (1.0,)
+    with pytest.raises(ValueError, match="no prediction protocol"):
+        protocol_for("atari", chem)

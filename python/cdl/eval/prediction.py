@@ -1,0 +1,237 @@
+"""k-step prediction on in-distribution and out-of-distribution states (paper Sec. 4.3, App. D.2.2).
+
+From ``num_starts`` (paper: 5K) held-out start states ``s_t`` a model rolls out its own
+predictions under the TRUE action sequence ``a_t .. a_{t+K-1}`` (K = 5):
+``s_hat_{t+k} = predict(s_hat_{t+k-1}, a_{t+k-1})`` with ``s_hat_t = s_t``, and is scored on the
+true successors ``s_{t+k}``, k = 1..K, all from one held-out episode:
+
+* ``accuracy`` (categorical variables; the paper's "mean accuracy" for chemical colors): the
+  fraction of scored variables with ``s_hat^j_{t+k} == s^j_{t+k}``;
+* ``log_likelihood`` (the paper's metric for manipulation): ``sum_j log p(s^j_{t+k} |
+  s_hat_{t+k-1}, a_{t+k-1})`` over the scored variables, averaged over start states. For k = 1
+  this is the ordinary one-step likelihood of the held-out transition.
+
+Out-of-distribution states replace the *perturbed* variables of the start state by draws from
+``N(0, sigma^2)`` and score only the other variables, which do not depend on them, so a model that
+ignores the spurious inputs keeps its ID performance (App. D.2.2). The protocol per environment
+(:func:`protocol_for`):
+
+* chemical: positions perturbed, colors scored by accuracy, sigma in {1, 10, 100, 1000};
+  the 1-step figure uses sigma = 1000;
+* physical: in-distribution only, every variable scored by accuracy;
+* manipulation: markers (variables named ``mkr*``) perturbed with sigma = 1, the other variables
+  scored by log-likelihood.
+
+The start states and the OOD noise come from one seeded generator and do not depend on the model,
+so every method is scored on the same states, and evaluating twice gives the same numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from cdl.models.base import DynamicsModel
+from cdl.spec import VariableSpec
+
+__all__ = [
+    "PredictionProtocol",
+    "Segments",
+    "evaluate_prediction",
+    "protocol_for",
+    "sample_segments",
+]
+
+Metric = Literal["accuracy", "log_likelihood"]
+
+
+@dataclass(frozen=True)
+class PredictionProtocol:
+    """Which variables an OOD state perturbs, which ones are scored, and how."""
+
+    scored: tuple[int, ...]
+    """Indices of the variables the metric is computed on."""
+    metric: Metric
+    """The headline metric: ``accuracy`` (categorical scored variables) or ``log_likelihood``."""
+    perturbed: tuple[int, ...] = ()
+    """Indices replaced by ``N(0, sigma^2)`` draws in OOD start states."""
+    sigmas: tuple[float, ...] = ()
+    """OOD noise scales; empty for an in-distribution-only protocol."""
+    figure_sigma: float | None = None
+    """The sigma of the paper's 1-step ID vs OOD figure."""
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "scored": list(self.scored),
+            "metric": self.metric,
+            "perturbed": list(self.perturbed),
+            "sigmas": list(self.sigmas),
+            "figure_sigma": self.figure_sigma,
+        }
+
+
+def protocol_for(env_name: str, spec: VariableSpec) -> PredictionProtocol:
+    """The paper's prediction protocol for ``env_name`` ("chemical", "physical", "manipulation")."""
+    d = len(spec)
+    if env_name == "chemical":
+        perturbed = tuple(i for i in range(d) if not spec[i].is_categorical)
+        scored = tuple(i for i in range(d) if spec[i].is_categorical)
+        return PredictionProtocol(scored, "accuracy", perturbed, (1.0, 10.0, 100.0, 1000.0), 1000.0)
+    if env_name == "physical":
+        return PredictionProtocol(tuple(range(d)), "accuracy")
+    if env_name == "manipulation":
+        perturbed = tuple(i for i in range(d) if spec[i].name.startswith("mkr"))
+        if not perturbed:
+            raise ValueError(
+                f"manipulation spec has no marker variables (names starting with 'mkr'): "
+                f"{spec.names}"
+            )
+        scored = tuple(i for i in range(d) if i not in perturbed)
+        return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0)
+    raise ValueError(
+        f"no prediction protocol for env {env_name!r}; known: chemical, physical, manipulation"
+    )
+
+
+@dataclass(frozen=True)
+class Segments:
+    """``n`` start states with the next ``K`` true actions and true successor states."""
+
+    obs: npt.NDArray[np.float32]
+    """``[n, d]`` start states."""
+    actions: npt.NDArray[np.generic]
+    """``[n, K]`` int64 or ``[n, K, n_a]`` float32 true actions."""
+    targets: npt.NDArray[np.float32]
+    """``[n, K, d]`` true states after each action."""
+    index: npt.NDArray[np.int64] = field(repr=False)
+    """Row of each start state in the arrays it was drawn from."""
+
+
+def sample_segments(
+    obs: npt.ArrayLike,
+    action: npt.ArrayLike,
+    next_obs: npt.ArrayLike,
+    episode: npt.ArrayLike,
+    *,
+    num_starts: int = 5000,
+    horizon: int = 5,
+    seed: int = 0,
+) -> Segments:
+    """Draw start states with ``horizon`` following steps in the same episode (rows of one episode
+    are consecutive and in time order). Without replacement; all valid starts if there are fewer
+    than ``num_starts``. Raises ``ValueError`` if no episode is long enough."""
+    o = np.asarray(obs, dtype=np.float32)
+    a = np.asarray(action)
+    nxt = np.asarray(next_obs, dtype=np.float32)
+    ep = np.asarray(episode)
+    n = o.shape[0]
+    if o.ndim != 2 or nxt.shape != o.shape or a.shape[0] != n or ep.shape != (n,):
+        raise ValueError(
+            f"obs [n, d], action [n(, n_a)], next_obs [n, d] and episode [n] must agree; got "
+            f"{o.shape}, {a.shape}, {nxt.shape}, {ep.shape}"
+        )
+    if horizon < 1 or num_starts < 1:
+        raise ValueError(f"horizon and num_starts must be >= 1, got {horizon}, {num_starts}")
+    # Row t is a valid start when rows t .. t + horizon - 1 belong to one episode.
+    same = np.ones(max(0, n - horizon + 1), dtype=bool)
+    for k in range(1, horizon):
+        same &= ep[k : n - horizon + 1 + k] == ep[: n - horizon + 1]
+    valid = np.flatnonzero(same)
+    if valid.size == 0:
+        raise ValueError(f"no episode has {horizon} consecutive steps among {n} transitions")
+    rng = np.random.default_rng(seed)
+    if valid.size > num_starts:
+        valid = np.sort(rng.choice(valid, size=num_starts, replace=False))
+    steps = valid[:, None] + np.arange(horizon)[None, :]
+    return Segments(o[valid], a[steps], nxt[steps], valid.astype(np.int64))
+
+
+def perturb(
+    obs: npt.NDArray[np.float32],
+    perturbed: Sequence[int],
+    sigma: float,
+    rng: np.random.Generator,
+) -> npt.NDArray[np.float32]:
+    """A copy of ``obs`` with the ``perturbed`` columns replaced by ``N(0, sigma^2)`` draws."""
+    out = obs.copy()
+    cols = list(perturbed)
+    out[:, cols] = rng.normal(0.0, sigma, size=(obs.shape[0], len(cols))).astype(np.float32)
+    return out
+
+
+@torch.no_grad()
+def kstep_scores(
+    model: DynamicsModel,
+    obs: npt.NDArray[np.float32],
+    actions: npt.NDArray[np.generic],
+    targets: npt.NDArray[np.float32],
+    scored: Sequence[int],
+    *,
+    batch_size: int = 1000,
+) -> dict[str, list[float]]:
+    """k = 1..K accuracy (over the scored categorical variables, if any) and log-likelihood (sum
+    over the scored variables), averaged over start states."""
+    spec = model.spec
+    cat = [j for j in scored if spec[j].is_categorical]
+    cols = list(scored)
+    n, horizon = targets.shape[0], targets.shape[1]
+    correct = np.zeros(horizon)
+    loglik = np.zeros(horizon)
+    was_training = model.training
+    model.eval()
+    try:
+        for lo in range(0, n, batch_size):
+            o = torch.from_numpy(obs[lo : lo + batch_size])
+            a = torch.from_numpy(np.ascontiguousarray(actions[lo : lo + batch_size]))
+            y = torch.from_numpy(targets[lo : lo + batch_size])
+            pred = model.rollout(o, a)
+            if cat:
+                hit = pred[:, :, cat].round() == y[:, :, cat]
+                correct += hit.double().mean(dim=2).sum(dim=0).numpy()
+            prev = torch.cat([o[:, None], pred[:, :-1]], dim=1)
+            for k in range(horizon):
+                lp = model.log_prob(prev[:, k], a[:, k], y[:, k])[:, cols]
+                loglik[k] += float(lp.double().sum())
+    finally:
+        model.train(was_training)
+    out = {"log_likelihood": (loglik / n).tolist()}
+    if cat:
+        out["accuracy"] = (correct / n).tolist()
+    return out
+
+
+def evaluate_prediction(
+    model: DynamicsModel,
+    segments: Segments,
+    protocol: PredictionProtocol,
+    *,
+    seed: int = 0,
+) -> dict[str, object]:
+    """ID and OOD k-step scores of ``model`` on ``segments`` under ``protocol``.
+
+    Returns ``{"metric", "num_starts", "horizon", "protocol", "id": {metric: [K values]},
+    "ood": {str(sigma): {metric: [K values]}}}``; the OOD noise for sigma number ``i`` comes
+    from ``default_rng([seed, i])``.
+    """
+    out: dict[str, object] = {
+        "metric": protocol.metric,
+        "num_starts": int(segments.obs.shape[0]),
+        "horizon": int(segments.targets.shape[1]),
+        "protocol": protocol.to_dict(),
+        "id": kstep_scores(
+            model, segments.obs, segments.actions, segments.targets, protocol.scored
+        ),
+    }
+    ood: dict[str, dict[str, list[float]]] = {}
+    for i, sigma in enumerate(protocol.sigmas):
+        start = perturb(segments.obs, protocol.perturbed, sigma, np.random.default_rng([seed, i]))
+        ood[f"{sigma:g}"] = kstep_scores(
+            model, start, segments.actions, segments.targets, protocol.scored
+        )
+    out["ood"] = ood
+    return out
