@@ -1,0 +1,545 @@
+//! The batched environment: `num_envs` independent boards stored as a struct of arrays.
+//!
+//! Every env has its own PCG stream for its dynamics (resets, goals, random objects) and another
+//! one for the collection policies, both derived from `(seed, env index)`. Envs are stepped in
+//! parallel blocks with rayon; since no env reads another's stream, results are independent of
+//! the thread count and of how a batch is split.
+//!
+//! Episodes follow gymnasium's NEXT_STEP autoreset: the step that ends an episode returns the
+//! final observation with `truncated = true`; the next `step` ignores that env's action, resets it
+//! and returns the first observation of the new episode with reward 0 and no termination flags.
+
+use rand::RngExt;
+use rand_pcg::Pcg64Mcg;
+use rayon::prelude::*;
+
+use crate::PhysicalError;
+use crate::policy::{self, Policy, Script};
+use crate::rules::{Board, NUM_DIRECTIONS, Outcome, occupant, pack, write_obs};
+
+/// Envs per parallel work item.
+const BLOCK: usize = 256;
+
+/// Counts of move outcomes, indexed by [`Outcome`] discriminant.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MoveCounts(pub [u64; 7]);
+
+impl MoveCounts {
+    #[inline(always)]
+    fn record(&mut self, outcome: Outcome) {
+        self.0[outcome as usize] += 1;
+    }
+
+    /// Number of moves with `outcome`.
+    pub fn get(&self, outcome: Outcome) -> u64 {
+        self.0[outcome as usize]
+    }
+
+    /// Successful pushes.
+    pub fn pushes(&self) -> u64 {
+        self.get(Outcome::Pushed)
+    }
+
+    /// Attempted moves that moved nothing (wall, heavier occupant, double push, push off grid).
+    pub fn blocked(&self) -> u64 {
+        Outcome::ALL
+            .iter()
+            .filter(|o| o.is_blocked())
+            .map(|&o| self.get(o))
+            .sum()
+    }
+
+    /// All recorded moves.
+    pub fn total(&self) -> u64 {
+        self.0.iter().sum()
+    }
+
+    fn add(mut self, other: &MoveCounts) -> MoveCounts {
+        for (a, b) in self.0.iter_mut().zip(other.0) {
+            *a += b;
+        }
+        self
+    }
+}
+
+/// Output buffers of one batched step; every slice has `num_envs` rows.
+pub struct StepOutput<'a> {
+    /// `[num_envs, num_variables]` observations.
+    pub obs: &'a mut [f32],
+    pub reward: &'a mut [f32],
+    pub terminated: &'a mut [bool],
+    pub truncated: &'a mut [bool],
+    /// Every controllable object is on its goal cell.
+    pub success: &'a mut [bool],
+}
+
+/// SplitMix64 finaliser: a bijective 64-bit mixer.
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The PCG stream `stream` (0: dynamics, 1: policy) of env `env` under `seed`.
+pub(crate) fn stream_rng(seed: u64, env: usize, stream: u64) -> Pcg64Mcg {
+    let hi = splitmix64(seed);
+    let lo = splitmix64(hi ^ splitmix64(((env as u64) << 1) | stream));
+    Pcg64Mcg::new(((hi as u128) << 64) | lo as u128)
+}
+
+/// Places every object of `board` uniformly at random in distinct cells (rejection sampling,
+/// which is uniform over ordered placements).
+pub(crate) fn random_placement(board: &Board, rng: &mut Pcg64Mcg, cells: &mut [u16]) {
+    let (w, h) = (board.width() as u8, board.height() as u8);
+    for k in 0..cells.len() {
+        cells[k] = loop {
+            let c = pack(rng.random_range(0..w), rng.random_range(0..h));
+            if occupant(&cells[..k], c).is_none() {
+                break c;
+            }
+        };
+    }
+}
+
+/// Uniformly random direction of every random object, then one transition; returns the agent's
+/// outcome and records the random objects' outcomes.
+#[inline(always)]
+fn random_step(
+    board: &Board,
+    rng: &mut Pcg64Mcg,
+    cells: &mut [u16],
+    action: usize,
+    random_counts: Option<&mut MoveCounts>,
+) -> Outcome {
+    let n = board.num_objects();
+    match random_counts {
+        Some(counts) => {
+            for r in n..board.total_objects() {
+                let direction = rng.random_range(0..NUM_DIRECTIONS as u8);
+                counts.record(board.try_move(cells, r, direction));
+            }
+        }
+        None => {
+            for r in n..board.total_objects() {
+                let direction = rng.random_range(0..NUM_DIRECTIONS as u8);
+                board.try_move(cells, r, direction);
+            }
+        }
+    }
+    board.apply_action(cells, action)
+}
+
+/// Mutable views of the per-env arrays of one block of envs.
+struct Block<'a> {
+    cells: &'a mut [u16],
+    goals: &'a mut [u16],
+    steps: &'a mut [u32],
+    needs_reset: &'a mut [bool],
+    rngs: &'a mut [Pcg64Mcg],
+    agent_counts: &'a mut [MoveCounts],
+    random_counts: &'a mut [MoveCounts],
+}
+
+/// The policy's views of one block of envs.
+struct PolicyBlock<'a> {
+    cells: &'a [u16],
+    rngs: &'a mut [Pcg64Mcg],
+    scripts: &'a mut [Script],
+    out: &'a mut [i64],
+}
+
+/// Episode settings shared by all envs.
+#[derive(Debug, Clone, Copy)]
+struct Episode {
+    max_steps: u32,
+    goal_steps: u32,
+}
+
+impl Block<'_> {
+    fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Resets env `i` of the block: random placement, goal after `goal_steps` random moves.
+    fn reset(&mut self, board: &Board, episode: Episode, i: usize) {
+        let (m, n) = (board.total_objects(), board.num_objects());
+        let cells = &mut self.cells[i * m..(i + 1) * m];
+        let rng = &mut self.rngs[i];
+        random_placement(board, rng, cells);
+        let mut scratch = [0u16; crate::rules::MAX_OBJECTS];
+        let scratch = &mut scratch[..m];
+        scratch.copy_from_slice(cells);
+        for _ in 0..episode.goal_steps {
+            let action = rng.random_range(0..board.num_actions());
+            random_step(board, rng, scratch, action, None);
+        }
+        self.goals[i * n..(i + 1) * n].copy_from_slice(&scratch[..n]);
+        self.steps[i] = 0;
+        self.needs_reset[i] = false;
+    }
+
+    /// Writes env `i`'s observation, reward and success.
+    fn observe(&self, board: &Board, i: usize, obs: &mut [f32]) -> (f32, bool) {
+        let (m, n) = (board.total_objects(), board.num_objects());
+        let cells = &self.cells[i * m..(i + 1) * m];
+        write_obs(cells, obs);
+        let distance = board.mean_distance(cells, &self.goals[i * n..(i + 1) * n]);
+        (board.max_distance() - distance, distance == 0.0)
+    }
+}
+
+/// `num_envs` physical environments stepped together.
+#[derive(Debug, Clone)]
+pub struct PhysicalEnv {
+    board: Board,
+    num_envs: usize,
+    episode: Episode,
+    seeded: bool,
+    cells: Vec<u16>,
+    goals: Vec<u16>,
+    steps: Vec<u32>,
+    needs_reset: Vec<bool>,
+    rngs: Vec<Pcg64Mcg>,
+    policy_rngs: Vec<Pcg64Mcg>,
+    scripts: Vec<Script>,
+    agent_counts: Vec<MoveCounts>,
+    random_counts: Vec<MoveCounts>,
+}
+
+impl PhysicalEnv {
+    /// `num_envs` envs on `board`; episodes last `max_episode_steps`; goals are the state after
+    /// `goal_steps` uniformly random actions from the reset state. Call [`reset`](Self::reset)
+    /// before stepping.
+    pub fn new(
+        board: Board,
+        num_envs: usize,
+        max_episode_steps: u32,
+        goal_steps: u32,
+    ) -> Result<PhysicalEnv, PhysicalError> {
+        if num_envs < 1 {
+            return Err(PhysicalError::Config {
+                argument: "num_envs",
+                message: format!("must be >= 1, got {num_envs}"),
+            });
+        }
+        if max_episode_steps < 1 {
+            return Err(PhysicalError::Config {
+                argument: "max_episode_steps",
+                message: format!("must be >= 1, got {max_episode_steps}"),
+            });
+        }
+        let (m, n) = (board.total_objects(), board.num_objects());
+        Ok(PhysicalEnv {
+            num_envs,
+            episode: Episode {
+                max_steps: max_episode_steps,
+                goal_steps,
+            },
+            seeded: false,
+            cells: vec![0; num_envs * m],
+            goals: vec![0; num_envs * n],
+            steps: vec![0; num_envs],
+            needs_reset: vec![true; num_envs],
+            rngs: (0..num_envs).map(|b| stream_rng(0, b, 0)).collect(),
+            policy_rngs: (0..num_envs).map(|b| stream_rng(0, b, 1)).collect(),
+            scripts: vec![Script::default(); num_envs],
+            agent_counts: vec![MoveCounts::default(); num_envs],
+            random_counts: vec![MoveCounts::default(); num_envs],
+            board,
+        })
+    }
+
+    pub fn board(&self) -> &Board {
+        &self.board
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.num_envs
+    }
+
+    pub fn max_episode_steps(&self) -> u32 {
+        self.episode.max_steps
+    }
+
+    pub fn goal_steps(&self) -> u32 {
+        self.episode.goal_steps
+    }
+
+    /// Packed cells of all envs, `[num_envs, total_objects]`.
+    pub fn cells(&self) -> &[u16] {
+        &self.cells
+    }
+
+    /// Steps taken in the current episode of every env.
+    pub fn episode_steps(&self) -> &[u32] {
+        &self.steps
+    }
+
+    fn blocks(&mut self) -> Vec<Block<'_>> {
+        let (m, n) = (self.board.total_objects(), self.board.num_objects());
+        self.cells
+            .chunks_mut(BLOCK * m)
+            .zip(self.goals.chunks_mut(BLOCK * n))
+            .zip(self.steps.chunks_mut(BLOCK))
+            .zip(self.needs_reset.chunks_mut(BLOCK))
+            .zip(self.rngs.chunks_mut(BLOCK))
+            .zip(self.agent_counts.chunks_mut(BLOCK))
+            .zip(self.random_counts.chunks_mut(BLOCK))
+            .map(
+                |((((((cells, goals), steps), needs_reset), rngs), agent), random)| Block {
+                    cells,
+                    goals,
+                    steps,
+                    needs_reset,
+                    rngs,
+                    agent_counts: agent,
+                    random_counts: random,
+                },
+            )
+            .collect()
+    }
+
+    fn check_len(
+        argument: &'static str,
+        len: usize,
+        rows: usize,
+        cols: usize,
+    ) -> Result<(), PhysicalError> {
+        if len != rows * cols {
+            let expected = if cols == 1 {
+                format!("({rows},)")
+            } else {
+                format!("({rows}, {cols})")
+            };
+            return Err(PhysicalError::Shape {
+                argument,
+                expected,
+                got: len,
+            });
+        }
+        Ok(())
+    }
+
+    /// Resets every env (re-seeding every stream from `seed` when given; otherwise the streams
+    /// continue) and writes the first observations to `obs` (`[num_envs, num_variables]`).
+    pub fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), PhysicalError> {
+        let d = self.board.num_variables();
+        Self::check_len("obs", obs.len(), self.num_envs, d)?;
+        if let Some(seed) = seed {
+            for b in 0..self.num_envs {
+                self.rngs[b] = stream_rng(seed, b, 0);
+                self.policy_rngs[b] = stream_rng(seed, b, 1);
+            }
+            self.scripts.fill(Script::default());
+        }
+        self.seeded = true;
+        let (board, episode) = (self.board.clone(), self.episode);
+        let work = |(mut block, obs): (Block<'_>, &mut [f32])| {
+            for (i, row) in obs.chunks_exact_mut(d).enumerate().take(block.len()) {
+                block.reset(&board, episode, i);
+                block.observe(&board, i, row);
+            }
+        };
+        let items: Vec<_> = self
+            .blocks()
+            .into_iter()
+            .zip(obs.chunks_mut(BLOCK * d))
+            .collect();
+        run_blocks(items, work);
+        Ok(())
+    }
+
+    /// Steps every env with `actions` (`[num_envs]`, each in `0 .. 5 * num_objects`). Nothing is
+    /// changed when an argument is invalid.
+    pub fn step(&mut self, actions: &[i64], out: StepOutput<'_>) -> Result<(), PhysicalError> {
+        if !self.seeded {
+            return Err(PhysicalError::NotReset);
+        }
+        let (b, d) = (self.num_envs, self.board.num_variables());
+        Self::check_len("actions", actions.len(), b, 1)?;
+        Self::check_len("obs", out.obs.len(), b, d)?;
+        for (argument, len) in [
+            ("reward", out.reward.len()),
+            ("terminated", out.terminated.len()),
+            ("truncated", out.truncated.len()),
+            ("success", out.success.len()),
+        ] {
+            Self::check_len(argument, len, b, 1)?;
+        }
+        let num_actions = self.board.num_actions();
+        if let Some(env) = actions
+            .iter()
+            .position(|&a| a < 0 || a as usize >= num_actions)
+        {
+            return Err(PhysicalError::Action {
+                env,
+                action: actions[env],
+                num_actions,
+            });
+        }
+        let (board, episode) = (self.board.clone(), self.episode);
+        let m = board.total_objects();
+        let work = |(mut block, actions, out): (Block<'_>, &[i64], StepOutput<'_>)| {
+            for (i, &action) in actions.iter().enumerate() {
+                let obs = &mut out.obs[i * d..(i + 1) * d];
+                if block.needs_reset[i] {
+                    block.reset(&board, episode, i);
+                    let (_, at_goal) = block.observe(&board, i, obs);
+                    out.reward[i] = 0.0;
+                    out.terminated[i] = false;
+                    out.truncated[i] = false;
+                    out.success[i] = at_goal;
+                    continue;
+                }
+                let cells = &mut block.cells[i * m..(i + 1) * m];
+                let outcome = random_step(
+                    &board,
+                    &mut block.rngs[i],
+                    cells,
+                    action as usize,
+                    Some(&mut block.random_counts[i]),
+                );
+                block.agent_counts[i].record(outcome);
+                block.steps[i] += 1;
+                let (reward, at_goal) = block.observe(&board, i, obs);
+                let truncated = block.steps[i] >= episode.max_steps;
+                out.reward[i] = reward;
+                out.success[i] = at_goal;
+                out.terminated[i] = false;
+                out.truncated[i] = truncated;
+                block.needs_reset[i] = truncated;
+            }
+        };
+        let outputs = actions
+            .chunks(BLOCK)
+            .zip(out.obs.chunks_mut(BLOCK * d))
+            .zip(out.reward.chunks_mut(BLOCK))
+            .zip(out.terminated.chunks_mut(BLOCK))
+            .zip(out.truncated.chunks_mut(BLOCK))
+            .zip(out.success.chunks_mut(BLOCK))
+            .map(
+                |(((((actions, obs), reward), terminated), truncated), success)| {
+                    (
+                        actions,
+                        StepOutput {
+                            obs,
+                            reward,
+                            terminated,
+                            truncated,
+                            success,
+                        },
+                    )
+                },
+            );
+        let items: Vec<_> = self
+            .blocks()
+            .into_iter()
+            .zip(outputs)
+            .map(|(b, (a, o))| (b, a, o))
+            .collect();
+        run_blocks(items, work);
+        Ok(())
+    }
+
+    /// Sets the positions of every env from observations (`[num_envs, num_variables]`); the goals
+    /// and step counters are kept, and a pending autoreset is cancelled. Nothing changes when a
+    /// row is invalid.
+    pub fn set_state(&mut self, obs: &[f32]) -> Result<(), PhysicalError> {
+        if !self.seeded {
+            return Err(PhysicalError::NotReset);
+        }
+        let (m, d) = (self.board.total_objects(), self.board.num_variables());
+        Self::check_len("obs", obs.len(), self.num_envs, d)?;
+        let mut cells = vec![0u16; self.num_envs * m];
+        for (env, (row, c)) in obs
+            .chunks_exact(d)
+            .zip(cells.chunks_exact_mut(m))
+            .enumerate()
+        {
+            self.board.pack_state(env, row, c)?;
+        }
+        self.cells = cells;
+        self.needs_reset.fill(false);
+        Ok(())
+    }
+
+    /// Goal cells of the controllable objects as `[num_envs, 2 * num_objects]` class indices.
+    pub fn goals(&self, out: &mut [f32]) -> Result<(), PhysicalError> {
+        let n = self.board.num_objects();
+        Self::check_len("goal", out.len(), self.num_envs, 2 * n)?;
+        write_obs(&self.goals, out);
+        Ok(())
+    }
+
+    /// Replaces the goals (`[num_envs, 2 * num_objects]` class indices of distinct cells).
+    pub fn set_goals(&mut self, goal: &[f32]) -> Result<(), PhysicalError> {
+        let n = self.board.num_objects();
+        Self::check_len("goal", goal.len(), self.num_envs, 2 * n)?;
+        let mut goals = vec![0u16; self.num_envs * n];
+        for (env, (row, g)) in goal
+            .chunks_exact(2 * n)
+            .zip(goals.chunks_exact_mut(n))
+            .enumerate()
+        {
+            self.board.pack_state(env, row, g)?;
+        }
+        self.goals = goals;
+        Ok(())
+    }
+
+    /// Move outcomes counted since construction or the last [`clear_counts`](Self::clear_counts):
+    /// `(agent moves, random objects' moves)`, summed over envs.
+    pub fn move_counts(&self) -> (MoveCounts, MoveCounts) {
+        let sum = |v: &[MoveCounts]| v.iter().fold(MoveCounts::default(), |acc, c| acc.add(c));
+        (sum(&self.agent_counts), sum(&self.random_counts))
+    }
+
+    pub fn clear_counts(&mut self) {
+        self.agent_counts.fill(MoveCounts::default());
+        self.random_counts.fill(MoveCounts::default());
+    }
+
+    /// Actions of a collection `policy` for the current states, written to `out` (`[num_envs]`).
+    /// The policies draw from their own streams, so they never perturb the dynamics' randomness.
+    pub fn policy_actions(&mut self, policy: Policy, out: &mut [i64]) -> Result<(), PhysicalError> {
+        Self::check_len("actions", out.len(), self.num_envs, 1)?;
+        let board = &self.board;
+        let m = board.total_objects();
+        let items: Vec<_> = self
+            .cells
+            .chunks(BLOCK * m)
+            .zip(self.policy_rngs.chunks_mut(BLOCK))
+            .zip(self.scripts.chunks_mut(BLOCK))
+            .zip(out.chunks_mut(BLOCK))
+            .map(|(((cells, rngs), scripts), out)| PolicyBlock {
+                cells,
+                rngs,
+                scripts,
+                out,
+            })
+            .collect();
+        let work = |block: PolicyBlock<'_>| {
+            for (i, a) in block.out.iter_mut().enumerate() {
+                let (cells, rng) = (&block.cells[i * m..(i + 1) * m], &mut block.rngs[i]);
+                *a = match policy {
+                    Policy::Uniform => rng.random_range(0..board.num_actions()),
+                    Policy::Scripted => {
+                        policy::scripted_action(board, cells, &mut block.scripts[i], rng)
+                    }
+                } as i64;
+            }
+        };
+        run_blocks(items, work);
+        Ok(())
+    }
+}
+
+/// Runs `work` on every item, in parallel when there is more than one.
+fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(items: Vec<T>, work: F) {
+    if items.len() == 1 {
+        items.into_iter().for_each(work);
+    } else {
+        items.into_par_iter().for_each(work);
+    }
+}

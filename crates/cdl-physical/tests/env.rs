@@ -1,0 +1,279 @@
+//! The batched environment: seeding, thread-count independence, autoreset, errors, policies.
+
+use cdl_physical::rules::{NUM_DIRECTIONS, Outcome};
+use cdl_physical::{Board, MoveCounts, PhysicalEnv, PhysicalError, Policy, StepOutput};
+
+struct Buffers {
+    obs: Vec<f32>,
+    reward: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    success: Vec<bool>,
+}
+
+impl Buffers {
+    fn new(env: &PhysicalEnv) -> Buffers {
+        let b = env.num_envs();
+        Buffers {
+            obs: vec![0.0; b * env.board().num_variables()],
+            reward: vec![0.0; b],
+            terminated: vec![false; b],
+            truncated: vec![false; b],
+            success: vec![false; b],
+        }
+    }
+
+    fn out(&mut self) -> StepOutput<'_> {
+        StepOutput {
+            obs: &mut self.obs,
+            reward: &mut self.reward,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+            success: &mut self.success,
+        }
+    }
+}
+
+fn env(b: usize, random: usize) -> PhysicalEnv {
+    PhysicalEnv::new(Board::new(5, 5, 5, random, None).unwrap(), b, 100, 30).unwrap()
+}
+
+/// Observations and rewards of `steps` scripted steps (the policy acts on the current states).
+fn trajectory(env: &mut PhysicalEnv, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<i64>) {
+    let mut buf = Buffers::new(env);
+    env.reset(Some(seed), &mut buf.obs).unwrap();
+    let (mut obs, mut rewards, mut actions) = (buf.obs.clone(), vec![], vec![]);
+    let mut a = vec![0i64; env.num_envs()];
+    for _ in 0..steps {
+        env.policy_actions(Policy::Scripted, &mut a).unwrap();
+        env.step(&a, buf.out()).unwrap();
+        obs.extend_from_slice(&buf.obs);
+        rewards.extend_from_slice(&buf.reward);
+        actions.extend_from_slice(&a);
+    }
+    (obs, rewards, actions)
+}
+
+fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+#[test]
+fn results_do_not_depend_on_threads_or_batch_size() {
+    let one = with_threads(1, || trajectory(&mut env(600, 1), 3, 250));
+    let two = with_threads(2, || trajectory(&mut env(600, 1), 3, 250));
+    assert_eq!(one, two);
+    // Env b of a batch of 600 is env b of a batch of 7: streams depend on (seed, b) only.
+    let small = trajectory(&mut env(7, 1), 3, 250);
+    let d = 12;
+    for t in 0..=250 {
+        assert_eq!(
+            &small.0[t * 7 * d..(t + 1) * 7 * d],
+            &one.0[t * 600 * d..t * 600 * d + 7 * d]
+        );
+    }
+    assert_ne!(
+        trajectory(&mut env(7, 1), 4, 5).0,
+        trajectory(&mut env(7, 1), 3, 5).0
+    );
+}
+
+#[test]
+fn next_step_autoreset() {
+    let mut e = PhysicalEnv::new(Board::new(5, 5, 3, 0, None).unwrap(), 3, 4, 30).unwrap();
+    let mut buf = Buffers::new(&e);
+    e.reset(Some(0), &mut buf.obs).unwrap();
+    for t in 1..=4 {
+        e.step(&[0, 0, 0], buf.out()).unwrap();
+        assert_eq!(buf.truncated, vec![t == 4; 3]);
+        assert_eq!(buf.terminated, vec![false; 3]);
+    }
+    let final_obs = buf.obs.clone();
+    // The next step ignores the actions, resets and reports reward 0.
+    e.step(&[1, 2, 3], buf.out()).unwrap();
+    assert_eq!(buf.reward, vec![0.0; 3]);
+    assert_eq!(buf.truncated, vec![false; 3]);
+    assert_ne!(buf.obs, final_obs);
+    assert_eq!(e.episode_steps(), &[0, 0, 0]);
+    assert_eq!(e.move_counts().0.total(), 12, "reset steps are not moves");
+}
+
+#[test]
+fn reward_and_success_follow_the_goal() {
+    let mut e = PhysicalEnv::new(Board::new(5, 5, 2, 0, None).unwrap(), 1, 100, 30).unwrap();
+    let mut buf = Buffers::new(&e);
+    e.reset(Some(1), &mut buf.obs).unwrap();
+    e.set_goals(&[0.0, 0.0, 4.0, 4.0]).unwrap();
+    e.set_state(&[0.0, 1.0, 2.0, 4.0]).unwrap();
+    e.step(&[4], buf.out()).unwrap(); // object 0 moves -y onto its goal
+    assert_eq!(buf.obs, vec![0.0, 0.0, 2.0, 4.0]);
+    assert_eq!(buf.reward, vec![8.0 - 1.0]);
+    assert_eq!(buf.success, vec![false]);
+    e.step(&[5 + 3], buf.out()).unwrap();
+    e.step(&[5 + 3], buf.out()).unwrap();
+    assert_eq!(buf.reward, vec![8.0]);
+    assert_eq!(buf.success, vec![true]);
+    assert_eq!(
+        buf.terminated,
+        vec![false],
+        "success does not end the episode"
+    );
+}
+
+#[test]
+fn goals_are_reachable_in_thirty_moves() {
+    let mut e = env(500, 0);
+    let mut buf = Buffers::new(&e);
+    e.reset(Some(2), &mut buf.obs).unwrap();
+    let mut goal = vec![0.0; 500 * 10];
+    e.goals(&mut goal).unwrap();
+    let mut moved = 0;
+    for (s, g) in buf.obs.chunks(10).zip(goal.chunks(10)) {
+        let l1: f32 = s.iter().zip(g).map(|(a, b)| (a - b).abs()).sum();
+        assert!(l1 <= 60.0, "30 moves shift cells by at most 60 in total");
+        moved += (l1 > 0.0) as usize;
+    }
+    assert!(moved > 450);
+}
+
+#[test]
+fn invalid_arguments_change_nothing() {
+    let mut e = env(2, 0);
+    let mut buf = Buffers::new(&e);
+    assert_eq!(e.step(&[0, 0], buf.out()), Err(PhysicalError::NotReset));
+    e.reset(Some(0), &mut buf.obs).unwrap();
+    let before = e.clone();
+    let err = e.step(&[0, 25], buf.out()).unwrap_err();
+    assert_eq!(
+        err,
+        PhysicalError::Action {
+            env: 1,
+            action: 25,
+            num_actions: 25
+        }
+    );
+    assert!(err.to_string().contains("actions[1] = 25"));
+    assert!(matches!(
+        e.step(&[0], buf.out()),
+        Err(PhysicalError::Shape {
+            argument: "actions",
+            ..
+        })
+    ));
+    let mut bad = buf.obs.clone();
+    bad[10 + 2] = bad[10];
+    bad[10 + 3] = bad[10 + 1];
+    let err = e.set_state(&bad).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            PhysicalError::Overlap {
+                env: 1,
+                first: 0,
+                second: 1,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert_eq!(e.cells(), before.cells());
+    assert_eq!(e.episode_steps(), before.episode_steps());
+}
+
+/// Counts of 100K transitions of `policy` on the default board.
+fn counts(policy: Policy) -> MoveCounts {
+    let mut e = env(1000, 0);
+    let mut buf = Buffers::new(&e);
+    e.reset(Some(0), &mut buf.obs).unwrap();
+    let mut a = vec![0i64; 1000];
+    for _ in 0..100 {
+        e.policy_actions(policy, &mut a).unwrap();
+        e.step(&a, buf.out()).unwrap();
+    }
+    e.move_counts().0
+}
+
+#[test]
+fn scripted_policy_covers_interactions_better_than_uniform() {
+    let scripted = counts(Policy::Scripted);
+    let uniform = counts(Policy::Uniform);
+    assert_eq!(scripted.total(), 100_000);
+    for outcome in Outcome::ALL {
+        assert!(scripted.get(outcome) > 500, "{outcome:?}: {scripted:?}");
+    }
+    assert!(
+        scripted.pushes() > 2 * uniform.pushes(),
+        "{scripted:?} vs {uniform:?}"
+    );
+    let interactions = |c: &MoveCounts| {
+        c.pushes()
+            + c.get(Outcome::BlockedHeavier)
+            + c.get(Outcome::BlockedDouble)
+            + c.get(Outcome::BlockedEdge)
+    };
+    assert!(interactions(&scripted) > 3 * interactions(&uniform));
+}
+
+/// Pearson chi-square statistic of `observed` counts against equal expected counts.
+fn chi_square(observed: &[u64]) -> f64 {
+    let total: u64 = observed.iter().sum();
+    let expected = total as f64 / observed.len() as f64;
+    observed
+        .iter()
+        .map(|&o| (o as f64 - expected).powi(2) / expected)
+        .sum()
+}
+
+#[test]
+fn uniform_actions_and_random_directions_are_uniform() {
+    let mut e = env(2000, 1);
+    let mut buf = Buffers::new(&e);
+    e.reset(Some(5), &mut buf.obs).unwrap();
+    let mut a = vec![0i64; 2000];
+    let mut histogram = [0u64; 25];
+    for _ in 0..10 {
+        e.policy_actions(Policy::Uniform, &mut a).unwrap();
+        a.iter().for_each(|&x| histogram[x as usize] += 1);
+    }
+    // 24 degrees of freedom: P(chi2 > 51.2) = 0.001.
+    assert!(chi_square(&histogram) < 51.2, "{histogram:?}");
+    // The random object picks each of the 5 directions equally often: check on free cells, where
+    // a direction is told apart by the resulting displacement.
+    let mut by_direction = [0u64; NUM_DIRECTIONS];
+    for _ in 0..50 {
+        let before = buf.obs.clone();
+        e.step(&vec![0; 2000], buf.out()).unwrap();
+        for (s, t) in before.chunks(12).zip(buf.obs.chunks(12)) {
+            let (x, y) = (s[10], s[11]);
+            let free = |cx: f32, cy: f32| (0..5).all(|k| (s[2 * k], s[2 * k + 1]) != (cx, cy));
+            let all_free = x > 0.0
+                && x < 4.0
+                && y > 0.0
+                && y < 4.0
+                && [(x - 1.0, y), (x, y + 1.0), (x + 1.0, y), (x, y - 1.0)]
+                    .iter()
+                    .all(|&(cx, cy)| free(cx, cy));
+            // The agent's action 0 keeps object 0 in place: only the random object moves.
+            if !all_free {
+                continue;
+            }
+            let (dx, dy) = (t[10] - x, t[11] - y);
+            let direction = match (dx as i32, dy as i32) {
+                (0, 0) => 0,
+                (-1, 0) => 1,
+                (0, 1) => 2,
+                (1, 0) => 3,
+                (0, -1) => 4,
+                other => panic!("random object jumped by {other:?}"),
+            };
+            by_direction[direction] += 1;
+        }
+    }
+    assert!(by_direction.iter().sum::<u64>() > 5000);
+    // 4 degrees of freedom: P(chi2 > 18.47) = 0.001.
+    assert!(chi_square(&by_direction) < 18.47, "{by_direction:?}");
+}
