@@ -20,3 +20,9 @@ impl From<cdl_graph::GraphError> for CoreError {
         CoreError(PyValueError::new_err(err.to_string()))
     }
 }
+
+impl From<cdl_chemical::ChemicalError> for CoreError {
+    fn from(err: cdl_chemical::ChemicalError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}

@@ -5,6 +5,7 @@
 
 use pyo3::prelude::*;
 
+mod chemical;
 mod errors;
 mod graph;
 
@@ -12,5 +13,6 @@ mod graph;
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     graph::register(m)?;
+    chemical::register(m)?;
     Ok(())
 }

@@ -1,11 +1,46 @@
 """Benchmark environments of the paper, batched in Rust, with a gymnasium API.
 
+* :class:`ChemicalEnv` -- the chemical environment (Sec. 4.1, App. C.1.1); registered as
+  ``cdl/Chemical-v0`` (``gymnasium.make`` gives one env, ``gymnasium.make_vec(...,
+  vectorization_mode="vector_entry_point")`` the Rust-batched ``VectorEnv``).
 * :class:`~cdl.envs._vector.RustVectorEnv` -- the generic gymnasium ``VectorEnv`` over a Rust
   core (observation/action spaces from :class:`cdl.spec.VariableSpec`, NEXT_STEP autoreset,
   ``set_state``, ``ground_truth_graph``); :class:`~cdl.envs._vector.SingleEnv` is its
   single-env adapter for ``gymnasium.make``.
+* ``ManipulationEnv`` -- the robosuite manipulation environment (:mod:`cdl.envs.manipulation`;
+  Sec. 4.1, App. C.1.2); registered as ``cdl/Manipulation-v0`` when robosuite is installed and
+  imported on first access (robosuite takes seconds to import).
 """
 
-from cdl.envs._vector import RustVectorEnv, SingleEnv
+import importlib.util
 
-__all__ = ["RustVectorEnv", "SingleEnv"]
+import gymnasium
+
+from cdl.envs._vector import RustVectorEnv, SingleEnv
+from cdl.envs.chemical import ChemicalEnv
+
+
+def _register(env_id: str, entry_point: str, vector_entry_point: str) -> None:
+    if env_id not in gymnasium.registry:
+        gymnasium.register(
+            id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point
+        )
+
+
+_register("cdl/Chemical-v0", "cdl.envs.chemical:make_single", "cdl.envs.chemical:ChemicalEnv")
+if importlib.util.find_spec("robosuite") is not None:
+    _register(
+        "cdl/Manipulation-v0",
+        "cdl.envs.manipulation:make_single",
+        "cdl.envs.manipulation:ManipulationEnv",
+    )
+
+
+def __getattr__(name: str) -> object:
+    if name == "ManipulationEnv":
+        from cdl.envs.manipulation import ManipulationEnv
+
+        return ManipulationEnv
+    raise AttributeError(f"module 'cdl.envs' has no attribute {name!r}")
+
+__all__ = ["ChemicalEnv", "RustVectorEnv", "SingleEnv"]

@@ -230,7 +230,7 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
         if not finite.all():
             i, j = np.argwhere(~finite)[0]
             raise ValueError(
-                f"obs[{i}, {j}] ({self._variables[int(j)].name}) of env {i} is not finite: "
+                f"env {i}: obs[{i}, {j}] ({self._variables[int(j)].name}) is not finite: "
                 f"{arr[i, j]}"
             )
         if self._cat_index.size:
@@ -241,7 +241,7 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
                 j = int(self._cat_index[k])
                 var = self._variables[j]
                 raise ValueError(
-                    f"obs[{i}, {j}] ({var.name}) of env {i} must be a class index in "
+                    f"env {i}: obs[{i}, {j}] ({var.name}) must be a class index in "
                     f"[0, {var.num_classes}), got {arr[i, j]}"
                 )
         self._core.set_state(arr)
@@ -285,7 +285,7 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
         finite = np.isfinite(arr).all(axis=1)
         if not finite.all():
             i = int(np.argmin(finite))
-            raise ValueError(f"actions of env {i} are not finite: {arr[i]}")
+            raise ValueError(f"env {i}: actions are not finite: {arr[i]}")
         return arr
 
 

@@ -1,0 +1,302 @@
+"""The chemical environment (paper Sec. 4.1, App. C.1.1), batched in Rust.
+
+``N`` objects each have a color ``color_j`` in ``0 .. C-1`` and a position ``(x_j, y_j)``; the
+state is the ``3N`` variables ``obj0.color, obj0.x, obj0.y, obj1.color, ...``. A causal DAG over
+the objects and one random MLP per object (the conditional probability tables) define the
+mechanism. The discrete action ``a = k * C + c`` sets object ``k`` to color ``c``; then every
+descendant ``m`` of ``k`` is resampled, in topological order, from
+
+    p(color_m | pa(m)) = softmax(W2_m relu(W1_m (mask_m * onehot(colors)) + b1_m) + b2_m)
+
+using the newest colors of its parents (``W1_m`` is ``[4N, N*C]``, ``W2_m`` is ``[C, 4N]``,
+torch's Linear layout; default init from the seed: orthogonal weights with gain 3, biases
+``U(-0.2, 0.2)``). Positions are redrawn i.i.d. from ``N(0, position_std^2)`` every step (the
+paper's ``N(0, 1e-4)``) and depend on nothing.
+
+Reset: every root (an object without parents) gets a uniform color, the others are sampled from
+their MLPs in topological order. The goal colors come from ``goal_interventions`` (10) random
+interventions applied to a copy of the reset state; the dense reward is the fraction of objects
+whose color equals the goal. Episodes last ``episode_length`` (50) steps, the last one is
+``truncated``; ``terminated`` is always False.
+
+Exact one-step ground truth: an intervention propagates within one step, so ``color_j(t+1)``
+depends on ``color_i(t)`` (``i != j``) iff some intervened ``k`` has ``j`` among its descendants
+and ``i``, outside ``{k} U desc(k)``, is a parent of a resampled node on a path from ``k`` to
+``j`` (``j`` included). In a chain no cross edge exists; in ``full`` the edge ``i -> j`` exists
+iff ``i <= j - 2``; in a collider every DAG edge exists. Every color depends on the action and on
+itself; positions have only their diagonal (Assumption A3).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from cdl import _core
+from cdl.envs._vector import RustVectorEnv, SingleEnv
+from cdl.spec import ActionSpec, Variable, VariableSpec
+
+__all__ = ["GRAPH_NAMES", "ChemicalEnv", "chemical_variables", "make_single"]
+
+GRAPH_NAMES = ("chain", "collider", "full", "tree", "jungle", "bidiag", "fork", "random")
+"""Named DAG families; each works for any ``num_objects`` (``"chain10"`` etc. also accepted)."""
+
+_PARAM_KEYS = ("w1", "b1", "w2", "b2", "dag")
+
+
+def chemical_variables(num_objects: int, num_colors: int) -> VariableSpec:
+    """The ``VariableSpec`` of the chemical env: per object a categorical color and x, y."""
+    state: list[Variable] = []
+    for j in range(num_objects):
+        state.append(Variable(f"obj{j}.color", "categorical", num_colors))
+        state.append(Variable(f"obj{j}.x", "continuous"))
+        state.append(Variable(f"obj{j}.y", "continuous"))
+    return VariableSpec(state, ActionSpec("discrete", num_objects * num_colors))
+
+
+def _int_arg(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return int(value)
+
+
+def _std_arg(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+    return value
+
+
+def _threads_arg(num_threads: int | None) -> int | None:
+    if num_threads is None:
+        return None
+    return _int_arg("num_threads", num_threads, 1)
+
+
+class ChemicalEnv(RustVectorEnv):
+    """``num_envs`` chemical environments stepped together in Rust (a gymnasium ``VectorEnv``).
+
+    Args:
+        num_envs: batch size ``B``.
+        num_objects: ``N`` (paper: 10).
+        num_colors: ``C`` (paper: 5).
+        graph: the object DAG: a name from :data:`GRAPH_NAMES`, a mini-language string
+            (``"{0-3}->4"``, ``"0->1->3,0->2"``: sets with ranges, chains joined by commas;
+            between two sets only lower -> higher pairs are linked), or an ``(N, N)`` bool
+            adjacency matrix (row = child, column = parent). ``"random"`` draws one from ``seed``.
+        seed: seeds the DAG (for ``"random"``), the CPT MLPs and the envs (env ``i`` starts
+            from ``seed + i``).
+        position_std: std of the i.i.d. Gaussian positions (paper 0.01; the release uses 1).
+        episode_length: steps per episode.
+        ood_position_std: if set, positions are drawn with this std instead (out-of-distribution
+            evaluation, the paper uses up to 1000); also settable later as an attribute or with
+            ``reset(options={"ood_position_std": ...})``.
+        goal_interventions: random interventions that make the goal (paper: 10).
+        num_threads: a private thread pool of this size; None uses rayon's global pool (sized by
+            ``RAYON_NUM_THREADS``). Results never depend on it.
+        copy: return fresh arrays (True) or the env's own buffers (False, the fast path; they
+            are overwritten by the next call).
+
+    Observations are float32 ``[B, 3N]``, actions int64 ``[B]``; see :mod:`cdl.envs._vector`
+    for the autoreset convention.
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        num_objects: int = 10,
+        num_colors: int = 5,
+        graph: str | npt.ArrayLike = "full",
+        seed: int = 0,
+        position_std: float = 0.01,
+        episode_length: int = 50,
+        *,
+        ood_position_std: float | None = None,
+        goal_interventions: int = 10,
+        num_threads: int | None = None,
+        copy: bool = True,
+        _core_env: Any = None,
+    ) -> None:
+        if _core_env is None:
+            num_envs = _int_arg("num_envs", num_envs, 1)
+            num_objects = _int_arg("num_objects", num_objects, 1)
+            num_colors = _int_arg("num_colors", num_colors, 2)
+            seed = _int_arg("seed", seed, 0)
+            text, adjacency = self._graph_arg(graph, num_objects)
+            _core_env = _core.ChemicalCore(
+                num_envs,
+                num_objects,
+                num_colors,
+                text,
+                adjacency,
+                seed,
+                _std_arg("position_std", position_std),
+                None if ood_position_std is None else _std_arg("ood_position_std", ood_position_std),
+                _int_arg("episode_length", episode_length, 1),
+                _int_arg("goal_interventions", goal_interventions, 0),
+                _threads_arg(num_threads),
+            )
+        self._chem = _core_env
+        self.graph = graph if isinstance(graph, str) else "custom"
+        self.seed = seed
+        super().__init__(
+            _core_env,
+            chemical_variables(_core_env.num_objects, _core_env.num_colors),
+            copy=copy,
+        )
+
+    @staticmethod
+    def _graph_arg(graph: Any, n: int) -> tuple[str | None, npt.NDArray[np.bool_] | None]:
+        if isinstance(graph, str):
+            return graph, None
+        adj = np.asarray(graph)
+        if adj.dtype != np.bool_:
+            if not np.issubdtype(adj.dtype, np.number) or not np.isin(adj, (0, 1)).all():
+                raise ValueError("graph must be a name, a mini-language string or a 0/1 matrix")
+            adj = adj.astype(np.bool_)
+        if adj.shape != (n, n):
+            raise ValueError(f"graph adjacency must have shape ({n}, {n}), got {adj.shape}")
+        return None, np.ascontiguousarray(adj)
+
+    @classmethod
+    def from_params(
+        cls,
+        params: Mapping[str, npt.ArrayLike],
+        num_envs: int = 1,
+        seed: int = 0,
+        position_std: float = 0.01,
+        episode_length: int = 50,
+        *,
+        ood_position_std: float | None = None,
+        goal_interventions: int = 10,
+        num_threads: int | None = None,
+        copy: bool = True,
+    ) -> ChemicalEnv:
+        """An env from CPT parameters (as returned by :meth:`export_params`, e.g. loaded with
+        ``np.load``): ``w1 [N, 4N, N*C]``, ``b1 [N, 4N]``, ``w2 [N, C, 4N]``, ``b2 [N, C]`` (torch
+        Linear layout) and ``dag [N, N]`` (row = child). ``seed`` seeds the envs only."""
+        missing = [k for k in _PARAM_KEYS if k not in params]
+        if missing:
+            raise ValueError(f"params is missing {missing} (needs {list(_PARAM_KEYS)})")
+        arrays = {}
+        for key in _PARAM_KEYS:
+            a = np.asarray(params[key])
+            want = np.bool_ if key == "dag" else np.float32
+            if key == "dag" and a.dtype != np.bool_:
+                if not np.isin(a, (0, 1)).all():
+                    raise ValueError("params['dag'] must be a 0/1 matrix")
+            elif key != "dag" and not np.issubdtype(a.dtype, np.number):
+                raise TypeError(f"params[{key!r}] must be numeric, got dtype {a.dtype}")
+            ndim = 3 if key in ("w1", "w2") else 2
+            if a.ndim != ndim:
+                raise ValueError(f"params[{key!r}] must have {ndim} dimensions, got {a.shape}")
+            arrays[key] = np.ascontiguousarray(a, dtype=want)
+        core = _core.ChemicalCore.from_params(
+            arrays["w1"],
+            arrays["b1"],
+            arrays["w2"],
+            arrays["b2"],
+            arrays["dag"],
+            _int_arg("num_envs", num_envs, 1),
+            _int_arg("seed", seed, 0),
+            _std_arg("position_std", position_std),
+            None if ood_position_std is None else _std_arg("ood_position_std", ood_position_std),
+            _int_arg("episode_length", episode_length, 1),
+            _int_arg("goal_interventions", goal_interventions, 0),
+            _threads_arg(num_threads),
+        )
+        return cls(graph="custom", seed=seed, copy=copy, _core_env=core)
+
+    # --- properties ---------------------------------------------------------------------------
+
+    @property
+    def num_objects(self) -> int:
+        return int(self._chem.num_objects)
+
+    @property
+    def num_colors(self) -> int:
+        return int(self._chem.num_colors)
+
+    @property
+    def position_std(self) -> float:
+        return float(self._chem.position_std)
+
+    @property
+    def episode_length(self) -> int:
+        return int(self._chem.episode_length)
+
+    @property
+    def ood_position_std(self) -> float | None:
+        """Std of the positions drawn from now on instead of ``position_std`` (None: unset)."""
+        return self._chem.ood_position_std
+
+    @ood_position_std.setter
+    def ood_position_std(self, value: float | None) -> None:
+        self._chem.ood_position_std = None if value is None else _std_arg("ood_position_std", value)
+
+    @property
+    def goal(self) -> npt.NDArray[np.int64]:
+        """Goal colors, int64 ``[B, N]`` (a copy)."""
+        return self._chem.goals()
+
+    def set_goal(self, goal: npt.ArrayLike) -> None:
+        """Replace the goal colors (int ``[B, N]``, each in ``[0, C)``)."""
+        arr = np.asarray(goal)
+        if not np.issubdtype(arr.dtype, np.integer):
+            raise TypeError(f"goal must be an integer array, got dtype {arr.dtype}")
+        shape = (self.num_envs, self.num_objects)
+        if arr.shape != shape:
+            raise ValueError(f"goal must have shape {shape}, got {arr.shape}")
+        self._chem.set_goals(np.ascontiguousarray(arr, dtype=np.int64))
+
+    @property
+    def elapsed_steps(self) -> npt.NDArray[np.int64]:
+        """Steps taken in the current episode of each env, int64 ``[B]``."""
+        return self._chem.elapsed_steps()
+
+    def observation(self) -> npt.NDArray[np.float32]:
+        """The current observations float32 ``[B, 3N]`` (a copy)."""
+        return self._chem.observe()
+
+    def dag(self) -> npt.NDArray[np.bool_]:
+        """The object DAG, bool ``(N, N)``, row = child, column = parent."""
+        return self._chem.dag()
+
+    def export_params(self) -> dict[str, npt.NDArray[Any]]:
+        """CPT parameters ``w1 [N, 4N, N*C]``, ``b1 [N, 4N]``, ``w2 [N, C, 4N]``, ``b2 [N, C]``
+        (float32, torch Linear layout) and ``dag [N, N]`` (bool): everything
+        :meth:`from_params` needs to rebuild this mechanism (save with ``np.savez``)."""
+        return dict(zip(_PARAM_KEYS, self._chem.export_params(), strict=True))
+
+    def _apply_reset_options(self, options: dict[str, Any]) -> None:
+        if "ood_position_std" in options:
+            self.ood_position_std = options.pop("ood_position_std")
+
+    def __repr__(self) -> str:
+        return (
+            f"ChemicalEnv(num_envs={self.num_envs}, num_objects={self.num_objects}, "
+            f"num_colors={self.num_colors}, graph={self.graph!r}, seed={self.seed})"
+        )
+
+
+def make_single(**kwargs: Any) -> SingleEnv:
+    """Entry point of ``gymnasium.make("cdl/Chemical-v0", ...)``: one env as a gymnasium
+    ``Env`` (keyword arguments as for :class:`ChemicalEnv`, without ``num_envs``)."""
+    render_mode = kwargs.pop("render_mode", None)
+    if "num_envs" in kwargs:
+        raise TypeError("gymnasium.make builds one env; use gymnasium.make_vec for num_envs")
+    return SingleEnv(ChemicalEnv(num_envs=1, **kwargs), render_mode=render_mode)
+
+
+def default_num_threads() -> int:
+    """Threads rayon's global pool uses (``RAYON_NUM_THREADS`` or the CPU count)."""
+    value = os.environ.get("RAYON_NUM_THREADS", "")
+    return int(value) if value.isdigit() and int(value) > 0 else (os.cpu_count() or 1)
