@@ -21,6 +21,12 @@ impl From<cdl_graph::GraphError> for CoreError {
     }
 }
 
+impl From<cdl_nn::NnError> for CoreError {
+    fn from(err: cdl_nn::NnError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}
+
 impl From<cdl_chemical::ChemicalError> for CoreError {
     fn from(err: cdl_chemical::ChemicalError) -> Self {
         CoreError(PyValueError::new_err(err.to_string()))

@@ -8,11 +8,13 @@ use pyo3::prelude::*;
 mod chemical;
 mod errors;
 mod graph;
+mod nn;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     graph::register(m)?;
     chemical::register(m)?;
+    nn::register(m)?;
     Ok(())
 }

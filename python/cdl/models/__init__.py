@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from cdl.models.base import DynamicsModel, ModelConfig
 
-__all__ = ["METHODS", "DynamicsModel", "ModelConfig", "register"]
+__all__ = ["CDL", "METHODS", "CDLConfig", "DynamicsModel", "ModelConfig", "register"]
 
 METHODS: dict[str, type[DynamicsModel]] = {}
 """``--method`` name -> model class."""
@@ -21,3 +21,10 @@ def register(cls: type[DynamicsModel]) -> type[DynamicsModel]:
         raise ValueError(f"method name {cls.name!r} is already registered")
     METHODS[cls.name] = cls
     return cls
+
+
+# Built-in methods register themselves on import (baselines: add their module here).
+from cdl.models import cdl as _cdl  # noqa: E402
+
+CDL = _cdl.CDL
+CDLConfig = _cdl.CDLConfig

@@ -1,0 +1,317 @@
+//! Fused kernels for CDL's factored dynamics networks (Wang et al., ICML 2022, Sec. 3.3).
+//!
+//! For every output variable `j` and input slot `s` (a state variable or the action) a linear
+//! feature extractor gives `f_{j,s}(x_s) = b[j, s] + W[j, x_s]` (a `F`-vector). The pooled
+//! feature of output `j` is the element-wise max over the slots allowed by a per-sample mask
+//! (masked slots count as `-inf`):
+//!
+//! ```text
+//! h[j, n, t] = max_{s : mask[n, j, s]} ( b[j, s, t] + sum_{k in slot s} x[n, k] * w[j, k, t] )
+//! ```
+//!
+//! `x` is `[N, K]`: the encodings of all slots concatenated (one-hot for categorical variables
+//! and discrete actions, raw values otherwise); slot `s` owns columns
+//! `slot_start[s] .. slot_start[s + 1]`. Materialising all `N x S x J x F` features (the naive
+//! tensor formulation) is memory bound; the kernels here compute each feature on the fly from
+//! the non-zero inputs, keep only the running max and its arg-max slot, and use the arg-max to
+//! route gradients. Work is split over samples (forward, input gradient) or over outputs
+//! (weight gradient), so every output element is written by one thread in a fixed order and
+//! results are identical for any number of threads.
+
+use rayon::prelude::*;
+use thiserror::Error;
+
+/// Errors of the kernels; each message names the argument at fault.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum NnError {
+    #[error("{name} must have {expected} elements ({shape}), got {got}")]
+    Size {
+        name: &'static str,
+        shape: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("slot_start must start at 0, be non-decreasing and end at K = {k}, got {slot_start:?}")]
+    Slots { k: usize, slot_start: Vec<usize> },
+    #[error("mask allows no input for sample {sample}, output {output}: at least one is needed")]
+    NoActiveInput { sample: usize, output: usize },
+    #[error("arg-max index {value} at flat position {position} is not a slot index (< {slots})")]
+    BadArg {
+        value: i32,
+        position: usize,
+        slots: usize,
+    },
+}
+
+/// Weights of `J x S` linear extractors: `w` is `[J, K, F]`, `b` is `[J, S, F]` (row-major).
+#[derive(Debug, Clone, Copy)]
+pub struct PerInputLinear<'a> {
+    pub w: &'a [f32],
+    pub b: &'a [f32],
+    pub slot_start: &'a [usize],
+    pub outputs: usize,
+    pub features: usize,
+}
+
+/// Gradients of a [`PerInputLinear`] forward pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gradients {
+    /// `[J, K, F]`.
+    pub w: Vec<f32>,
+    /// `[J, S, F]`.
+    pub b: Vec<f32>,
+    /// `[N, K]`; zero in the columns of slots whose input gradient was not requested.
+    pub x: Vec<f32>,
+}
+
+/// The non-zero inputs of every (sample, slot): `(column, value)` pairs and their offsets.
+struct Sparse {
+    entries: Vec<(u32, f32)>,
+    /// `[N * S + 1]` offsets into `entries`.
+    start: Vec<usize>,
+}
+
+impl Sparse {
+    fn new(x: &[f32], n: usize, slot_start: &[usize]) -> Self {
+        let k = *slot_start.last().unwrap_or(&0);
+        let slots = slot_start.len() - 1;
+        let mut entries = Vec::new();
+        let mut start = Vec::with_capacity(n * slots + 1);
+        start.push(0);
+        for row in x.chunks_exact(k.max(1)).take(n) {
+            for s in 0..slots {
+                let cols = slot_start[s]..slot_start[s + 1];
+                for (col, &v) in cols.clone().zip(&row[cols]) {
+                    if v != 0.0 {
+                        entries.push((col as u32, v));
+                    }
+                }
+                start.push(entries.len());
+            }
+        }
+        Sparse { entries, start }
+    }
+
+    fn get(&self, sample: usize, slot: usize, slots: usize) -> &[(u32, f32)] {
+        let i = sample * slots + slot;
+        &self.entries[self.start[i]..self.start[i + 1]]
+    }
+}
+
+/// `o = max(o, vals)` element-wise, recording `slot` where `vals` wins (ties keep `o`).
+#[inline]
+fn update_max(o: &mut [f32], a: &mut [i32], vals: impl Iterator<Item = f32>, slot: i32) {
+    for ((o, a), v) in o.iter_mut().zip(a.iter_mut()).zip(vals) {
+        let gt = v > *o;
+        *o = if gt { v } else { *o };
+        *a = if gt { slot } else { *a };
+    }
+}
+
+fn check(name: &'static str, shape: String, expected: usize, got: usize) -> Result<(), NnError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(NnError::Size {
+            name,
+            shape,
+            expected,
+            got,
+        })
+    }
+}
+
+impl PerInputLinear<'_> {
+    fn slots(&self) -> usize {
+        self.slot_start.len().saturating_sub(1)
+    }
+
+    fn width(&self) -> usize {
+        *self.slot_start.last().unwrap_or(&0)
+    }
+
+    fn validate(&self) -> Result<(), NnError> {
+        let (k, s, j, f) = (self.width(), self.slots(), self.outputs, self.features);
+        let ok = self.slot_start.len() >= 2
+            && self.slot_start[0] == 0
+            && self.slot_start.windows(2).all(|p| p[0] <= p[1]);
+        if !ok {
+            return Err(NnError::Slots {
+                k,
+                slot_start: self.slot_start.to_vec(),
+            });
+        }
+        check(
+            "w",
+            format!("[J={j}, K={k}, F={f}]"),
+            j * k * f,
+            self.w.len(),
+        )?;
+        check(
+            "b",
+            format!("[J={j}, S={s}, F={f}]"),
+            j * s * f,
+            self.b.len(),
+        )
+    }
+
+    /// Pooled features `[J, N, F]` and the arg-max slot of each element `[J, N, F]`.
+    ///
+    /// `x` is `[N, K]`, `mask` is `[N, J, S]` (true = the slot is used). Ties keep the lowest
+    /// slot. Every (sample, output) needs at least one allowed slot.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        n: usize,
+        mask: &[bool],
+    ) -> Result<(Vec<f32>, Vec<i32>), NnError> {
+        self.validate()?;
+        let (k, s, j, f) = (self.width(), self.slots(), self.outputs, self.features);
+        check("x", format!("[N={n}, K={k}]"), n * k, x.len())?;
+        check(
+            "mask",
+            format!("[N={n}, J={j}, S={s}]"),
+            n * j * s,
+            mask.len(),
+        )?;
+        for (i, row) in mask.chunks_exact(s.max(1)).enumerate() {
+            if !row.iter().any(|&m| m) {
+                return Err(NnError::NoActiveInput {
+                    sample: i / j,
+                    output: i % j,
+                });
+            }
+        }
+        let sparse = Sparse::new(x, n, self.slot_start);
+        let mut out = vec![0.0f32; n * j * f];
+        let mut arg = vec![0i32; n * j * f];
+        if n * j * f == 0 {
+            return Ok((out, arg));
+        }
+        // One thread per output variable: its weights stay in cache across the samples.
+        out.par_chunks_mut(n * f)
+            .zip(arg.par_chunks_mut(n * f))
+            .enumerate()
+            .for_each(|(jj, (out_j, arg_j))| {
+                let mut feat = vec![0.0f32; f];
+                for sample in 0..n {
+                    let o = &mut out_j[sample * f..(sample + 1) * f];
+                    let a = &mut arg_j[sample * f..(sample + 1) * f];
+                    let m = &mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
+                    o.fill(f32::NEG_INFINITY);
+                    // Validated above: every row allows a slot. NaN features never win.
+                    a.fill(m.iter().position(|&on| on).unwrap_or(0) as i32);
+                    for slot in (0..s).filter(|&slot| m[slot]) {
+                        let bias = &self.b[(jj * s + slot) * f..][..f];
+                        let row = |col: u32| &self.w[(jj * k + col as usize) * f..][..f];
+                        match sparse.get(sample, slot, s) {
+                            [] => update_max(o, a, bias.iter().copied(), slot as i32),
+                            &[(col, v)] => {
+                                let vals = bias.iter().zip(row(col)).map(|(&b, &w)| b + v * w);
+                                update_max(o, a, vals, slot as i32)
+                            }
+                            entries => {
+                                feat.copy_from_slice(bias);
+                                for &(col, v) in entries {
+                                    for (acc, &w) in feat.iter_mut().zip(row(col)) {
+                                        *acc += v * w;
+                                    }
+                                }
+                                update_max(o, a, feat.iter().copied(), slot as i32)
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((out, arg))
+    }
+
+    /// Gradients of `sum(grad * forward(x, mask).0)` given the forward arg-max `arg`.
+    ///
+    /// `x` is `[N, K]`, `arg` and `grad` are `[J, N, F]`; `input_grad[s]` says whether the
+    /// gradient with respect to slot `s`'s columns of `x` is wanted.
+    pub fn backward(
+        &self,
+        x: &[f32],
+        n: usize,
+        arg: &[i32],
+        grad: &[f32],
+        input_grad: &[bool],
+    ) -> Result<Gradients, NnError> {
+        self.validate()?;
+        let (k, s, j, f) = (self.width(), self.slots(), self.outputs, self.features);
+        check("x", format!("[N={n}, K={k}]"), n * k, x.len())?;
+        check(
+            "arg",
+            format!("[J={j}, N={n}, F={f}]"),
+            n * j * f,
+            arg.len(),
+        )?;
+        check(
+            "grad",
+            format!("[J={j}, N={n}, F={f}]"),
+            n * j * f,
+            grad.len(),
+        )?;
+        check("input_grad", format!("[S={s}]"), s, input_grad.len())?;
+        if let Some((position, &value)) = arg
+            .iter()
+            .enumerate()
+            .find(|&(_, &a)| a < 0 || a as usize >= s)
+        {
+            return Err(NnError::BadArg {
+                value,
+                position,
+                slots: s,
+            });
+        }
+        let sparse = Sparse::new(x, n, self.slot_start);
+        let mut gw = vec![0.0f32; j * k * f];
+        let mut gb = vec![0.0f32; j * s * f];
+        if j * f > 0 {
+            gw.par_chunks_mut(k * f)
+                .zip(gb.par_chunks_mut(s * f))
+                .enumerate()
+                .for_each(|(jj, (gw_j, gb_j))| {
+                    for sample in 0..n {
+                        let base = (jj * n + sample) * f;
+                        let (g, a) = (&grad[base..base + f], &arg[base..base + f]);
+                        for t in 0..f {
+                            let slot = a[t] as usize;
+                            gb_j[slot * f + t] += g[t];
+                            for &(col, v) in sparse.get(sample, slot, s) {
+                                gw_j[col as usize * f + t] += g[t] * v;
+                            }
+                        }
+                    }
+                });
+        }
+        let mut gx = vec![0.0f32; n * k];
+        if input_grad.iter().any(|&b| b) && k > 0 {
+            gx.par_chunks_mut(k).enumerate().for_each(|(sample, gx_n)| {
+                for jj in 0..j {
+                    let base = (jj * n + sample) * f;
+                    let (g, a) = (&grad[base..base + f], &arg[base..base + f]);
+                    for t in 0..f {
+                        let slot = a[t] as usize;
+                        if !input_grad[slot] {
+                            continue;
+                        }
+                        let cols = self.slot_start[slot]..self.slot_start[slot + 1];
+                        for (col, gx) in cols.clone().zip(&mut gx_n[cols]) {
+                            *gx += g[t] * self.w[(jj * k + col) * f + t];
+                        }
+                    }
+                }
+            });
+        }
+        Ok(Gradients {
+            w: gw,
+            b: gb,
+            x: gx,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

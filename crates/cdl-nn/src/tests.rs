@@ -1,0 +1,217 @@
+use super::*;
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+struct Case {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    b: Vec<f32>,
+    mask: Vec<bool>,
+    slot_start: Vec<usize>,
+    n: usize,
+    j: usize,
+    f: usize,
+}
+
+/// Random problem: slots of widths `widths` (width > 1: one-hot, width 1: a real value).
+fn case(seed: u64, n: usize, j: usize, f: usize, widths: &[usize]) -> Case {
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let mut slot_start = vec![0];
+    for w in widths {
+        slot_start.push(slot_start.last().unwrap() + w);
+    }
+    let (k, s) = (*slot_start.last().unwrap(), widths.len());
+    let mut x = vec![0.0f32; n * k];
+    for row in x.chunks_mut(k) {
+        for (slot, &w) in widths.iter().enumerate() {
+            if w == 1 {
+                row[slot_start[slot]] = rng.random_range(-2.0..2.0);
+            } else {
+                row[slot_start[slot] + rng.random_range(0..w)] = 1.0;
+            }
+        }
+    }
+    let w = (0..j * k * f)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let b = (0..j * s * f)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let mut mask: Vec<bool> = (0..n * j * s).map(|_| rng.random_bool(0.7)).collect();
+    for row in mask.chunks_mut(s) {
+        row[0] = true; // keep every (sample, output) valid
+    }
+    Case {
+        x,
+        w,
+        b,
+        mask,
+        slot_start,
+        n,
+        j,
+        f,
+    }
+}
+
+fn layer(c: &Case) -> PerInputLinear<'_> {
+    PerInputLinear {
+        w: &c.w,
+        b: &c.b,
+        slot_start: &c.slot_start,
+        outputs: c.j,
+        features: c.f,
+    }
+}
+
+/// Straightforward dense reference of the forward pass.
+fn naive(c: &Case) -> Vec<f32> {
+    let (k, s) = (*c.slot_start.last().unwrap(), c.slot_start.len() - 1);
+    let mut out = vec![f32::NEG_INFINITY; c.n * c.j * c.f];
+    for n in 0..c.n {
+        for j in 0..c.j {
+            for slot in 0..s {
+                if !c.mask[(n * c.j + j) * s + slot] {
+                    continue;
+                }
+                for t in 0..c.f {
+                    let mut v = c.b[(j * s + slot) * c.f + t];
+                    for col in c.slot_start[slot]..c.slot_start[slot + 1] {
+                        v += c.x[n * k + col] * c.w[(j * k + col) * c.f + t];
+                    }
+                    let o = &mut out[(j * c.n + n) * c.f + t];
+                    *o = o.max(v);
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn forward_matches_dense_reference() {
+    let c = case(1, 7, 4, 6, &[3, 3, 1, 1, 5]);
+    let (out, arg) = layer(&c).forward(&c.x, c.n, &c.mask).unwrap();
+    for (a, b) in out.iter().zip(naive(&c)) {
+        assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+    }
+    let s = c.slot_start.len() - 1;
+    for (i, &a) in arg.iter().enumerate() {
+        let (j, n) = (i / (c.n * c.f), (i / c.f) % c.n);
+        assert!(
+            c.mask[(n * c.j + j) * s + a as usize],
+            "arg-max must be an allowed slot"
+        );
+    }
+}
+
+#[test]
+fn backward_matches_finite_differences() {
+    let c = case(2, 5, 3, 4, &[2, 1, 1, 4]);
+    let l = layer(&c);
+    let (k, s) = (*c.slot_start.last().unwrap(), c.slot_start.len() - 1);
+    let mut rng = Pcg64Mcg::seed_from_u64(3);
+    let g: Vec<f32> = (0..c.n * c.j * c.f)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let (_, arg) = l.forward(&c.x, c.n, &c.mask).unwrap();
+    let grads = l.backward(&c.x, c.n, &arg, &g, &vec![true; s]).unwrap();
+    // The objective is piecewise linear: with small steps the arg-max does not change, so the
+    // analytic gradient equals the finite difference up to rounding.
+    let objective = |case: &Case| -> f64 {
+        let (out, _) = layer(case).forward(&case.x, case.n, &case.mask).unwrap();
+        out.iter()
+            .zip(&g)
+            .map(|(&o, &gg)| o as f64 * gg as f64)
+            .sum()
+    };
+    let eps = 1e-3f32;
+    let check = |analytic: &[f32], pick: &dyn Fn(&mut Case) -> &mut Vec<f32>| {
+        for (i, &value) in analytic.iter().enumerate() {
+            let mut plus = case(2, 5, 3, 4, &[2, 1, 1, 4]);
+            pick(&mut plus)[i] += eps;
+            let mut minus = case(2, 5, 3, 4, &[2, 1, 1, 4]);
+            pick(&mut minus)[i] -= eps;
+            let numeric = (objective(&plus) - objective(&minus)) / (2.0 * eps as f64);
+            assert!(
+                (numeric - value as f64).abs() < 2e-2,
+                "entry {i}: numeric {numeric}, analytic {value}"
+            );
+        }
+    };
+    check(&grads.w, &|c| &mut c.w);
+    check(&grads.b, &|c| &mut c.b);
+    check(&grads.x, &|c| &mut c.x);
+    assert_eq!(grads.x.len(), c.n * k);
+}
+
+#[test]
+fn input_gradient_only_for_requested_slots() {
+    let c = case(4, 3, 2, 3, &[2, 1, 3]);
+    let l = layer(&c);
+    let (_, arg) = l.forward(&c.x, c.n, &c.mask).unwrap();
+    let g = vec![1.0; c.n * c.j * c.f];
+    let grads = l
+        .backward(&c.x, c.n, &arg, &g, &[false, true, false])
+        .unwrap();
+    let k = *c.slot_start.last().unwrap();
+    for row in grads.x.chunks(k) {
+        assert!(row[0..2].iter().chain(&row[3..6]).all(|&v| v == 0.0));
+    }
+}
+
+#[test]
+fn results_do_not_depend_on_thread_count() {
+    let c = case(5, 64, 6, 16, &[5, 5, 1, 1, 1, 8]);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let l = layer(&c);
+            let (out, arg) = l.forward(&c.x, c.n, &c.mask).unwrap();
+            let g: Vec<f32> = out.iter().map(|v| v.sin()).collect();
+            let grads = l.backward(&c.x, c.n, &arg, &g, &[true; 6]).unwrap();
+            (out, arg, grads)
+        })
+    };
+    assert_eq!(run(1), run(3));
+}
+
+#[test]
+fn bad_inputs_are_reported() {
+    let mut c = case(6, 2, 2, 2, &[2, 1]);
+    let l = layer(&c);
+    let err = l.forward(&c.x[1..], c.n, &c.mask).unwrap_err();
+    assert!(matches!(err, NnError::Size { name: "x", .. }), "{err}");
+    let mut arg = vec![0; c.n * c.j * c.f];
+    arg[3] = 7;
+    let g = vec![0.0; arg.len()];
+    let err = l.backward(&c.x, c.n, &arg, &g, &[true, true]).unwrap_err();
+    assert_eq!(
+        err,
+        NnError::BadArg {
+            value: 7,
+            position: 3,
+            slots: 2
+        }
+    );
+    c.mask[2] = false;
+    c.mask[3] = false;
+    let err = layer(&c).forward(&c.x, c.n, &c.mask).unwrap_err();
+    assert_eq!(
+        err,
+        NnError::NoActiveInput {
+            sample: 0,
+            output: 1
+        }
+    );
+    let bad = PerInputLinear {
+        slot_start: &[1, 3],
+        ..layer(&c)
+    };
+    assert!(matches!(
+        bad.forward(&c.x, c.n, &c.mask),
+        Err(NnError::Slots { .. })
+    ));
+}

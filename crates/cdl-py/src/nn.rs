@@ -1,0 +1,132 @@
+//! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
+
+use cdl_nn::PerInputLinear;
+use numpy::ndarray::{Array2, Array3};
+use numpy::{
+    IntoPyArray, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use crate::errors::CoreError;
+
+fn slice<'a, T: numpy::Element>(
+    name: &str,
+    array: &'a numpy::PyReadonlyArray<'_, T, impl numpy::ndarray::Dimension>,
+) -> PyResult<&'a [T]> {
+    array.as_slice().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{name} must be a C-contiguous array, got strides {:?}",
+            array.strides()
+        ))
+    })
+}
+
+fn slot_starts(slot_start: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize>> {
+    slice("slot_start", slot_start)?
+        .iter()
+        .map(|&v| {
+            usize::try_from(v).map_err(|_| {
+                PyValueError::new_err(format!("slot_start must be non-negative, got {v}"))
+            })
+        })
+        .collect()
+}
+
+type Forward<'py> = (Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<i32>>);
+
+/// Pooled features `[J, N, F]` and arg-max slots `[J, N, F]` of the per-input linear extractors
+/// `w [J, K, F]`, `b [J, S, F]` on inputs `x [N, K]` with slot columns `slot_start [S + 1]` and
+/// the per-sample mask `mask [N, J, S]` (true = use the slot).
+#[pyfunction]
+fn max_features_forward<'py>(
+    py: Python<'py>,
+    x: PyReadonlyArray2<'py, f32>,
+    w: PyReadonlyArray3<'py, f32>,
+    b: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    mask: PyReadonlyArray3<'py, bool>,
+) -> PyResult<Forward<'py>> {
+    let starts = slot_starts(&slot_start)?;
+    let (n, (j, _, f)) = (x.shape()[0], w.as_array().dim());
+    let layer = PerInputLinear {
+        w: slice("w", &w)?,
+        b: slice("b", &b)?,
+        slot_start: &starts,
+        outputs: j,
+        features: f,
+    };
+    let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
+    let (out, arg) = py
+        .detach(|| layer.forward(xs, n, ms))
+        .map_err(CoreError::from)?;
+    let shape = (j, n, f);
+    Ok((
+        Array3::from_shape_vec(shape, out)
+            .expect("forward returns N * J * F values")
+            .into_pyarray(py),
+        Array3::from_shape_vec(shape, arg)
+            .expect("forward returns N * J * F indices")
+            .into_pyarray(py),
+    ))
+}
+
+type Backward<'py> = (
+    Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray2<f32>>,
+);
+
+/// Gradients `(grad_w [J, K, F], grad_b [J, S, F], grad_x [N, K])` of `sum(grad * pooled)`;
+/// `input_grad [S]` selects the slots whose input gradient is computed (others are zero).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn max_features_backward<'py>(
+    py: Python<'py>,
+    x: PyReadonlyArray2<'py, f32>,
+    w: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    arg: PyReadonlyArray3<'py, i32>,
+    grad: PyReadonlyArray3<'py, f32>,
+    input_grad: PyReadonlyArray1<'py, bool>,
+) -> PyResult<Backward<'py>> {
+    let starts = slot_starts(&slot_start)?;
+    let (n, k) = (x.shape()[0], x.shape()[1]);
+    let (j, _, f) = w.as_array().dim();
+    let s = starts.len().saturating_sub(1);
+    let zeros_b = vec![0.0f32; j * s * f];
+    let layer = PerInputLinear {
+        w: slice("w", &w)?,
+        b: &zeros_b,
+        slot_start: &starts,
+        outputs: j,
+        features: f,
+    };
+    let (xs, args, grads, flags) = (
+        slice("x", &x)?,
+        slice("arg", &arg)?,
+        slice("grad", &grad)?,
+        slice("input_grad", &input_grad)?,
+    );
+    let g = py
+        .detach(|| layer.backward(xs, n, args, grads, flags))
+        .map_err(CoreError::from)?;
+    Ok((
+        Array3::from_shape_vec((j, k, f), g.w)
+            .expect("J * K * F weight gradients")
+            .into_pyarray(py),
+        Array3::from_shape_vec((j, s, f), g.b)
+            .expect("J * S * F bias gradients")
+            .into_pyarray(py),
+        Array2::from_shape_vec((n, k), g.x)
+            .expect("N * K input gradients")
+            .into_pyarray(py),
+    ))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
+    m.add_function(wrap_pyfunction!(max_features_backward, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,303 @@
+"""CDL: the causal dynamics model of Wang et al. (ICML 2022), Sec. 3.3 and App. C.2.
+
+For each predicted variable ``s_j'`` every input (state variable ``s_i`` and the action ``a``) has
+its own feature extractor ``f_j^i``, giving a ``d_f``-vector; a binary mask ``M_j`` sets unused
+features to ``-inf``; ``h_j = max_i f_j^i`` (element-wise); a predictive network ``q_j`` maps
+``h_j`` to a Categorical (categorical ``s_j``) or a Normal (continuous ``s_j``, std kept in
+``std_range``, the paper's ``[0.001, 0.01]``). Three masks are trained together (Eq. 3):
+
+* the full model ``p(s_j' | s, a)`` (nothing masked);
+* ``p(s_j' | {a, s} \\ s_i)`` with one input ``i`` dropped, ``i`` uniform over the ``d + 1``
+  inputs, drawn per output ``j`` and per sample;
+* the causal model ``p(s_j' | PA_j)`` with the parents of the current graph, every
+  ``causal_every`` updates.
+
+The loss is the negative log-likelihood summed over variables and over an ``H``-step rollout:
+each variant feeds its own predictions back (categorical ones as straight-through Gumbel-softmax
+samples, continuous ones as the predicted mean) and is scored against the true states.
+
+Conditional mutual information (Eq. 2) is estimated on held-out transitions:
+``CMI_ij = E[log p(s_j' | s, a) - log p(s_j' | {a, s} \\ s_i)]``, once every few updates on a
+small batch, smoothed by an exponential moving average (discount ``ema_discount``, started at the
+threshold, so every edge starts on, as in the authors' release). The edge ``s_i -> s_j'`` exists
+iff ``CMI_ij >= threshold`` (``epsilon``); the diagonal is present by Assumption A3. All ``d + 1``
+"all but ``i``" variants come from one pass: the max over all inputs but ``i`` is the largest
+feature unless input ``i`` holds it, in which case it is the second largest (top-2 over inputs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor
+
+from cdl.models import register
+from cdl.models.base import DynamicsModel, ModelConfig
+from cdl.models.layers import (
+    InputEncoder,
+    PerInputFeatures,
+    PerVariableMLP,
+    VariableHeads,
+)
+from cdl.spec import VariableSpec
+
+__all__ = ["CDL", "PAPER_THRESHOLDS", "AbstractDynamics", "CDLConfig"]
+
+PAPER_THRESHOLDS: dict[str, float] = {
+    "collider": 0.02,
+    "chain": 0.05,
+    "full": 0.01,
+    "physical": 0.01,
+    "manipulation": 0.002,
+}
+"""The paper's CMI thresholds epsilon (App. C.2, Table 4), by chemical graph or environment."""
+
+
+@dataclasses.dataclass
+class CDLConfig(ModelConfig):
+    """Hyperparameters of :class:`CDL` (defaults: the paper's chemical settings)."""
+
+    feature_dim: int = 64
+    """``d_f``, the width of every feature extractor's output."""
+    extractor_hidden: tuple[int, ...] = ()
+    """Hidden widths of the feature extractors (paper ``()``, linear; release ``(64, 64)``)."""
+    predictor_hidden: tuple[int, ...] = (64, 32)
+    """Hidden widths of each predictive network ``q_j``."""
+    std_range: tuple[float, float] = (0.001, 0.01)
+    """Range of the Normal standard deviation of continuous variables."""
+    residual: bool = False
+    """Predict continuous variables as ``s_j + delta`` instead of directly."""
+    threshold: float = 0.02
+    """CMI edge threshold epsilon."""
+    ema_discount: float = 0.999
+    """Discount of the CMI exponential moving average (per evaluation)."""
+    causal_every: int = 10
+    """Train the parents-only model every this many updates (update index % causal_every == 0)."""
+
+    @classmethod
+    def for_env(cls, env_name: str, graph_name: str | None = None) -> CDLConfig:
+        if env_name == "chemical":
+            key = graph_name if graph_name in PAPER_THRESHOLDS else "collider"
+            return cls(threshold=PAPER_THRESHOLDS[key])
+        if env_name == "physical":
+            return cls(feature_dim=128, predictor_hidden=(128, 128), threshold=0.01)
+        if env_name == "manipulation":
+            return cls(feature_dim=128, predictor_hidden=(128, 64), threshold=0.002, residual=True)
+        return cls()
+
+    def validate(self) -> None:
+        if self.feature_dim < 1:
+            raise ValueError(f"feature_dim must be >= 1, got {self.feature_dim}")
+        for name in ("extractor_hidden", "predictor_hidden"):
+            widths = getattr(self, name)
+            if any(int(w) < 1 for w in widths):
+                raise ValueError(f"{name} widths must be >= 1, got {widths}")
+        lo, hi = self.std_range
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"std_range must satisfy 0 < low <= high, got {self.std_range}")
+        if self.threshold < 0:
+            raise ValueError(f"threshold must be >= 0, got {self.threshold}")
+        if not 0.0 <= self.ema_discount < 1.0:
+            raise ValueError(f"ema_discount must be in [0, 1), got {self.ema_discount}")
+        if self.causal_every < 1:
+            raise ValueError(f"causal_every must be >= 1, got {self.causal_every}")
+
+
+@register
+class CDL(DynamicsModel):
+    """The CDL causal dynamics model; see the module docstring for the equations."""
+
+    name = "cdl"
+    Config = CDLConfig
+    config: CDLConfig
+
+    def __init__(self, spec: VariableSpec, config: CDLConfig | None = None) -> None:
+        super().__init__(spec, config if config is not None else CDLConfig())
+        cfg = self.config
+        d = len(spec)
+        self.encoder = InputEncoder(spec)
+        self.features = PerInputFeatures(
+            self.encoder, d, cfg.feature_dim, tuple(cfg.extractor_hidden)
+        )
+        self.heads = VariableHeads(spec, std_range=tuple(cfg.std_range), residual=cfg.residual)
+        self.predictor = PerVariableMLP(
+            d, cfg.feature_dim, tuple(cfg.predictor_hidden), self.heads.out_dim
+        )
+        self.threshold = float(cfg.threshold)
+        self.register_buffer("cmi_ema", torch.full((d, d + 1), float(cfg.threshold)))
+        self.register_buffer("cmi_last", torch.zeros(d, d + 1))
+        self.register_buffer("num_evals", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("_diag", torch.eye(d, d + 1, dtype=torch.bool), persistent=False)
+
+    # ------------------------------------------------------------------ graph
+    def cmi(self) -> npt.NDArray[np.float64]:
+        """The smoothed CMI matrix ``(d, d + 1)`` (row = effect, column = cause)."""
+        return self.cmi_ema.detach().cpu().numpy().astype(np.float64)
+
+    def graph_scores(self) -> npt.NDArray[np.float64]:
+        return self.cmi()
+
+    def parents(self) -> Tensor:
+        """Boolean ``(d, d + 1)`` parent mask of the current graph (diagonal on), as a tensor."""
+        return (self.cmi_ema >= self.threshold) | self._diag
+
+    # ------------------------------------------------------------------ forward pieces
+    def _out(self, h: Tensor) -> Tensor:
+        """Raw head outputs ``[J, out_dim, N]`` from pooled features ``[J, f, N]``."""
+        return self.predictor(h)
+
+    def _values(self, obs: Tensor) -> Tensor:
+        return obs.T.contiguous()  # [d, N]
+
+    def _causal_out(self, obs: Tensor, action: Tensor) -> Tensor:
+        groups = self.encoder.encode(obs, action)
+        return self._out(self.features.pool(groups, self.encoder.to_slots(self.parents())))
+
+    def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        self.check_batch(obs, action, next_obs)
+        out = self._causal_out(obs, action)
+        return self.heads.log_prob(out, self._values(next_obs), self._values(obs)).T
+
+    def predict(self, obs: Tensor, action: Tensor) -> Tensor:
+        self.check_batch(obs, action)
+        out = self._causal_out(obs, action)
+        return self.heads.mode(out, self._values(obs)).T
+
+    # ------------------------------------------------------------------ training
+    def loss(self, obs: Tensor, actions: Tensor, step: int) -> tuple[Tensor, dict[str, float]]:
+        if obs.ndim != 3 or obs.shape[2] != len(self.spec) or obs.shape[1] < 2:
+            raise ValueError(
+                f"obs must have shape [B, H + 1, {len(self.spec)}] with H >= 1, "
+                f"got {tuple(obs.shape)}"
+            )
+        b, horizon = obs.shape[0], obs.shape[1] - 1
+        if actions.shape[:2] != (b, horizon):
+            raise ValueError(
+                f"actions must start with shape [{b}, {horizon}], got {tuple(actions.shape)}"
+            )
+        d, slots = len(self.spec), self.encoder.num_slots
+        use_causal = step % self.config.causal_every == 0
+        num_variants = 3 if use_causal else 2
+
+        # Masks in slot order, per sample: [S, J, B].
+        dropped = torch.randint(slots, (d, b), device=obs.device)
+        slot_ids = torch.arange(slots, device=obs.device)[:, None, None]
+        mask_drop = slot_ids != self.encoder._slot_of_input[dropped][None]
+        variant_masks = [torch.ones_like(mask_drop), mask_drop]
+        if use_causal:
+            parents = self.encoder.to_slots(self.parents())  # [S, J]
+            variant_masks.append(parents[:, :, None].expand(-1, -1, b))
+        masks = torch.cat(variant_masks, dim=2)  # [S, J, V * B]
+
+        current = self._values(obs[:, 0]).repeat(1, num_variants)
+        groups = [g.repeat(1, 1, num_variants) for g in self.encoder.encode_state(obs[:, 0])]
+        nll = torch.zeros(num_variants, device=obs.device)
+        total = torch.zeros((), device=obs.device)
+        for t in range(horizon):
+            action = self.encoder.encode_action(actions[:, t], obs.dtype)
+            pooled = self.features.pool([*groups, action.repeat(1, 1, num_variants)], masks)
+            out = self._out(pooled)
+            target = self._values(obs[:, t + 1]).repeat(1, num_variants)
+            lp = self.heads.log_prob(out, target, current)  # [J, V * B]
+            per_variant = -lp.sum(dim=0).reshape(num_variants, b).mean(dim=1)
+            total = total + per_variant.sum()
+            nll = nll + per_variant.detach()
+            if t + 1 < horizon:
+                groups = self.heads.feedback(out, self.encoder, current)
+                if self.config.residual:
+                    current = self.heads.mode(out, current)
+        info = {"nll_full": float(nll[0]) / horizon, "nll_drop": float(nll[1]) / horizon}
+        if use_causal:
+            info["nll_causal"] = float(nll[2]) / horizon
+        return total, info
+
+    # ------------------------------------------------------------------ CMI
+    @torch.no_grad()
+    def cmi_batch(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing)."""
+        self.check_batch(obs, action, next_obs)
+        groups = self.encoder.encode(obs, action)
+        slots, n = self.encoder.num_slots, obs.shape[0]
+        if self.features.linear:
+            # Variant 0 uses every input, variant v drops slot v - 1: [S, J, (S + 1) * N].
+            keep = torch.ones(slots + 1, slots, dtype=torch.bool, device=obs.device)
+            keep[1:] = ~torch.eye(slots, dtype=torch.bool, device=obs.device)
+            masks = keep.T[:, None, :, None].expand(slots, len(self.spec), slots + 1, n)
+            repeated = [g.repeat(1, 1, slots + 1) for g in groups]
+            pooled = self.features.pool(repeated, masks.reshape(slots, len(self.spec), -1))
+        else:
+            # The max over all inputs but s is the top feature unless slot s holds it.
+            feats = self.features(groups)  # [S, J, f, N]
+            top, arg = feats.topk(2, dim=0)
+            slot_ids = torch.arange(slots, device=obs.device).view(slots, 1, 1, 1)
+            dropped = torch.where(arg[0:1] == slot_ids, top[1:2], top[0:1])  # [S, J, f, N]
+            rest = dropped.permute(1, 2, 0, 3).reshape(*top.shape[1:3], -1)
+            pooled = torch.cat([top[0], rest], dim=2)
+        out = self._out(pooled)
+        target = self._values(next_obs).repeat(1, slots + 1)
+        current = self._values(obs).repeat(1, slots + 1)
+        lp = self.heads.log_prob(out, target, current)  # [J, (S + 1) * N]
+        full, rest = lp[:, :n], lp[:, n:].reshape(-1, slots, n)
+        cmi_slots = (full[:, None, :] - rest).mean(dim=2)  # [J, S]
+        return cmi_slots[:, self.encoder._slot_of_input]
+
+    def on_eval(self, obs: Tensor, action: Tensor, next_obs: Tensor, step: int) -> dict[str, float]:
+        """Update the CMI moving average with one held-out batch."""
+        cmi = self.cmi_batch(obs, action, next_obs)
+        gamma = self.config.ema_discount
+        self.cmi_last.copy_(cmi)
+        self.cmi_ema.mul_(gamma).add_(cmi, alpha=1.0 - gamma)
+        self.num_evals += 1
+        return {"cmi_mean": float(cmi.mean())}
+
+    # ------------------------------------------------------------------ abstraction
+    def abstract_model(self) -> AbstractDynamics:
+        """The causal model restricted to the abstraction ``phi(s) = (s^C, s^R)``."""
+        from cdl import graph
+
+        graph_now = self.causal_graph()
+        assert graph_now is not None
+        return AbstractDynamics(self, graph.abstraction(graph_now).kept)
+
+
+class AbstractDynamics(torch.nn.Module):
+    """Dynamics of the kept variables ``phi(s)`` predicted from ``phi(s)`` and the action.
+
+    The kept set is closed under parents (parents of controllable and action-relevant variables
+    are themselves controllable or action-relevant), so the causal model of a kept variable reads
+    only kept inputs: the other inputs are masked and never evaluated for their value. ``obs`` and
+    predictions are ``[B, k]`` over ``kept`` (ascending state indices).
+    """
+
+    def __init__(self, model: CDL, kept: npt.ArrayLike) -> None:
+        super().__init__()
+        self.model = model
+        self.kept = np.asarray(kept, dtype=np.int64)
+        d = len(model.spec)
+        self.spec = VariableSpec([model.spec.state[i] for i in self.kept], model.spec.action)
+        graph_now = model.causal_graph()
+        assert graph_now is not None
+        cols = [*self.kept.tolist(), d]
+        self.graph = graph_now[np.ix_(self.kept, cols)]
+        self.register_buffer("_kept", torch.as_tensor(self.kept), persistent=False)
+
+    def _full(self, obs: Tensor) -> Tensor:
+        if obs.ndim != 2 or obs.shape[1] != len(self.kept):
+            raise ValueError(f"obs must have shape [B, {len(self.kept)}], got {tuple(obs.shape)}")
+        full = obs.new_zeros(obs.shape[0], len(self.model.spec))
+        full[:, self._kept] = obs
+        return full
+
+    def predict(self, obs: Tensor, action: Tensor) -> Tensor:
+        return self.model.predict(self._full(obs), action)[:, self._kept]
+
+    def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        full = self._full(obs)
+        return self.model.log_prob(full, action, self._full(next_obs))[:, self._kept]
+
+    def rollout(self, obs: Tensor, actions: Tensor) -> Tensor:
+        full = self.model.rollout(self._full(obs), actions)
+        return full[:, :, self._kept]

@@ -1,0 +1,384 @@
+"""Vectorised building blocks for factored dynamics models (CDL, Reg, Modular).
+
+A factored model predicts each of ``J`` output variables ``s_j'`` from per-input features: one
+feature extractor ``f_j^i`` per (output ``j``, input ``i``) pair, for the ``d`` state variables and
+the action (``S = d + 1`` input *slots*). All ``J x S`` extractors and all ``J`` predictive
+networks ``q_j`` are stored as stacked weight tensors and applied with batched matrix products, so
+a forward pass has no Python loop over variables, inputs or masks.
+
+Layout: tensors here are *batch-last*. Encoded inputs of a group of ``m`` inputs of width ``k``
+are ``[m, k, N]``, features are ``[S, J, d_f, N]``, per-variable network activations are
+``[J, width, N]``. With the batch innermost, the max over inputs (a reduction over the outermost
+axis) and the per-variable layers (``torch.baddbmm`` over ``J``) need no transposes, and ``N`` can
+hold several masked variants of a batch side by side.
+
+Inputs are grouped by encoding: categorical variables with the same number of classes (one-hot),
+continuous variables (width 1), and the action (one-hot for discrete, the vector for continuous).
+Slot ``s`` of the feature tensor is input ``input_of_slot[s]`` (``d`` = the action); a
+``(J, d + 1)`` mask in graph column order is turned into slot order with
+:meth:`InputEncoder.to_slots`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from cdl.spec import VariableSpec
+
+__all__ = [
+    "InputEncoder",
+    "PerInputFeatures",
+    "PerVariableMLP",
+    "VariableHeads",
+    "masked_max",
+]
+
+
+@dataclass(frozen=True)
+class _Group:
+    inputs: tuple[int, ...]  # input indices (d = the action)
+    width: int
+    categorical: bool  # one-hot encoded (categorical state or discrete action)
+
+
+class InputEncoder(nn.Module):
+    """Encodes ``(obs [N, d], action)`` into per-group tensors ``[m, k, N]`` (batch last)."""
+
+    def __init__(self, spec: VariableSpec) -> None:
+        super().__init__()
+        self.spec = spec
+        d = len(spec)
+        keyed: dict[tuple[bool, int], list[int]] = {}
+        for i, v in enumerate(spec.state):
+            keyed.setdefault((v.is_categorical, v.input_size), []).append(i)
+        groups = [_Group(tuple(ix), k, cat) for (cat, k), ix in keyed.items()]
+        groups.append(_Group((d,), spec.action.input_size, spec.action.is_discrete))
+        self.groups: tuple[_Group, ...] = tuple(groups)
+        order = [i for g in self.groups for i in g.inputs]
+        self.input_of_slot: tuple[int, ...] = tuple(order)
+        slot_of_input = [0] * (d + 1)
+        for s, i in enumerate(order):
+            slot_of_input[i] = s
+        self.register_buffer("_slot_of_input", torch.tensor(slot_of_input), persistent=False)
+        self.register_buffer("_input_of_slot", torch.tensor(order), persistent=False)
+        for n, g in enumerate(self.groups[:-1]):
+            self.register_buffer(f"_idx{n}", torch.tensor(g.inputs), persistent=False)
+
+    @property
+    def num_slots(self) -> int:
+        return len(self.spec) + 1
+
+    def state_index(self, group: int) -> Tensor:
+        """State-variable indices (int64) of state group ``group``."""
+        return getattr(self, f"_idx{group}")
+
+    def to_slots(self, mask: Tensor) -> Tensor:
+        """A ``[..., d + 1]`` mask in graph column order -> ``[S, ...]`` in slot order.
+
+        Returns ``mask[..., input_of_slot]`` with the slot axis moved first, e.g. a
+        ``(J, d + 1)`` parent mask becomes the ``[S, J]`` mask of :func:`masked_max`.
+        """
+        return mask[..., self._input_of_slot].movedim(-1, 0)
+
+    def encode_state(self, obs: Tensor) -> list[Tensor]:
+        """State groups of ``obs [N, d]`` as ``[m, k, N]`` tensors (categorical one-hot)."""
+        out = []
+        for n, g in enumerate(self.groups[:-1]):
+            x = obs[:, self.state_index(n)].T  # [m, N]
+            if g.categorical:
+                out.append(F.one_hot(x.long(), g.width).to(obs.dtype).permute(0, 2, 1))
+            else:
+                out.append(x.unsqueeze(1))
+        return out
+
+    def encode_action(self, action: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+        """The action group ``[1, n, N]``: one-hot of a discrete ``[N]`` action, or ``[N, n]``."""
+        if self.spec.action.is_discrete:
+            return F.one_hot(action.long(), self.spec.action.n).to(dtype).T.unsqueeze(0)
+        return action.to(dtype).T.unsqueeze(0)
+
+    def encode(self, obs: Tensor, action: Tensor) -> list[Tensor]:
+        return [*self.encode_state(obs), self.encode_action(action, obs.dtype)]
+
+
+def _uniform(shape: Sequence[int], fan_in: int) -> nn.Parameter:
+    bound = 1.0 / math.sqrt(max(1, fan_in))
+    return nn.Parameter(torch.empty(*shape).uniform_(-bound, bound))
+
+
+class PerInputFeatures(nn.Module):
+    """All feature extractors ``f_j^i`` (``J`` outputs x ``S`` inputs) as stacked weights.
+
+    ``hidden`` lists the extractors' hidden widths (the paper: ``[]``, a linear map; the authors'
+    release: ``[64, 64]``); ReLU between layers, none after the last. ``forward(groups)`` takes
+    :class:`InputEncoder` groups and returns features ``[S, J, feature_dim, N]`` in slot order.
+    """
+
+    def __init__(
+        self,
+        encoder: InputEncoder,
+        num_outputs: int,
+        feature_dim: int,
+        hidden: Sequence[int] = (),
+    ) -> None:
+        super().__init__()
+        self.num_outputs = num_outputs
+        self.feature_dim = feature_dim
+        widths = [*hidden, feature_dim]
+        first = widths[0]
+        self.first_w = nn.ParameterList()
+        self.first_b = nn.ParameterList()
+        for g in encoder.groups:
+            m = len(g.inputs)
+            self.first_w.append(_uniform((m, num_outputs * first, g.width), g.width))
+            self.first_b.append(_uniform((m, num_outputs * first, 1), g.width))
+        s = encoder.num_slots
+        self.hidden_w = nn.ParameterList()
+        self.hidden_b = nn.ParameterList()
+        for w_in, w_out in itertools.pairwise(widths):
+            self.hidden_w.append(_uniform((s * num_outputs, w_out, w_in), w_in))
+            self.hidden_b.append(_uniform((s * num_outputs, w_out, 1), w_in))
+
+    @property
+    def linear(self) -> bool:
+        """True for linear extractors (the paper's ``[]``), which the fused kernel computes."""
+        return len(self.hidden_w) == 0
+
+    def pool(self, groups: Sequence[Tensor], mask: Tensor | None = None) -> Tensor:
+        """``masked_max(self(groups), mask)`` -> ``[J, feature_dim, N]``, without materialising
+        the ``[S, J, f, N]`` features when the extractors are linear and on the CPU.
+
+        ``mask`` (True = use the input, slot order) is ``None``, ``[S, J]`` or ``[S, J, N]``.
+        The fused kernel computes each feature from the non-zero inputs on the fly and keeps
+        only the running max; it returns the same values as the tensor formulation.
+        """
+        x0 = groups[0]
+        if not self.linear or x0.device.type != "cpu" or x0.dtype != torch.float32:
+            return masked_max(self(groups), mask)
+        n = x0.shape[-1]
+        s = sum(g.shape[0] for g in groups)
+        j, f = self.num_outputs, self.feature_dim
+        x = torch.cat([g.reshape(-1, n) for g in groups], dim=0).T  # [N, K]
+        w = torch.cat(
+            [
+                wg.reshape(wg.shape[0], j, f, -1).permute(1, 0, 3, 2).reshape(j, -1, f)
+                for wg in self.first_w
+            ],
+            dim=1,
+        )  # [J, K, F]
+        b = torch.cat([bg.reshape(bg.shape[0], j, f).transpose(0, 1) for bg in self.first_b], 1)
+        if mask is None:
+            mask_n = torch.ones(n, j, s, dtype=torch.bool)
+        elif mask.ndim == 2:
+            mask_n = mask.T.unsqueeze(0).expand(n, j, s).contiguous()
+        else:
+            mask_n = mask.permute(2, 1, 0).contiguous()
+        widths = [g.shape[1] for g in groups for _ in range(g.shape[0])]
+        slot_start = torch.tensor([0, *itertools.accumulate(widths)], dtype=torch.int64)
+        input_grad = torch.tensor(
+            [g.requires_grad for g in groups for _ in range(g.shape[0])], dtype=torch.bool
+        )
+        out = _FusedMaxFeatures.apply(x, w, b, mask_n, slot_start, input_grad)
+        return out.transpose(1, 2)  # [J, F, N]
+
+    def forward(self, groups: Sequence[Tensor]) -> Tensor:
+        parts = [
+            torch.baddbmm(b, w, x)
+            for x, w, b in zip(groups, self.first_w, self.first_b, strict=True)
+        ]
+        h = torch.cat(parts, dim=0)  # [S, J * w0, N]
+        n = h.shape[-1]
+        s = h.shape[0]
+        if len(self.hidden_w):
+            h = h.reshape(s * self.num_outputs, -1, n)
+            for w, b in zip(self.hidden_w, self.hidden_b, strict=True):
+                h = torch.baddbmm(b, w, torch.relu(h))
+        return h.reshape(s, self.num_outputs, self.feature_dim, n)
+
+
+class _FusedMaxFeatures(torch.autograd.Function):
+    """Linear per-input features + masked max in one Rust pass (``cdl._core``), batch first.
+
+    ``x [N, K]``, ``w [J, K, F]``, ``b [J, S, F]``, ``mask [N, J, S]`` -> ``[J, N, F]``. The
+    backward pass routes each gradient to the arg-max slot, as the max does.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        x: Tensor,
+        w: Tensor,
+        b: Tensor,
+        mask: Tensor,
+        slot_start: Tensor,
+        input_grad: Tensor,
+    ) -> Tensor:
+        from cdl import _core
+
+        xn = x.detach().contiguous().numpy()
+        wn = w.detach().contiguous().numpy()
+        out, arg = _core.max_features_forward(
+            xn, wn, b.detach().contiguous().numpy(), slot_start.numpy(), mask.numpy()
+        )
+        ctx.save_for_backward(x.detach().contiguous(), w.detach().contiguous(), slot_start)
+        ctx.arg = arg  # type: ignore[attr-defined]
+        ctx.input_grad = input_grad  # type: ignore[attr-defined]
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, grad: Tensor
+    ) -> tuple[Tensor | None, ...]:
+        from cdl import _core
+
+        x, w, slot_start = ctx.saved_tensors  # type: ignore[attr-defined]
+        flags = ctx.input_grad.numpy() & ctx.needs_input_grad[0]  # type: ignore[attr-defined]
+        gw, gb, gx = _core.max_features_backward(
+            x.numpy(),
+            w.numpy(),
+            slot_start.numpy(),
+            ctx.arg,  # type: ignore[attr-defined]
+            grad.contiguous().numpy(),
+            flags,
+        )
+        gx_t = torch.from_numpy(gx) if ctx.needs_input_grad[0] else None
+        return gx_t, torch.from_numpy(gw), torch.from_numpy(gb), None, None, None
+
+
+def masked_max(features: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Element-wise max over inputs of ``features [S, J, f, N]``; masked inputs count as ``-inf``.
+
+    ``mask`` (True = use the input) is ``[S, J]`` for one mask per output, or ``[S, J, N]`` for a
+    mask per sample. Returns ``[J, f, N]``.
+    """
+    if mask is None:
+        return features.amax(dim=0)
+    m = mask.unsqueeze(2) if mask.ndim == 3 else mask[:, :, None, None]
+    return features.masked_fill(~m, float("-inf")).amax(dim=0)
+
+
+class PerVariableMLP(nn.Module):
+    """``J`` independent MLPs ``[J, in, N] -> [J, out, N]`` (ReLU between layers) in one tensor op
+    per layer."""
+
+    def __init__(self, num_outputs: int, in_dim: int, hidden: Sequence[int], out_dim: int) -> None:
+        super().__init__()
+        widths = [in_dim, *hidden, out_dim]
+        self.weights = nn.ParameterList(
+            _uniform((num_outputs, w_out, w_in), w_in) for w_in, w_out in itertools.pairwise(widths)
+        )
+        self.biases = nn.ParameterList(
+            _uniform((num_outputs, w_out, 1), w_in) for w_in, w_out in itertools.pairwise(widths)
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        last = len(self.weights) - 1
+        for n, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, w, x)
+            if n < last:
+                x = torch.relu(x)
+        return x
+
+
+class VariableHeads(nn.Module):
+    """Output distributions of the predicted variables from raw outputs ``[J, out_dim, N]``.
+
+    A categorical variable with ``k`` classes reads the first ``k`` rows as logits; a continuous
+    one reads rows 0 and 1 as the Normal's mean and raw scale. The standard deviation is kept in
+    ``[std_min, std_max]`` smoothly: ``std = std_min * (std_max / std_min) ** sigmoid(raw)``, so
+    it can never leave the range and always gets a gradient. ``residual`` adds the current value
+    to the predicted mean of continuous variables (``mean = s_j + out``).
+    """
+
+    def __init__(
+        self,
+        spec: VariableSpec,
+        outputs: Sequence[int] | None = None,
+        std_range: tuple[float, float] = (0.001, 0.01),
+        residual: bool = False,
+    ) -> None:
+        super().__init__()
+        lo, hi = std_range
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"std_range must satisfy 0 < low <= high, got {std_range}")
+        self.spec = spec
+        self.outputs = tuple(range(len(spec))) if outputs is None else tuple(outputs)
+        variables = [spec.state[j] for j in self.outputs]
+        self.out_dim = max(v.num_classes if v.is_categorical else 2 for v in variables)
+        self.log_std_min = math.log(lo)
+        self.log_std_span = math.log(hi) - math.log(lo)
+        self.residual = residual
+        classes = torch.tensor([v.num_classes for v in variables])
+        is_cat = torch.tensor([v.is_categorical for v in variables])
+        pad = torch.arange(self.out_dim)[None, :] >= classes[:, None]
+        logit_mask = torch.where(pad & is_cat[:, None], float("-inf"), 0.0)
+        self.register_buffer("_is_cat", is_cat[:, None], persistent=False)
+        self.register_buffer("_logit_mask", logit_mask[:, :, None], persistent=False)
+        self.register_buffer("_outputs", torch.tensor(self.outputs), persistent=False)
+        self.any_categorical = bool(is_cat.any())
+        self.any_continuous = bool((~is_cat).any())
+
+    def _normal(self, out: Tensor, current: Tensor | None) -> tuple[Tensor, Tensor]:
+        mean = out[:, 0]
+        if self.residual and current is not None:
+            mean = mean + current
+        log_std = self.log_std_min + self.log_std_span * torch.sigmoid(out[:, 1])
+        return mean, log_std
+
+    def logits(self, out: Tensor) -> Tensor:
+        """Class log-probabilities ``[J, out_dim, N]`` (padded classes -inf)."""
+        return torch.log_softmax(out + self._logit_mask, dim=1)
+
+    def log_prob(self, out: Tensor, target: Tensor, current: Tensor | None = None) -> Tensor:
+        """``[J, N]`` log-likelihood of ``target [J, N]`` (values of the predicted variables);
+        ``current [J, N]`` is their value at ``t`` (used by ``residual``)."""
+        lp = torch.zeros_like(target)
+        if self.any_categorical:
+            classes = torch.where(self._is_cat, target, 0.0).long().unsqueeze(1)
+            lp_cat = self.logits(out).gather(1, classes).squeeze(1)
+            lp = torch.where(self._is_cat, lp_cat, lp)
+        if self.any_continuous:
+            mean, log_std = self._normal(out, current)
+            z = (target - mean) * torch.exp(-log_std)
+            lp_cont = -0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)
+            lp = torch.where(self._is_cat, lp, lp_cont)
+        return lp
+
+    def mode(self, out: Tensor, current: Tensor | None = None) -> Tensor:
+        """``[J, N]`` most likely values: argmax class (as float) or the Normal mean."""
+        value = torch.zeros(out.shape[0], out.shape[2], dtype=out.dtype, device=out.device)
+        if self.any_categorical:
+            value = torch.where(self._is_cat, self.logits(out).argmax(dim=1).to(out.dtype), value)
+        if self.any_continuous:
+            mean, _ = self._normal(out, current)
+            value = torch.where(self._is_cat, value, mean)
+        return value
+
+    def feedback(
+        self, out: Tensor, encoder: InputEncoder, current: Tensor | None = None
+    ) -> list[Tensor]:
+        """Differentiable next-step state groups for multi-step training (all ``d`` outputs).
+
+        Categorical predictions are fed back as straight-through Gumbel-softmax samples (a
+        one-hot sample forward, the softmax gradient backward); continuous ones as the mean.
+        """
+        if self.outputs != tuple(range(len(self.spec))):
+            raise ValueError("feedback needs a head over all state variables")
+        groups = []
+        mean = self._normal(out, current)[0] if self.any_continuous else None
+        for n, g in enumerate(encoder.groups[:-1]):
+            idx = encoder.state_index(n)
+            if g.categorical:
+                logits = out[idx, : g.width]
+                groups.append(F.gumbel_softmax(logits, tau=1.0, hard=True, dim=1))
+            else:
+                assert mean is not None
+                groups.append(mean[idx].unsqueeze(1))
+        return groups
