@@ -67,7 +67,51 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=bench.run)
 
 
-COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_graph, _add_bench]
+def _add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect",
+        help="collect a transition dataset (parallel, chunked, resumable)",
+        description="Collect transitions with the environment's collection policy into DIR "
+        "(spec.json + chunk-NNNNNN.npz). Rerunning the same command continues an interrupted "
+        "collection; the data do not depend on --workers.",
+    )
+    p.add_argument("env", choices=["manipulation"], help="environment")
+    p.add_argument("--transitions", type=int, required=True, help="number of transitions N")
+    p.add_argument("--workers", type=int, default=1, help="worker processes W (default 1)")
+    p.add_argument("--out", required=True, help="dataset directory DIR")
+    p.add_argument("--seed", type=int, default=0, help="collection seed (default 0)")
+    p.add_argument("--horizon", type=int, default=250, help="episode length (default 250)")
+    p.add_argument(
+        "--episodes-per-chunk", type=int, default=4, help="episodes per chunk file (default 4)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_collect)
+
+
+def _run_collect(args: argparse.Namespace) -> int:
+    from cdl.envs.manipulation.collect import collect
+
+    result = collect(
+        args.out,
+        args.transitions,
+        args.workers,
+        seed=args.seed,
+        episodes_per_chunk=args.episodes_per_chunk,
+        horizon=args.horizon,
+        progress=not args.no_progress,
+    )
+    print(
+        f"{result.transitions} transitions in {result.chunks} chunks at {result.out} "
+        f"({result.collected_rows} new, {result.transitions_per_second:.1f} transitions/s)"
+    )
+    return 0
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_graph,
+    _add_bench,
+    _add_collect,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

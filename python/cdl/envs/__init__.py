@@ -43,4 +43,5 @@ def __getattr__(name: str) -> object:
         return ManipulationEnv
     raise AttributeError(f"module 'cdl.envs' has no attribute {name!r}")
 
+
 __all__ = ["ChemicalEnv", "RustVectorEnv", "SingleEnv"]

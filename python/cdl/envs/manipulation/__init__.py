@@ -1,0 +1,51 @@
+"""The paper's manipulation environment on robosuite (Sec. 4.1, App. C.1.2, C.2.3, D.4).
+
+* :mod:`~cdl.envs.manipulation.scene` -- the robosuite table-top scene (UR5e, OSC_POSITION,
+  10 Hz; ``mov`` / ``unm`` / ``rand`` cubes and three visual markers; table-frame state);
+* :mod:`~cdl.envs.manipulation.env` -- :class:`ManipulationEnv`, the batched gymnasium env with
+  ``variables``, ``set_state`` and the documented ``ground_truth_graph()``;
+* :mod:`~cdl.envs.manipulation.skills` -- reach, grasp, lift, push, open, atomic and the
+  Uniform collection policy;
+* :mod:`~cdl.envs.manipulation.tasks` -- Reach, Lift, Stack rewards and goal sampling;
+* :mod:`~cdl.envs.manipulation.collect` -- parallel, chunked, resumable collection
+  (``cdl collect manipulation``).
+
+Importing this package imports robosuite (a few seconds); ``import cdl.envs`` does not.
+"""
+
+from cdl.envs.manipulation.collect import collect
+from cdl.envs.manipulation.env import ManipulationEnv, ground_truth_graph, make_single, variables
+from cdl.envs.manipulation.scene import TableTopScene
+from cdl.envs.manipulation.skills import (
+    SKILLS,
+    Atomic,
+    Grasp,
+    Lift,
+    Open,
+    Push,
+    Reach,
+    Skill,
+    UniformPolicy,
+)
+from cdl.envs.manipulation.tasks import TASKS, reward, sample_goal
+
+__all__ = [
+    "SKILLS",
+    "TASKS",
+    "Atomic",
+    "Grasp",
+    "Lift",
+    "ManipulationEnv",
+    "Open",
+    "Push",
+    "Reach",
+    "Skill",
+    "TableTopScene",
+    "UniformPolicy",
+    "collect",
+    "ground_truth_graph",
+    "make_single",
+    "reward",
+    "sample_goal",
+    "variables",
+]

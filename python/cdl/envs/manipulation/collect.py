@@ -1,0 +1,327 @@
+"""Parallel, resumable, chunked transition collection in the manipulation env.
+
+``collect(out, transitions, workers)`` runs the :class:`~cdl.envs.manipulation.skills.UniformPolicy`
+in ``workers`` processes, each with its own robosuite scene, and writes the project's transition
+dataset format::
+
+    OUT/spec.json          {"variables": VariableSpec.to_dict(), "env": "manipulation",
+                            "env_kwargs": {"horizon": H, "robot": "UR5e"}}
+    OUT/collect.json       the collection settings (checked on resume)
+    OUT/chunk-000000.npz   obs float32 [n, 23], action float32 [n, 4], next_obs float32 [n, 23],
+                           episode int64 [n]
+
+The dataset is cut into chunks of ``episodes_per_chunk`` episodes of ``horizon`` steps (the last
+chunk is shortened to give exactly ``transitions`` rows). Chunk ``k`` holds episodes
+``k * episodes_per_chunk ...``; episode ``e`` is fully determined by ``(seed, e)``: its scene and
+policy streams come from ``numpy.random.SeedSequence([seed, e])``. So the dataset does not depend
+on the number of workers or on which worker wrote which chunk, and a rerun of the same command
+after a crash only collects the chunks that are missing (each chunk is written to a temporary
+name and ``os.replace``-d into place: a crash loses at most the chunks in flight, one per worker).
+``next_obs`` is always the true successor (episodes end by truncation; no autoreset state).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["CollectResult", "CollectSettings", "chunk_path", "collect", "collect_chunk"]
+
+ENV_NAME = "manipulation"
+POLICY = "uniform"
+
+
+@dataclass(frozen=True)
+class CollectSettings:
+    """What determines the dataset's content (stored in ``collect.json``)."""
+
+    seed: int = 0
+    episodes_per_chunk: int = 4
+    horizon: int = 250
+    robot: str = "UR5e"
+    policy: str = POLICY
+
+    @property
+    def chunk_rows(self) -> int:
+        return self.episodes_per_chunk * self.horizon
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    """Summary of one :func:`collect` call."""
+
+    out: Path
+    transitions: int
+    chunks: int
+    collected_chunks: int
+    """Chunks written by this call (the rest existed already)."""
+    collected_rows: int
+    seconds: float
+
+    @property
+    def transitions_per_second(self) -> float:
+        """Rate of this call's new transitions (worker start-up included)."""
+        return self.collected_rows / self.seconds if self.seconds > 0 else 0.0
+
+
+def chunk_path(out: Path, index: int) -> Path:
+    return out / f"chunk-{index:06d}.npz"
+
+
+def _chunk_rows(settings: CollectSettings, transitions: int, index: int) -> int:
+    return min(settings.chunk_rows, transitions - index * settings.chunk_rows)
+
+
+def collect_chunk(
+    scene: Any, settings: CollectSettings, index: int, rows: int, report: Any = None
+) -> dict[str, npt.NDArray[Any]]:
+    """The first ``rows`` transitions of chunk ``index`` (a dict of the chunk's arrays).
+
+    ``scene`` is a :class:`~cdl.envs.manipulation.scene.TableTopScene`; ``report(n)`` (optional)
+    is called with the number of rows after every episode.
+    """
+    from cdl.envs.manipulation.skills import UniformPolicy
+
+    obs = np.empty((rows, 23), dtype=np.float32)
+    action = np.empty((rows, 4), dtype=np.float32)
+    next_obs = np.empty((rows, 23), dtype=np.float32)
+    episode = np.empty(rows, dtype=np.int64)
+    state = np.empty(23)
+    n = 0
+    e = index * settings.episodes_per_chunk
+    while n < rows:
+        scene_seed, policy_seed = np.random.SeedSequence([settings.seed, e]).generate_state(2)
+        scene.seed_scene(int(scene_seed))
+        scene.reset()
+        policy = UniformPolicy(np.random.default_rng(int(policy_seed)))
+        scene.state(state)
+        start = n
+        for _ in range(min(settings.horizon, rows - n)):
+            a = policy.act(state)
+            obs[n] = state
+            action[n] = a
+            scene.step_atomic(a.astype(np.float64))
+            scene.state(state)
+            next_obs[n] = state
+            n += 1
+        episode[start:n] = e
+        e += 1
+        if report is not None:
+            report(n - start)
+    return {"obs": obs, "action": action, "next_obs": next_obs, "episode": episode}
+
+
+def _write_chunk(path: Path, arrays: dict[str, npt.NDArray[Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _existing_rows(path: Path) -> int:
+    try:
+        with np.load(path) as z:
+            return int(z["episode"].shape[0])
+    except (OSError, ValueError, KeyError, EOFError):
+        return -1
+
+
+def _make_scene(settings: CollectSettings) -> Any:
+    from cdl.envs.manipulation.scene import TableTopScene
+
+    return TableTopScene(robot=settings.robot, horizon=settings.horizon)
+
+
+def _worker(
+    settings: CollectSettings, out: str, transitions: int, tasks: Any, results: Any
+) -> None:
+    try:
+        scene = _make_scene(settings)
+        while True:
+            index = tasks.get()
+            if index is None:
+                break
+            rows = _chunk_rows(settings, transitions, index)
+            arrays = collect_chunk(
+                scene, settings, index, rows, report=lambda n: results.put(("rows", n))
+            )
+            _write_chunk(chunk_path(Path(out), index), arrays)
+            results.put(("chunk", index))
+        results.put(("exit", os.getpid()))
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+
+
+def _prepare(out: Path, settings: CollectSettings) -> None:
+    from cdl.envs.manipulation.env import variables
+
+    out.mkdir(parents=True, exist_ok=True)
+    meta = out / "collect.json"
+    wanted = asdict(settings)
+    if meta.exists():
+        found = json.loads(meta.read_text())
+        if found != wanted:
+            raise ValueError(
+                f"{out} holds a dataset collected with other settings {found}; "
+                f"this call uses {wanted} (choose another --out or the same settings)"
+            )
+    else:
+        _write_json(meta, wanted)
+    spec = {
+        "variables": variables().to_dict(),
+        "env": ENV_NAME,
+        "env_kwargs": {"horizon": settings.horizon, "robot": settings.robot},
+    }
+    _write_json(out / "spec.json", spec)
+
+
+def _write_json(path: Path, data: object) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def collect(
+    out: str | os.PathLike[str],
+    transitions: int,
+    workers: int = 1,
+    *,
+    seed: int = 0,
+    episodes_per_chunk: int = 4,
+    horizon: int = 250,
+    robot: str = "UR5e",
+    progress: bool = True,
+) -> CollectResult:
+    """Collect ``transitions`` Uniform-policy transitions into ``out`` (see the module docstring).
+
+    ``workers == 1`` collects in this process; more start that many worker processes. Raises
+    ``ValueError`` for bad arguments or an ``out`` collected with other settings, and
+    ``RuntimeError`` (with the worker's traceback) if a worker fails.
+    """
+    for name, value, low in (
+        ("transitions", transitions, 1),
+        ("workers", workers, 1),
+        ("episodes_per_chunk", episodes_per_chunk, 1),
+        ("horizon", horizon, 1),
+        ("seed", seed, 0),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+        if value < low:
+            raise ValueError(f"{name} must be >= {low}, got {value}")
+    settings = CollectSettings(int(seed), int(episodes_per_chunk), int(horizon), robot)
+    path = Path(out)
+    _prepare(path, settings)
+    chunks = math.ceil(transitions / settings.chunk_rows)
+    missing = [
+        k
+        for k in range(chunks)
+        if _existing_rows(chunk_path(path, k)) != _chunk_rows(settings, transitions, k)
+    ]
+    done_rows = transitions - sum(_chunk_rows(settings, transitions, k) for k in missing)
+    start = time.perf_counter()
+    bar = _progress_bar(transitions, done_rows, progress)
+    try:
+        if workers == 1 or len(missing) <= 1:
+            scene = _make_scene(settings)
+            for k in missing:
+                rows = _chunk_rows(settings, transitions, k)
+                _write_chunk(
+                    chunk_path(path, k), collect_chunk(scene, settings, k, rows, bar.update)
+                )
+            scene.close()
+        else:
+            _collect_parallel(path, settings, transitions, missing, workers, bar)
+    finally:
+        bar.close()
+    return CollectResult(
+        out=path,
+        transitions=transitions,
+        chunks=chunks,
+        collected_chunks=len(missing),
+        collected_rows=transitions - done_rows,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def _collect_parallel(
+    out: Path,
+    settings: CollectSettings,
+    transitions: int,
+    missing: list[int],
+    workers: int,
+    bar: Any,
+) -> None:
+    ctx = mp.get_context("spawn")
+    tasks: Any = ctx.Queue()
+    results: Any = ctx.Queue()
+    workers = min(workers, len(missing))
+    for k in missing:
+        tasks.put(k)
+    for _ in range(workers):
+        tasks.put(None)
+    procs = [
+        ctx.Process(
+            target=_worker, args=(settings, str(out), transitions, tasks, results), daemon=True
+        )
+        for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    running = workers
+    try:
+        while running:
+            try:
+                kind, value = results.get(timeout=5.0)
+            except queue.Empty:
+                dead = [p for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(
+                        f"collection worker {dead[0].pid} died with exit code {dead[0].exitcode}"
+                    ) from None
+                continue
+            if kind == "rows":
+                bar.update(value)
+            elif kind == "exit":
+                running -= 1
+            elif kind == "error":
+                raise RuntimeError(f"a collection worker failed:\n{value}")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(total: int, initial: int, enabled: bool) -> Any:
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit=" transitions",
+        unit_scale=True,
+        smoothing=0.05,
+        desc="collect manipulation",
+    )

@@ -1,0 +1,303 @@
+"""The causal table-top scene of the paper's manipulation environment, on robosuite.
+
+Sec. 4.1 and App. C.1.2 of Wang et al. (2022): a robot arm (UR5e with a two-finger Rethink
+gripper, OSC_POSITION control at 10 Hz) on a table with
+
+* ``mov``: a cube the robot can push, grasp and lift (a free body);
+* ``unm``: a cube fixed to the table (a mocap body placed once per episode: nothing moves it);
+* ``rand``: a cube on a random walk the robot cannot move (a mocap body: it is kinematic, so it
+  pushes ``mov`` and blocks the arm, but contacts never move it);
+* ``mkr1-3``: three flat visual markers (no collision geometry) on random walks.
+
+Coordinates are in the *table frame*: the centre of the table top is ``(0, 0, 0)``, ``x`` along
+the table's width (away from the robot), ``y`` along its length, ``z`` up. Per episode the three
+cubes reset uniformly in ``[-0.3, 0.3] x [-0.4, 0.4]`` with their centres at least
+``min_separation`` apart (rejection sampling), the markers in ``[-0.35, 0.35] x [-0.5, 0.5]``.
+Every step ``rand`` moves by ``N(0, 4e-6)`` (variance) per horizontal axis and each marker by
+``N(0, 1e-4)``, both clipped to their reset ranges. The commanded end-effector displacement is
+clipped so that the target stays in the box ``[-0.3, 0.3] x [-0.4, 0.4] x [0, 0.2]``.
+
+The state is read straight from mujoco's ``sim.data`` arrays (robosuite's observables are
+disabled: they cost time and are not needed), see :meth:`TableTopScene.state`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import OrderedDict
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+from robosuite.controllers import load_composite_controller_config, load_part_controller_config
+from robosuite.environments.manipulation.manipulation_env import (
+    ManipulationEnv as _RobosuiteManipulationEnv,
+)
+from robosuite.models.arenas import TableArena
+from robosuite.models.objects import BoxObject, CylinderObject
+from robosuite.models.tasks import ManipulationTask
+
+logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
+
+__all__ = [
+    "CUBE_HALF_SIZE",
+    "EEF_HIGH",
+    "EEF_LOW",
+    "MARKER_HIGH",
+    "MARKER_LOW",
+    "MAX_DISPLACEMENT",
+    "OBJECT_HIGH",
+    "OBJECT_LOW",
+    "TableTopScene",
+    "osc_position_config",
+]
+
+OBJECT_LOW = np.array([-0.3, -0.4])
+OBJECT_HIGH = np.array([0.3, 0.4])
+MARKER_LOW = np.array([-0.35, -0.5])
+MARKER_HIGH = np.array([0.35, 0.5])
+EEF_LOW = np.array([-0.3, -0.4, 0.0])
+EEF_HIGH = np.array([0.3, 0.4, 0.2])
+RAND_STEP_VARIANCE = 4e-6
+MARKER_STEP_VARIANCE = 1e-4
+CUBE_HALF_SIZE = 0.02
+MARKER_RADIUS = 0.025
+MARKER_HALF_HEIGHT = 0.001
+MAX_DISPLACEMENT = 0.05
+"""Metres of end-effector displacement per unit of action (OSC_POSITION ``output_max``)."""
+TABLE_TOP = np.array([0.0, 0.0, 0.8])
+TABLE_FULL_SIZE = (0.8, 1.2, 0.05)
+ROBOT_BASE_X = -0.5
+"""World x of the robot base: 6 cm nearer the table than robosuite's default so that the UR5e
+reaches every corner of the end-effector box."""
+
+
+def osc_position_config(robot: str = "UR5e") -> dict[str, Any]:
+    """robosuite 1.5 composite controller config: the robot's BASIC config with its arm on
+    OSC_POSITION (delta input in ``[-1, 1]``, ``MAX_DISPLACEMENT`` metres per unit) and the
+    default GRIP gripper controller (``-1`` open, ``+1`` closed)."""
+    config = load_composite_controller_config(robot=robot)
+    arm = load_part_controller_config(default_controller="OSC_POSITION")
+    arm["gripper"] = {"type": "GRIP"}
+    arm["output_max"] = [MAX_DISPLACEMENT] * 3
+    arm["output_min"] = [-MAX_DISPLACEMENT] * 3
+    config["body_parts"]["right"] = arm
+    return config
+
+
+def _absolute_gripper_command(action: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """Map the gripper action straight to the two finger actuators (``-1`` open, ``+1`` closed).
+
+    robosuite's Rethink gripper *integrates* its action (``+-0.2`` per step), a hidden state the
+    23 variables do not show; an absolute command keeps the state Markov and matches the paper's
+    "degree to which the gripper is opened".
+    """
+    command = float(np.clip(action[0], -1.0, 1.0))
+    return np.array([command, -command])
+
+
+class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
+    """One robosuite simulation of the causal table-top scene (not a gymnasium env; see
+    :class:`cdl.envs.manipulation.ManipulationEnv`).
+
+    Args:
+        robot: robosuite robot name (the paper: UR5e).
+        horizon: episode length in steps (truncation is handled by the caller).
+        control_freq: policy steps per second (the paper: 10 Hz).
+        min_separation: smallest distance between the reset centres of two cubes (metres).
+        seed: seed of the scene's random stream (robot noise, placements, random walks).
+    """
+
+    def __init__(
+        self,
+        robot: str = "UR5e",
+        horizon: int = 250,
+        control_freq: int = 10,
+        min_separation: float = 0.1,
+        seed: int | None = None,
+    ) -> None:
+        self.min_separation = float(min_separation)
+        super().__init__(
+            robots=robot,
+            controller_configs=osc_position_config(robot),
+            gripper_types="RethinkGripper",
+            initialization_noise="default",
+            use_camera_obs=False,
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            control_freq=control_freq,
+            horizon=horizon,
+            ignore_done=True,
+            hard_reset=False,
+            seed=seed,
+        )
+
+    # --- robosuite hooks --------------------------------------------------------------------
+
+    def _load_model(self) -> None:
+        super()._load_model()
+        robot = self.robots[0]
+        robot.robot_model.set_base_xpos([ROBOT_BASE_X, 0.0, 0.0])
+        robot.gripper["right"].format_action = _absolute_gripper_command
+        arena = TableArena(table_full_size=TABLE_FULL_SIZE, table_offset=TABLE_TOP)
+        arena.set_origin([0, 0, 0])
+        size = [CUBE_HALF_SIZE] * 3
+        self.mov = BoxObject("mov", size=size, rgba=[0.85, 0.1, 0.1, 1], density=500)
+        self.unm = BoxObject("unm", size=size, rgba=[0.1, 0.7, 0.1, 1], joints=None)
+        self.rand = BoxObject("rand", size=size, rgba=[0.1, 0.2, 0.85, 1], joints=None)
+        colors = ([0.9, 0.9, 0.1, 1], [0.9, 0.5, 0.1, 1], [0.7, 0.1, 0.8, 1])
+        self.markers = [
+            CylinderObject(
+                f"mkr{k + 1}",
+                size=[MARKER_RADIUS, MARKER_HALF_HEIGHT],
+                rgba=rgba,
+                joints=None,
+                obj_type="visual",
+            )
+            for k, rgba in enumerate(colors)
+        ]
+        for obj in (self.unm, self.rand, *self.markers):
+            obj.get_obj().set("mocap", "true")
+        self.model = ManipulationTask(
+            mujoco_arena=arena,
+            mujoco_robots=[r.robot_model for r in self.robots],
+            mujoco_objects=[self.mov, self.unm, self.rand, *self.markers],
+        )
+
+    def _setup_references(self) -> None:
+        super()._setup_references()
+        model = self.sim.model
+        robot = self.robots[0]
+        self._eef_site = robot.eef_site_id["right"]
+        self._gripper_qpos = np.array(robot._ref_gripper_joint_pos_indexes["right"])
+        self._gripper_qvel = np.array(robot._ref_gripper_joint_vel_indexes["right"])
+        self._arm_qpos = np.array(robot._ref_joint_pos_indexes)
+        self._arm_qvel = np.array(robot._ref_joint_vel_indexes)
+        joint = model.joint_name2id(self.mov.joints[0])
+        self._mov_qpos = int(model.jnt_qposadr[joint])
+        self._mov_qvel = int(model.jnt_dofadr[joint])
+        self._mov_body = model.body_name2id(self.mov.root_body)
+        bodies = [model.body_name2id(o.root_body) for o in (self.unm, self.rand, *self.markers)]
+        self._mocap = np.array([model._model.body_mocapid[b] for b in bodies])
+        self._mocap_z = np.array(
+            [CUBE_HALF_SIZE, CUBE_HALF_SIZE] + [MARKER_HALF_HEIGHT] * len(self.markers)
+        )
+
+    def _setup_observables(self) -> OrderedDict[str, Any]:
+        return OrderedDict()
+
+    def _reset_internal(self) -> None:
+        super()._reset_internal()
+        cubes = self._sample_cube_positions()
+        data = self.sim.data
+        data.qpos[self._mov_qpos : self._mov_qpos + 7] = [*(TABLE_TOP + cubes[0]), 1, 0, 0, 0]
+        data.qvel[self._mov_qvel : self._mov_qvel + 6] = 0.0
+        markers = self.rng.uniform(MARKER_LOW, MARKER_HIGH, size=(len(self.markers), 2))
+        xy = np.concatenate([cubes[1:, :2], markers])
+        pos = np.concatenate([xy, self._mocap_z[:, None]], axis=1)
+        data.mocap_pos[self._mocap] = TABLE_TOP + pos
+
+    def reward(self, action: object = None) -> float:
+        """robosuite's per-step reward; unused (tasks live in :mod:`.tasks`)."""
+        return 0.0
+
+    def _check_success(self) -> bool:
+        return False
+
+    # --- cdl API ----------------------------------------------------------------------------
+
+    def seed_scene(self, seed: int) -> None:
+        """Restart the scene's random stream (used before :meth:`reset`)."""
+        self.rng = np.random.default_rng(seed)
+
+    def state(self, out: npt.NDArray[np.floating] | None = None) -> npt.NDArray[np.floating]:
+        """The 23 state variables in table coordinates: eef (3), gripper finger joints (2),
+        mov, unm, rand, mkr1, mkr2, mkr3 positions (3 each)."""
+        data = self.sim.data
+        if out is None:
+            out = np.empty(23)
+        out[0:3] = data.site_xpos[self._eef_site] - TABLE_TOP
+        out[3:5] = data.qpos[self._gripper_qpos]
+        out[5:8] = data.qpos[self._mov_qpos : self._mov_qpos + 3] - TABLE_TOP
+        out[8:23] = (data.mocap_pos[self._mocap] - TABLE_TOP).ravel()
+        return out
+
+    def step_atomic(self, action: npt.NDArray[np.floating]) -> None:
+        """One control step (``1 / control_freq`` s): random walks, then the clipped action.
+
+        ``action`` is ``(dx, dy, dz, gripper)`` in ``[-1, 1]``; the displacement is clipped so
+        that the end-effector's target ``eef + MAX_DISPLACEMENT * (dx, dy, dz)`` stays in the
+        box ``EEF_LOW .. EEF_HIGH``.
+        """
+        data = self.sim.data
+        eef = data.site_xpos[self._eef_site] - TABLE_TOP
+        command = np.clip(action, -1.0, 1.0)
+        target = np.clip(eef + MAX_DISPLACEMENT * command[:3], EEF_LOW, EEF_HIGH)
+        command[:3] = np.clip((target - eef) / MAX_DISPLACEMENT, -1.0, 1.0)
+        self._random_walks()
+        self.step(command)
+
+    def set_state(self, state: npt.NDArray[np.floating]) -> None:
+        """Put the scene into ``state`` (23 table-frame values) and restart the episode clock.
+
+        The arm is placed by damped least-squares inverse kinematics on the end-effector
+        position (keeping the current gripper orientation), the finger joints, ``mov`` (upright,
+        at rest) and the mocap bodies are set directly; all velocities are zeroed.
+        """
+        data = self.sim.data
+        self._inverse_kinematics(TABLE_TOP + state[0:3])
+        data.qpos[self._gripper_qpos] = state[3:5]
+        data.qpos[self._mov_qpos : self._mov_qpos + 7] = [*(TABLE_TOP + state[5:8]), 1, 0, 0, 0]
+        data.qvel[:] = 0.0
+        data.mocap_pos[self._mocap] = TABLE_TOP + state[8:23].reshape(-1, 3)
+        self.sim.forward()
+        self.robots[0].part_controllers["right"].reset_goal()
+        self.timestep = 0
+        self.cur_time = 0.0
+
+    # --- internals --------------------------------------------------------------------------
+
+    def _sample_cube_positions(self) -> npt.NDArray[np.float64]:
+        while True:
+            xy = self.rng.uniform(OBJECT_LOW, OBJECT_HIGH, size=(3, 2))
+            gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[np.triu_indices(3, 1)]
+            if gaps.min() >= self.min_separation:
+                return np.concatenate([xy, np.full((3, 1), CUBE_HALF_SIZE)], axis=1)
+
+    def _random_walks(self) -> None:
+        pos = self.sim.data.mocap_pos
+        rand = self._mocap[1]
+        step = self.rng.normal(0.0, np.sqrt(RAND_STEP_VARIANCE), 2)
+        pos[rand, :2] = np.clip(pos[rand, :2] + step, OBJECT_LOW, OBJECT_HIGH)
+        markers = self._mocap[2:]
+        steps = self.rng.normal(0.0, np.sqrt(MARKER_STEP_VARIANCE), (len(markers), 2))
+        pos[markers, :2] = np.clip(pos[markers, :2] + steps, MARKER_LOW, MARKER_HIGH)
+
+    def _inverse_kinematics(self, target: npt.NDArray[np.floating], iterations: int = 100) -> None:
+        model, data = self.sim.model._model, self.sim.data._data
+        site = self._eef_site
+        rotation = data.site_xmat[site].reshape(3, 3).copy()
+        jacp = np.zeros((3, model.nv))
+        jacr = np.zeros((3, model.nv))
+        cols = self._arm_qvel
+        for _ in range(iterations):
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            err_pos = target - data.site_xpos[site]
+            current = data.site_xmat[site].reshape(3, 3)
+            err_rot = 0.5 * (
+                np.cross(current[:, 0], rotation[:, 0])
+                + np.cross(current[:, 1], rotation[:, 1])
+                + np.cross(current[:, 2], rotation[:, 2])
+            )
+            err = np.concatenate([err_pos, err_rot])
+            if np.linalg.norm(err_pos) < 1e-4 and np.linalg.norm(err_rot) < 1e-3:
+                break
+            mujoco.mj_jacSite(model, data, jacp, jacr, site)
+            jac = np.concatenate([jacp[:, cols], jacr[:, cols]])
+            delta = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+            data.qpos[self._arm_qpos] += delta

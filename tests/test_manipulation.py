@@ -1,0 +1,399 @@
+"""The robosuite manipulation environment: scene, ground truth, skills, tasks, collection.
+
+Headless (no renderer; MUJOCO_GL=egl). Episodes are short and one scene is shared per module so
+that the file stays well under three minutes on a loaded two-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("robosuite")
+
+from scipy import stats
+
+from cdl import graph
+from cdl.envs.manipulation import (
+    Atomic,
+    Grasp,
+    Lift,
+    ManipulationEnv,
+    Open,
+    Push,
+    Reach,
+    TableTopScene,
+    UniformPolicy,
+    collect,
+    ground_truth_graph,
+    tasks,
+    variables,
+)
+from cdl.envs.manipulation.env import object_slices
+from cdl.envs.manipulation.scene import (
+    CUBE_HALF_SIZE,
+    MARKER_HIGH,
+    MARKER_LOW,
+    OBJECT_HIGH,
+    OBJECT_LOW,
+)
+from cdl.envs.manipulation.skills import SKILLS
+
+pytestmark = pytest.mark.manipulation
+
+SL = object_slices()
+
+
+@pytest.fixture(scope="module")
+def scene() -> TableTopScene:
+    return TableTopScene(seed=0)
+
+
+def run(scene: TableTopScene, skill: object) -> int:
+    """Execute a skill to its end; return the number of atomic actions."""
+    n = 0
+    while (a := skill.act(scene.state())) is not None:  # type: ignore[attr-defined]
+        scene.step_atomic(a.astype(np.float64))
+        n += 1
+    return n
+
+
+def fresh(scene: TableTopScene, seed: int) -> np.ndarray:
+    scene.seed_scene(seed)
+    scene.reset()
+    return scene.state()
+
+
+# --- metadata and ground truth ------------------------------------------------------------
+
+
+def test_variables_are_23_continuous_and_a_4d_action() -> None:
+    spec = variables()
+    assert len(spec) == 23
+    assert all(v.kind == "continuous" for v in spec)
+    assert spec.names[:8] == (
+        "eef_x", "eef_y", "eef_z", "gripper_l", "gripper_r", "mov_x", "mov_y", "mov_z",
+    )  # fmt: skip
+    assert spec.names[-3:] == ("mkr3_x", "mkr3_y", "mkr3_z")
+    assert (spec.action.kind, spec.action.n, spec.action.low, spec.action.high) == (
+        "continuous", 4, -1.0, 1.0,
+    )  # fmt: skip
+
+
+def test_ground_truth_partition_is_the_object_level_truth() -> None:
+    g = ground_truth_graph()
+    assert g.shape == (23, 24) and g.dtype == np.bool_
+    assert g[np.arange(23), np.arange(23)].all()
+    names = variables().names
+    part = graph.partition(g)
+    by_label = {
+        label: {names[i].split("_")[0] for i in idx} for label, idx in part.to_dict().items()
+    }
+    assert by_label == {
+        "controllable": {"eef", "gripper", "mov"},
+        "action_relevant": {"unm", "rand"},
+        "action_irrelevant": {"mkr1", "mkr2", "mkr3"},
+    }
+    assert part.controllable.tolist() == list(range(8))
+    assert part.action_relevant.tolist() == list(range(8, 14))
+    # Non-controllable objects depend on nothing but themselves; only C rows see the action.
+    off = g[:, :23] & ~np.eye(23, dtype=bool)
+    assert not off[8:].any()
+    assert np.flatnonzero(g[:, 23]).tolist() == list(range(8))
+    # Markers cause nothing besides themselves.
+    assert not off[:, 14:].any()
+
+
+# --- reset, step, set_state -----------------------------------------------------------------
+
+
+def test_resets_follow_the_reference_ranges_without_overlap(scene: TableTopScene) -> None:
+    states = np.array([fresh(scene, s) for s in range(150)])
+    cubes = states[:, 5:14].reshape(-1, 3, 3)
+    assert ((cubes[..., :2] >= OBJECT_LOW) & (cubes[..., :2] <= OBJECT_HIGH)).all()
+    np.testing.assert_allclose(cubes[..., 2], CUBE_HALF_SIZE, atol=2e-3)
+    gaps = np.linalg.norm(cubes[:, :, None, :2] - cubes[:, None, :, :2], axis=-1)
+    assert gaps[:, [0, 0, 1], [1, 2, 2]].min() >= scene.min_separation
+    markers = states[:, 14:].reshape(-1, 3, 3)
+    assert ((markers[..., :2] >= MARKER_LOW) & (markers[..., :2] <= MARKER_HIGH)).all()
+    # Uniform placement: each cube coordinate spreads over its range (KS against uniform).
+    for k, (lo, hi) in enumerate(zip(OBJECT_LOW, OBJECT_HIGH, strict=True)):
+        assert stats.kstest(cubes[:, 0, k], stats.uniform(lo, hi - lo).cdf).pvalue > 1e-3
+    assert np.linalg.norm(states[:, :3] - states[:1, :3], axis=1).max() < 0.1
+
+
+def test_reset_seed_is_reproducible_and_batched_autoreset_is_next_step() -> None:
+    env = ManipulationEnv(2, horizon=3, seed=5)
+    a, _ = env.reset(seed=11)
+    b, _ = env.reset(seed=11)
+    assert a.dtype == np.float32 and a.shape == (2, 23)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a[0], a[1])
+    actions = np.tile(np.array([0.5, 0.0, -0.5, 1.0], np.float32), (2, 1))
+    flags = []
+    prev = a
+    for _ in range(3):
+        obs, reward, term, trunc, _ = env.step(actions)
+        flags.append(trunc.copy())
+        assert np.abs(obs[:, 14:] - prev[:, 14:]).max() < 0.1  # a true successor, not a reset
+        prev = obs
+    assert [f.tolist() for f in flags] == [[False, False], [False, False], [True, True]]
+    assert not term.any() and (reward == 0).all()
+    obs, reward, term, trunc, _ = env.step(actions)
+    assert not trunc.any() and (reward == 0).all()
+    again, _ = ManipulationEnv(2, horizon=3, seed=5).reset(seed=11)
+    np.testing.assert_array_equal(a, again)
+    env.close()
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="num_envs"):
+        ManipulationEnv(0)
+    with pytest.raises(ValueError, match="task"):
+        ManipulationEnv(1, task="pour")
+    with pytest.raises(ValueError, match="horizon"):
+        ManipulationEnv(1, horizon=0)
+    env = ManipulationEnv(2, horizon=5, seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros((2, 3), np.float32))
+    bad = np.zeros((2, 4), np.float32)
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="env 1"):
+        env.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        env.set_state(np.zeros((1, 23)))
+    with pytest.raises(ValueError, match="exactly one"):
+        Reach()
+    with pytest.raises(ValueError, match="obj"):
+        Push(3, np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError, match="state"):
+        tasks.reward("reach", np.zeros((2, 22)), np.zeros((2, 3)))
+    env.close()
+
+
+def test_set_state_places_every_variable_including_ood_markers() -> None:
+    env = ManipulationEnv(1, horizon=10, seed=3)
+    obs, _ = env.reset(seed=3)
+    target = obs.copy()
+    target[0, 0:3] = [0.1, -0.1, 0.12]
+    target[0, 5:7] += 0.03
+    rng = np.random.default_rng(0)
+    target[0, 14:] = rng.normal(0.0, 1.0, 9)  # the paper's OOD markers, sigma = 1
+    env.set_state(target)
+    got = env.scenes[0].state()
+    np.testing.assert_allclose(got[0:3], target[0, 0:3], atol=2e-3)
+    np.testing.assert_allclose(got[3:], target[0, 3:], atol=1e-5)
+    nxt, *_ = env.step(np.zeros((1, 4), np.float32))
+    np.testing.assert_allclose(nxt[0, 8:11], target[0, 8:11], atol=1e-6)  # unm stays
+    np.testing.assert_allclose(nxt[0, 5:8], target[0, 5:8], atol=5e-3)  # mov rests
+    env.close()
+
+
+# --- empirical causal structure -------------------------------------------------------------
+
+
+def _walk_displacements(scene: TableTopScene, seed: int, policy: str) -> np.ndarray:
+    """[T, 23] per-step state changes under a still or a wild action sequence."""
+    rng = np.random.default_rng(seed + 1000)
+    states = [fresh(scene, seed)]
+    for _ in range(40):
+        if policy == "still":
+            a = np.zeros(4)
+        else:
+            a = rng.choice([-1.0, 1.0], size=4)
+        scene.step_atomic(a)
+        states.append(scene.state())
+    return np.diff(np.array(states), axis=0)
+
+
+def test_markers_and_rand_do_not_respond_to_actions(scene: TableTopScene) -> None:
+    still = np.concatenate([_walk_displacements(scene, s, "still") for s in (1, 2)])
+    wild = np.concatenate([_walk_displacements(scene, s, "wild") for s in (3, 4)])
+    assert np.abs(wild[:, 0:3]).max() > 0.02  # the arm did move a lot
+    assert np.abs(still[:, 0:3]).max() < 0.02
+    for cols, variance in ((SL["rand"], 4e-6), (slice(14, 23), 1e-4)):
+        for data in (still, wild):
+            d = data[:, cols].reshape(len(data), -1, 3)[..., :2].ravel()
+            d = d[d != 0]  # drop the few steps clipped at a range border
+            # chi-square test of the step variance of the random walk
+            chi = (d**2).sum() / variance
+            assert stats.chi2(len(d)).cdf(chi) > 1e-3 and stats.chi2(len(d)).sf(chi) > 1e-3
+        a = still[:, cols].reshape(len(still), -1, 3)[..., :2].ravel()
+        b = wild[:, cols].reshape(len(wild), -1, 3)[..., :2].ravel()
+        assert stats.ks_2samp(a, b).pvalue > 0.01
+        assert stats.mannwhitneyu(np.abs(a), np.abs(b)).pvalue > 0.01
+    # Same seed, different actions: the random walks are the same draws.
+    np.testing.assert_array_equal(
+        _walk_displacements(scene, 7, "still")[:, 11:],
+        _walk_displacements(scene, 7, "wild")[:, 11:],
+    )
+
+
+def test_unm_never_moves_and_push_moves_mov(scene: TableTopScene) -> None:
+    moved = 0
+    for seed in range(3):
+        s0 = fresh(scene, seed)
+        run(scene, Push(1, np.array([-0.08, 0.0, 0.0]), np.array([0.08, 0.0, 0.0])))
+        s1 = scene.state()
+        np.testing.assert_array_equal(s1[SL["unm"]], s0[SL["unm"]])
+        assert np.linalg.norm(s1[SL["eef"]][:2] - s0[SL["unm"]][:2]) < 0.1  # it pushed into unm
+        run(scene, Push(0, np.array([-0.08, 0.0, 0.0]), np.array([0.06, 0.0, 0.0])))
+        s2 = scene.state()
+        np.testing.assert_array_equal(s2[SL["unm"]], s0[SL["unm"]])
+        moved += np.linalg.norm(s2[5:7] - s1[5:7]) > 0.03
+    assert moved >= 2
+
+
+def test_grasp_then_lift_raises_mov_in_most_trials(scene: TableTopScene) -> None:
+    trials, lifted = 8, 0
+    for seed in range(trials):
+        s0 = fresh(scene, 100 + seed)
+        n_grasp = run(scene, Grasp(obj=0))
+        assert n_grasp <= 50
+        mov = scene.state()[5:8]
+        n_lift = run(scene, Lift(np.array([mov[0], mov[1], 0.18])))
+        assert n_lift <= 50
+        s1 = scene.state()
+        lifted += s1[7] - s0[7] > 0.05
+        assert tasks.mov_grasped(s1[None])[0] == (s1[7] - s0[7] > 0.05)
+    assert lifted >= 0.8 * trials
+
+
+def test_reach_open_and_atomic_skills(scene: TableTopScene) -> None:
+    reached = 0
+    rng = np.random.default_rng(0)
+    for seed in range(4):
+        fresh(scene, 200 + seed)
+        point = rng.uniform([-0.25, -0.35, 0.05], [0.25, 0.35, 0.2])
+        assert run(scene, Reach(target=point)) <= 50
+        reached += np.linalg.norm(scene.state()[0:3] - point) < 0.02
+    assert reached >= 3
+    run(scene, Atomic(np.array([0.0, 0.0, 0.0, 1.0])))
+    closed = scene.state()
+    assert run(scene, Open()) == 4
+    opened = scene.state()
+    assert opened[3] - opened[4] > closed[3] - closed[4] + 0.01
+    assert run(scene, Atomic(np.zeros(4))) == 1
+
+
+def test_uniform_policy_is_uniform_over_skills_and_objects() -> None:
+    policy = UniformPolicy(np.random.default_rng(0))
+    draws = [policy.sample_skill() for _ in range(1200)]
+    counts = np.array([sum(d.name == s for d in draws) for s in SKILLS])
+    assert stats.chisquare(counts).pvalue > 1e-3
+    pushes = [d for d in draws if isinstance(d, Push)]
+    assert stats.chisquare(np.bincount([p.obj for p in pushes], minlength=3)).pvalue > 1e-3
+    assert all(d.max_steps <= 50 for d in draws)
+    assert all(d.max_steps == 4 for d in draws if isinstance(d, Open))
+
+
+# --- tasks ----------------------------------------------------------------------------------
+
+
+def _state(eef=(0, 0, 0.2), opening=0.02, mov=(0.1, 0.1, 0.02), unm=(-0.1, 0.1, 0.02)):
+    s = np.zeros(23)
+    s[0:3], s[3], s[4], s[5:8], s[8:11] = eef, opening / 2, -opening / 2, mov, unm
+    return s[None]
+
+
+def test_task_rewards_follow_appendix_d4() -> None:
+    g = np.array([[0.0, 0.0, 0.2]])
+    assert tasks.reward("reach", _state(), g)[0] == pytest.approx(1.0)
+    far = tasks.reward("reach", _state(eef=(0.1, 0, 0.2)), g)[0]
+    assert far == pytest.approx(1 - np.tanh(1.0))
+    approach = tasks.reward("lift", _state(), g)[0]
+    assert approach == pytest.approx(0.1 * (1 - 0.38 / 1.2))
+    assert tasks.reward("lift", _state(opening=0.0), g)[0] == 0.0  # closed and not holding
+    held = _state(eef=(0.1, 0.1, 0.1), opening=0.0, mov=(0.1, 0.1, 0.1))
+    assert tasks.reward("lift", held, g)[0] == pytest.approx(0.3 + 0.5 * (1 - 0.3 / 1.2))
+    top = np.array([[-0.1, 0.1, 0.06]])
+    assert tasks.reward("stack", held, top)[0] == pytest.approx(0.35 + 1 - 0.24 / 1.2)
+    stacked = _state(mov=(-0.1, 0.1, 0.06))
+    assert tasks.reward("stack", stacked, top)[0] == 2.0
+    np.testing.assert_allclose(tasks.sample_goal("stack", stacked, np.random.default_rng()), top)
+    rng = np.random.default_rng(0)
+    lift_goals = tasks.sample_goal("lift", np.repeat(held, 500, axis=0), rng)
+    assert (lift_goals[:, 2] >= 0.1).all() and (lift_goals[:, 2] <= 0.2).all()
+    with pytest.raises(ValueError, match="task"):
+        tasks.reward("pour", held, g)
+
+
+def test_env_with_task_returns_rewards_of_its_goal() -> None:
+    env = ManipulationEnv(2, horizon=4, task="reach", seed=1)
+    env.reset(seed=2)
+    obs, reward, *_ = env.step(np.zeros((2, 4), np.float32))
+    np.testing.assert_allclose(reward, tasks.reward("reach", obs, env.goal))
+    assert (reward > 0).all()
+    env.close()
+
+
+# --- collection -----------------------------------------------------------------------------
+
+
+def _read(out: os.PathLike[str]) -> dict[str, np.ndarray]:
+    files = sorted(p for p in os.listdir(out) if p.startswith("chunk-"))
+    parts = [dict(np.load(os.path.join(out, f))) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
+    out = tmp_path / "data"
+    result = collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, progress=False)
+    assert (result.transitions, result.chunks, result.collected_chunks) == (50, 3, 3)
+    spec = json.loads((out / "spec.json").read_text())
+    assert spec["env"] == "manipulation" and spec["env_kwargs"]["horizon"] == 20
+    assert spec["variables"] == variables().to_dict()
+    data = _read(out)
+    assert data["obs"].dtype == np.float32 and data["obs"].shape == (50, 23)
+    assert data["action"].dtype == np.float32 and data["action"].shape == (50, 4)
+    assert data["next_obs"].shape == (50, 23) and data["episode"].dtype == np.int64
+    assert data["episode"].tolist() == [0] * 20 + [1] * 20 + [2] * 10
+    same = data["episode"][1:] == data["episode"][:-1]
+    np.testing.assert_array_equal(data["next_obs"][:-1][same], data["obs"][1:][same])
+    assert (np.abs(data["action"]) <= 1).all()
+    first = (out / "chunk-000001.npz").read_bytes()
+    (out / "chunk-000001.npz").unlink()
+    again = collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, progress=False)
+    assert again.collected_chunks == 1
+    np.testing.assert_array_equal(
+        dict(np.load(out / "chunk-000001.npz"))["obs"], data["obs"][20:40]
+    )
+    assert len(first) > 0
+    with pytest.raises(ValueError, match="other settings"):
+        collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, seed=1, progress=False)
+    with pytest.raises(ValueError, match="workers"):
+        collect(out, 50, workers=0)
+
+
+def test_parallel_collection_does_not_depend_on_the_worker_count(tmp_path) -> None:
+    kwargs = {"episodes_per_chunk": 1, "horizon": 8, "seed": 4, "progress": False}
+    collect(tmp_path / "one", 16, workers=1, **kwargs)
+    collect(tmp_path / "two", 16, workers=2, **kwargs)
+    one, two = _read(tmp_path / "one"), _read(tmp_path / "two")
+    for key in one:
+        np.testing.assert_array_equal(one[key], two[key])
+
+
+def test_cli_collect_and_gymnasium_registration(tmp_path, capsys) -> None:
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    from cdl import cli
+
+    out = tmp_path / "cli"
+    argv = ["collect", "manipulation", "--transitions", "12", "--workers", "1"]
+    argv += ["--out", str(out), "--horizon", "6", "--no-progress"]
+    assert cli.main(argv) == 0
+    assert "12 transitions" in capsys.readouterr().out
+    assert _read(out)["obs"].shape == (12, 23)
+    import cdl.envs
+
+    env = gymnasium.make("cdl/Manipulation-v0", horizon=5)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.variables == variables()
+    assert cdl.envs.ManipulationEnv is ManipulationEnv
+    env.close()
