@@ -66,6 +66,15 @@ ENV_BENCHES: dict[str, Target] = {}
 """``cdl bench env NAME``: one entry per environment, registered by the environment's module."""
 
 
+def _bench_manipulation(args: argparse.Namespace) -> None:
+    from cdl.envs.manipulation.bench import run
+
+    run(args)
+
+
+ENV_BENCHES["manipulation"] = _bench_manipulation
+
+
 def _bench_env(args: argparse.Namespace) -> None:
     if not args.rest or args.rest[0] not in ENV_BENCHES:
         raise SystemExit(f"usage: cdl bench env {{{','.join(sorted(ENV_BENCHES))}}}")
@@ -79,6 +88,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", choices=sorted(TARGETS), help="what to benchmark")
     p.add_argument("rest", nargs="*", help="target-specific positional arguments")
     p.add_argument("--density", type=float, default=0.05, help="edge density (graph)")
+    p.add_argument("--steps", type=int, help="env steps per timed round (env benches)")
+    p.add_argument("--transitions", type=int, help="transitions to collect (env manipulation)")
 
 
 def run(args: argparse.Namespace) -> int:

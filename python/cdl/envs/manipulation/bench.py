@@ -1,0 +1,109 @@
+"""``cdl bench env manipulation``: step rate beside plain robosuite Lift, collection scaling.
+
+1. Steps/s of one env, in interleaved rounds (best round of each, so that a burst of load from
+   other processes hits all candidates alike):
+
+   * plain robosuite ``Lift`` with the same robot, gripper and controller (UR5e, Rethink gripper,
+     OSC_POSITION, 10 Hz, no renderer, no cameras): the baseline;
+   * :class:`~cdl.envs.manipulation.scene.TableTopScene` (``step_atomic`` + ``state``);
+   * :class:`~cdl.envs.manipulation.ManipulationEnv` (``num_envs=1``, the gymnasium layer).
+
+   All run the same uniformly random actions; resets are not timed.
+2. Collection throughput of :func:`~cdl.envs.manipulation.collect` with 1 and 2 workers
+   (end to end: worker start-up, robosuite import, file writes included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+import robosuite
+
+from cdl.envs.manipulation.collect import collect
+from cdl.envs.manipulation.env import ManipulationEnv
+from cdl.envs.manipulation.scene import TableTopScene, osc_position_config
+
+
+def make_lift(robot: str = "UR5e") -> object:
+    """Plain robosuite Lift with the scene's robot, gripper and controller."""
+    return robosuite.make(
+        "Lift",
+        robots=robot,
+        gripper_types="RethinkGripper",
+        controller_configs=osc_position_config(robot),
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        control_freq=10,
+        horizon=10**9,
+        ignore_done=True,
+        hard_reset=False,
+    )
+
+
+def _rate(step: object, actions: np.ndarray) -> float:
+    start = time.perf_counter()
+    for a in actions:
+        step(a)  # type: ignore[operator]
+    return len(actions) / (time.perf_counter() - start)
+
+
+def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
+    """Best-of-``rounds`` steps/s of Lift, the scene and the env on the same random actions."""
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1.0, 1.0, size=(steps, 4))
+    lift = make_lift()
+    lift.reset()  # type: ignore[attr-defined]
+    scene = TableTopScene(seed=seed)
+    scene.reset()
+    env = ManipulationEnv(1, horizon=10**9, seed=seed)
+    batch = actions.astype(np.float32)[:, None, :]
+
+    def scene_step(a: np.ndarray) -> None:
+        scene.step_atomic(a)
+        scene.state()
+
+    candidates = {
+        "robosuite Lift": lift.step,  # type: ignore[attr-defined]
+        "TableTopScene": scene_step,
+        "ManipulationEnv": env.step,
+    }
+    best = dict.fromkeys(candidates, 0.0)
+    for _ in range(rounds):
+        for name, step in candidates.items():
+            data = batch if name == "ManipulationEnv" else actions
+            best[name] = max(best[name], _rate(step, data))
+    return best
+
+
+def collection_rates(transitions: int, workers: tuple[int, ...] = (1, 2)) -> dict[int, float]:
+    """Transitions/s of :func:`collect` (fresh directory each) per worker count."""
+    rates = {}
+    for w in workers:
+        with tempfile.TemporaryDirectory() as tmp:
+            result = collect(tmp, transitions, w, episodes_per_chunk=1, progress=False)
+            rates[w] = result.transitions_per_second
+    return rates
+
+
+def run(args: argparse.Namespace) -> None:
+    steps = int(getattr(args, "steps", None) or 300)
+    transitions = int(getattr(args, "transitions", None) or 2000)
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    rates = step_rates(steps)
+    base = rates["robosuite Lift"]
+    print(f"\none env, {steps} random steps per round, best of 3 interleaved rounds")
+    print(f"{'':>18} {'steps/s':>9} {'vs Lift':>8}")
+    for name, rate in rates.items():
+        print(f"{name:>18} {rate:>9.1f} {rate / base:>7.2f}x")
+    overhead = 1.0 - rates["ManipulationEnv"] / base
+    print(f"ManipulationEnv overhead vs plain Lift: {100 * overhead:+.1f}%")
+    print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250, end to end)")
+    col = collection_rates(transitions)
+    for w, rate in col.items():
+        print(f"{w:>2} worker(s): {rate:>8.1f} transitions/s  {rate / col[1]:.2f}x")
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
