@@ -5,6 +5,7 @@ The Python modules of ``cdl`` wrap these functions; prefer those public APIs.
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import final
 
 __version__: str
 
@@ -49,3 +50,93 @@ def max_features_backward(
     input_grad: npt.NDArray[np.bool_],
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """``(grad_w [J, K, F], grad_b [J, S, F], grad_x [N, K])`` of ``sum(grad * pooled)``."""
+
+# --- cdl-physical ----------------------------------------------------------------------------
+
+PHYSICAL_OUTCOMES: tuple[str, ...]
+PHYSICAL_EXACT_LIMIT: int
+PHYSICAL_DEFAULT_SAMPLES: int
+
+@final
+class PhysicalCore:
+    """``B`` physical environments in Rust (Python API: ``cdl.envs.PhysicalEnv``)."""
+
+    def __new__(
+        cls,
+        num_envs: int,
+        width: int,
+        height: int,
+        num_objects: int,
+        num_random_objects: int,
+        weights: list[int] | None,
+        seed: int,
+        episode_length: int,
+        goal_steps: int,
+        num_threads: int | None,
+    ) -> PhysicalCore: ...
+    @property
+    def num_envs(self) -> int: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def num_objects(self) -> int: ...
+    @property
+    def num_random_objects(self) -> int: ...
+    @property
+    def weights(self) -> list[int]:
+        """Weight ranks of all objects (controllable, then random; higher is heavier)."""
+    @property
+    def episode_length(self) -> int: ...
+    @property
+    def goal_steps(self) -> int: ...
+    def reset(
+        self,
+        obs: npt.NDArray[np.float32],
+        seeds: npt.NDArray[np.uint64] | None,
+        mask: npt.NDArray[np.bool_] | None,
+    ) -> None:
+        """Reset the envs of ``mask`` (all if None), reseeding from ``seeds``; write ``obs``."""
+    def step(
+        self,
+        actions: npt.NDArray[np.int64],
+        obs: npt.NDArray[np.float32],
+        reward: npt.NDArray[np.float64],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+    ) -> None:
+        """One step of every env, written into the buffers (NEXT_STEP autoreset)."""
+    def set_state(self, obs: npt.NDArray[np.float32]) -> None:
+        """Put env ``i`` into state ``obs[i]`` and start a fresh episode there (goal unchanged)."""
+    def observe(self) -> npt.NDArray[np.float32]:
+        """The current observations ``[B, d]``."""
+    def success(self, out: npt.NDArray[np.bool_]) -> None:
+        """Write whether each env's controllable objects are all on their goal cells."""
+    def goals(self) -> npt.NDArray[np.int64]:
+        """Goal cells ``[B, 2N]`` (``x, y`` of every controllable object)."""
+    def set_goals(self, goals: npt.NDArray[np.int64]) -> None:
+        """Replace the goal cells ``[B, 2N]``."""
+    def elapsed_steps(self) -> npt.NDArray[np.int64]:
+        """Steps taken in the current episode of each env ``[B]``."""
+    def move_counts(self) -> npt.NDArray[np.uint64]:
+        """Move outcomes ``[2, 7]`` (agent, random objects) in ``PHYSICAL_OUTCOMES`` order."""
+    def clear_counts(self) -> None: ...
+    def policy_actions(self, policy: str, out: npt.NDArray[np.int64]) -> None:
+        """Write the actions of ``"scripted"`` or ``"uniform"`` for the current states."""
+    def ground_truth_graph(self) -> npt.NDArray[np.bool_]:
+        """The one-step graph ``(d, d + 1)`` (cached per board and process)."""
+
+def physical_ground_truth(
+    width: int,
+    height: int,
+    num_objects: int,
+    num_random_objects: int,
+    weights: list[int] | None,
+    method: str,
+    samples: int,
+    seed: int,
+    prune: bool,
+    cache_dir: str | None,
+) -> tuple[npt.NDArray[np.bool_], bool, int]:
+    """``(graph, exact, transitions)`` of a board (``method``: auto, exact or sample)."""

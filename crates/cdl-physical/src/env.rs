@@ -1,9 +1,10 @@
 //! The batched environment: `num_envs` independent boards stored as a struct of arrays.
 //!
 //! Every env has its own PCG stream for its dynamics (resets, goals, random objects) and another
-//! one for the collection policies, both derived from `(seed, env index)`. Envs are stepped in
-//! parallel blocks with rayon; since no env reads another's stream, results are independent of
-//! the thread count and of how a batch is split.
+//! one for the collection policies, both derived from the env's seed (env `i` of a batch built
+//! with `seed` gets `seed + i`, as in gymnasium). Envs are stepped in parallel blocks with rayon;
+//! since no env reads another's stream, results are independent of the thread count and of how a
+//! batch is split.
 //!
 //! Episodes follow gymnasium's NEXT_STEP autoreset: the step that ends an episode returns the
 //! final observation with `truncated = true`; the next `step` ignores that env's action, resets it
@@ -15,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::PhysicalError;
 use crate::policy::{self, Policy, Script};
-use crate::rules::{Board, NUM_DIRECTIONS, Outcome, occupant, pack, write_obs};
+use crate::rules::{Board, NUM_DIRECTIONS, Outcome, cell_x, cell_y, occupant, pack, write_obs};
 
 /// Envs per parallel work item.
 const BLOCK: usize = 256;
@@ -66,11 +67,9 @@ impl MoveCounts {
 pub struct StepOutput<'a> {
     /// `[num_envs, num_variables]` observations.
     pub obs: &'a mut [f32],
-    pub reward: &'a mut [f32],
+    pub reward: &'a mut [f64],
     pub terminated: &'a mut [bool],
     pub truncated: &'a mut [bool],
-    /// Every controllable object is on its goal cell.
-    pub success: &'a mut [bool],
 }
 
 /// SplitMix64 finaliser: a bijective 64-bit mixer.
@@ -81,10 +80,10 @@ fn splitmix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The PCG stream `stream` (0: dynamics, 1: policy) of env `env` under `seed`.
-pub(crate) fn stream_rng(seed: u64, env: usize, stream: u64) -> Pcg64Mcg {
+/// The PCG stream `stream` (0: dynamics, 1: policy, 2: ground-truth sampling) of `seed`.
+pub(crate) fn stream_rng(seed: u64, stream: u64) -> Pcg64Mcg {
     let hi = splitmix64(seed);
-    let lo = splitmix64(hi ^ splitmix64(((env as u64) << 1) | stream));
+    let lo = splitmix64(hi ^ splitmix64(stream));
     Pcg64Mcg::new(((hi as u128) << 64) | lo as u128)
 }
 
@@ -136,6 +135,7 @@ struct Block<'a> {
     goals: &'a mut [u16],
     steps: &'a mut [u32],
     needs_reset: &'a mut [bool],
+    success: &'a mut [bool],
     rngs: &'a mut [Pcg64Mcg],
     agent_counts: &'a mut [MoveCounts],
     random_counts: &'a mut [MoveCounts],
@@ -174,32 +174,36 @@ impl Block<'_> {
             let action = rng.random_range(0..board.num_actions());
             random_step(board, rng, scratch, action, None);
         }
-        self.goals[i * n..(i + 1) * n].copy_from_slice(&scratch[..n]);
+        let goal = &mut self.goals[i * n..(i + 1) * n];
+        goal.copy_from_slice(&scratch[..n]);
+        self.success[i] = board.mean_distance(cells, goal) == 0.0;
         self.steps[i] = 0;
         self.needs_reset[i] = false;
     }
 
-    /// Writes env `i`'s observation, reward and success.
-    fn observe(&self, board: &Board, i: usize, obs: &mut [f32]) -> (f32, bool) {
+    /// Writes env `i`'s observation, records its success and returns its reward.
+    fn observe(&mut self, board: &Board, i: usize, obs: &mut [f32]) -> f64 {
         let (m, n) = (board.total_objects(), board.num_objects());
         let cells = &self.cells[i * m..(i + 1) * m];
         write_obs(cells, obs);
         let distance = board.mean_distance(cells, &self.goals[i * n..(i + 1) * n]);
-        (board.max_distance() - distance, distance == 0.0)
+        self.success[i] = distance == 0.0;
+        board.max_distance() - distance
     }
 }
 
 /// `num_envs` physical environments stepped together.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct PhysicalEnv {
     board: Board,
     num_envs: usize,
     episode: Episode,
-    seeded: bool,
+    pool: Option<rayon::ThreadPool>,
     cells: Vec<u16>,
     goals: Vec<u16>,
     steps: Vec<u32>,
     needs_reset: Vec<bool>,
+    success: Vec<bool>,
     rngs: Vec<Pcg64Mcg>,
     policy_rngs: Vec<Pcg64Mcg>,
     scripts: Vec<Script>,
@@ -207,47 +211,64 @@ pub struct PhysicalEnv {
     random_counts: Vec<MoveCounts>,
 }
 
+fn check_len(argument: &'static str, len: usize, rows: usize, cols: usize) -> Result<(), PhysicalError> {
+    if len != rows * cols {
+        let expected = if cols == 1 { format!("({rows},)") } else { format!("({rows}, {cols})") };
+        return Err(PhysicalError::Shape { argument, expected, got: len });
+    }
+    Ok(())
+}
+
 impl PhysicalEnv {
-    /// `num_envs` envs on `board`; episodes last `max_episode_steps`; goals are the state after
-    /// `goal_steps` uniformly random actions from the reset state. Call [`reset`](Self::reset)
-    /// before stepping.
+    /// `num_envs` envs on `board`, env `i` seeded with `seed + i`, all reset. Episodes last
+    /// `max_episode_steps`; goals are the state after `goal_steps` uniformly random actions from
+    /// the reset state. `num_threads`: a private rayon pool of that size, or the global pool
+    /// (`RAYON_NUM_THREADS`) if None; results never depend on it.
     pub fn new(
         board: Board,
         num_envs: usize,
         max_episode_steps: u32,
         goal_steps: u32,
+        seed: u64,
+        num_threads: Option<usize>,
     ) -> Result<PhysicalEnv, PhysicalError> {
+        let config = |argument, message| Err(PhysicalError::Config { argument, message });
         if num_envs < 1 {
-            return Err(PhysicalError::Config {
-                argument: "num_envs",
-                message: format!("must be >= 1, got {num_envs}"),
-            });
+            return config("num_envs", format!("must be >= 1, got {num_envs}"));
         }
         if max_episode_steps < 1 {
-            return Err(PhysicalError::Config {
-                argument: "max_episode_steps",
-                message: format!("must be >= 1, got {max_episode_steps}"),
-            });
+            return config("max_episode_steps", format!("must be >= 1, got {max_episode_steps}"));
         }
+        let pool = match num_threads {
+            None => None,
+            Some(0) => return config("num_threads", "must be >= 1 (or None for the global pool), got 0".into()),
+            Some(threads) => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .map_err(|e| PhysicalError::ThreadPool { threads, message: e.to_string() })?,
+            ),
+        };
         let (m, n) = (board.total_objects(), board.num_objects());
-        Ok(PhysicalEnv {
+        let seeds: Vec<u64> = (0..num_envs as u64).map(|i| seed.wrapping_add(i)).collect();
+        let mut env = PhysicalEnv {
             num_envs,
-            episode: Episode {
-                max_steps: max_episode_steps,
-                goal_steps,
-            },
-            seeded: false,
+            episode: Episode { max_steps: max_episode_steps, goal_steps },
+            pool,
             cells: vec![0; num_envs * m],
             goals: vec![0; num_envs * n],
             steps: vec![0; num_envs],
             needs_reset: vec![true; num_envs],
-            rngs: (0..num_envs).map(|b| stream_rng(0, b, 0)).collect(),
-            policy_rngs: (0..num_envs).map(|b| stream_rng(0, b, 1)).collect(),
+            success: vec![false; num_envs],
+            rngs: seeds.iter().map(|&s| stream_rng(s, 0)).collect(),
+            policy_rngs: seeds.iter().map(|&s| stream_rng(s, 1)).collect(),
             scripts: vec![Script::default(); num_envs],
             agent_counts: vec![MoveCounts::default(); num_envs],
             random_counts: vec![MoveCounts::default(); num_envs],
             board,
-        })
+        };
+        env.reset(None, None)?;
+        Ok(env)
     }
 
     pub fn board(&self) -> &Board {
@@ -272,111 +293,101 @@ impl PhysicalEnv {
     }
 
     /// Steps taken in the current episode of every env.
-    pub fn episode_steps(&self) -> &[u32] {
+    pub fn elapsed_steps(&self) -> &[u32] {
         &self.steps
     }
 
-    fn blocks(&mut self) -> Vec<Block<'_>> {
+    /// Whether every controllable object of env `i` is on its goal cell.
+    pub fn success(&self) -> &[bool] {
+        &self.success
+    }
+
+    /// The thread pool and the per-env arrays split into blocks.
+    fn blocks(&mut self) -> (Option<&rayon::ThreadPool>, Vec<Block<'_>>) {
         let (m, n) = (self.board.total_objects(), self.board.num_objects());
-        self.cells
+        let blocks = self
+            .cells
             .chunks_mut(BLOCK * m)
             .zip(self.goals.chunks_mut(BLOCK * n))
             .zip(self.steps.chunks_mut(BLOCK))
             .zip(self.needs_reset.chunks_mut(BLOCK))
+            .zip(self.success.chunks_mut(BLOCK))
             .zip(self.rngs.chunks_mut(BLOCK))
             .zip(self.agent_counts.chunks_mut(BLOCK))
             .zip(self.random_counts.chunks_mut(BLOCK))
-            .map(
-                |((((((cells, goals), steps), needs_reset), rngs), agent), random)| Block {
-                    cells,
-                    goals,
-                    steps,
-                    needs_reset,
-                    rngs,
-                    agent_counts: agent,
-                    random_counts: random,
-                },
-            )
-            .collect()
+            .map(|(((((((cells, goals), steps), needs_reset), success), rngs), agent), random)| Block {
+                cells,
+                goals,
+                steps,
+                needs_reset,
+                success,
+                rngs,
+                agent_counts: agent,
+                random_counts: random,
+            })
+            .collect();
+        (self.pool.as_ref(), blocks)
     }
 
-    fn check_len(
-        argument: &'static str,
-        len: usize,
-        rows: usize,
-        cols: usize,
-    ) -> Result<(), PhysicalError> {
-        if len != rows * cols {
-            let expected = if cols == 1 {
-                format!("({rows},)")
-            } else {
-                format!("({rows}, {cols})")
-            };
-            return Err(PhysicalError::Shape {
-                argument,
-                expected,
-                got: len,
-            });
+    /// Runs `work` on every item: inline for one item, else in parallel (in the private pool if
+    /// there is one).
+    fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(pool: Option<&rayon::ThreadPool>, items: Vec<T>, work: F) {
+        match pool {
+            _ if items.len() == 1 => items.into_iter().for_each(work),
+            Some(pool) => pool.install(|| items.into_par_iter().for_each(work)),
+            None => items.into_par_iter().for_each(work),
         }
-        Ok(())
     }
 
-    /// Resets every env (re-seeding every stream from `seed` when given; otherwise the streams
-    /// continue) and writes the first observations to `obs` (`[num_envs, num_variables]`).
-    pub fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Result<(), PhysicalError> {
-        let d = self.board.num_variables();
-        Self::check_len("obs", obs.len(), self.num_envs, d)?;
-        if let Some(seed) = seed {
-            for b in 0..self.num_envs {
-                self.rngs[b] = stream_rng(seed, b, 0);
-                self.policy_rngs[b] = stream_rng(seed, b, 1);
+    /// Resets the envs selected by `mask` (all if None), re-seeding env `i`'s dynamics and policy
+    /// streams from `seeds[i]` first if given (only the reset envs). Nothing changes when an
+    /// argument is invalid.
+    pub fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> Result<(), PhysicalError> {
+        let b = self.num_envs;
+        if let Some(s) = seeds {
+            check_len("seeds", s.len(), b, 1)?;
+        }
+        if let Some(m) = mask {
+            check_len("reset_mask", m.len(), b, 1)?;
+        }
+        for i in (0..b).filter(|&i| mask.is_none_or(|m| m[i])) {
+            if let Some(s) = seeds {
+                self.rngs[i] = stream_rng(s[i], 0);
+                self.policy_rngs[i] = stream_rng(s[i], 1);
             }
-            self.scripts.fill(Script::default());
+            self.scripts[i] = Script::default();
         }
-        self.seeded = true;
         let (board, episode) = (self.board.clone(), self.episode);
-        let work = |(mut block, obs): (Block<'_>, &mut [f32])| {
-            for (i, row) in obs.chunks_exact_mut(d).enumerate().take(block.len()) {
+        let work = |(start, mut block): (usize, Block<'_>)| {
+            for i in (0..block.len()).filter(|&i| mask.is_none_or(|m| m[start + i])) {
                 block.reset(&board, episode, i);
-                block.observe(&board, i, row);
             }
         };
-        let items: Vec<_> = self
-            .blocks()
-            .into_iter()
-            .zip(obs.chunks_mut(BLOCK * d))
-            .collect();
-        run_blocks(items, work);
+        let (pool, blocks) = self.blocks();
+        let items: Vec<_> = blocks.into_iter().enumerate().map(|(k, b)| (k * BLOCK, b)).collect();
+        Self::run_blocks(pool, items, work);
         Ok(())
     }
 
-    /// Steps every env with `actions` (`[num_envs]`, each in `0 .. 5 * num_objects`). Nothing is
-    /// changed when an argument is invalid.
+    /// Writes the current observations (`[num_envs, num_variables]`) to `obs`.
+    pub fn observe(&self, obs: &mut [f32]) -> Result<(), PhysicalError> {
+        check_len("obs", obs.len(), self.num_envs, self.board.num_variables())?;
+        write_obs(&self.cells, obs);
+        Ok(())
+    }
+
+    /// Steps every env with `actions` (`[num_envs]`, each in `0 .. 5 * num_objects`); see the
+    /// module docs for the autoreset. Nothing changes when an argument is invalid.
     pub fn step(&mut self, actions: &[i64], out: StepOutput<'_>) -> Result<(), PhysicalError> {
-        if !self.seeded {
-            return Err(PhysicalError::NotReset);
-        }
         let (b, d) = (self.num_envs, self.board.num_variables());
-        Self::check_len("actions", actions.len(), b, 1)?;
-        Self::check_len("obs", out.obs.len(), b, d)?;
-        for (argument, len) in [
-            ("reward", out.reward.len()),
-            ("terminated", out.terminated.len()),
-            ("truncated", out.truncated.len()),
-            ("success", out.success.len()),
-        ] {
-            Self::check_len(argument, len, b, 1)?;
-        }
+        check_len("actions", actions.len(), b, 1)?;
+        check_len("obs", out.obs.len(), b, d)?;
+        check_len("reward", out.reward.len(), b, 1)?;
+        check_len("terminated", out.terminated.len(), b, 1)?;
+        check_len("truncated", out.truncated.len(), b, 1)?;
         let num_actions = self.board.num_actions();
-        if let Some(env) = actions
-            .iter()
-            .position(|&a| a < 0 || a as usize >= num_actions)
-        {
-            return Err(PhysicalError::Action {
-                env,
-                action: actions[env],
-                num_actions,
-            });
+        if let Some(env) = actions.iter().position(|&a| a < 0 || a as usize >= num_actions) {
+            return Err(PhysicalError::Action { env, action: actions[env], num_actions });
         }
         let (board, episode) = (self.board.clone(), self.episode);
         let m = board.total_objects();
@@ -385,11 +396,10 @@ impl PhysicalEnv {
                 let obs = &mut out.obs[i * d..(i + 1) * d];
                 if block.needs_reset[i] {
                     block.reset(&board, episode, i);
-                    let (_, at_goal) = block.observe(&board, i, obs);
+                    block.observe(&board, i, obs);
                     out.reward[i] = 0.0;
                     out.terminated[i] = false;
                     out.truncated[i] = false;
-                    out.success[i] = at_goal;
                     continue;
                 }
                 let cells = &mut block.cells[i * m..(i + 1) * m];
@@ -402,10 +412,8 @@ impl PhysicalEnv {
                 );
                 block.agent_counts[i].record(outcome);
                 block.steps[i] += 1;
-                let (reward, at_goal) = block.observe(&board, i, obs);
                 let truncated = block.steps[i] >= episode.max_steps;
-                out.reward[i] = reward;
-                out.success[i] = at_goal;
+                out.reward[i] = block.observe(&board, i, obs);
                 out.terminated[i] = false;
                 out.truncated[i] = truncated;
                 block.needs_reset[i] = truncated;
@@ -417,74 +425,68 @@ impl PhysicalEnv {
             .zip(out.reward.chunks_mut(BLOCK))
             .zip(out.terminated.chunks_mut(BLOCK))
             .zip(out.truncated.chunks_mut(BLOCK))
-            .zip(out.success.chunks_mut(BLOCK))
-            .map(
-                |(((((actions, obs), reward), terminated), truncated), success)| {
-                    (
-                        actions,
-                        StepOutput {
-                            obs,
-                            reward,
-                            terminated,
-                            truncated,
-                            success,
-                        },
-                    )
-                },
-            );
-        let items: Vec<_> = self
-            .blocks()
-            .into_iter()
-            .zip(outputs)
-            .map(|(b, (a, o))| (b, a, o))
-            .collect();
-        run_blocks(items, work);
+            .map(|((((actions, obs), reward), terminated), truncated)| {
+                (actions, StepOutput { obs, reward, terminated, truncated })
+            });
+        let (pool, blocks) = self.blocks();
+        let items: Vec<_> = blocks.into_iter().zip(outputs).map(|(b, (a, o))| (b, a, o)).collect();
+        Self::run_blocks(pool, items, work);
         Ok(())
     }
 
-    /// Sets the positions of every env from observations (`[num_envs, num_variables]`); the goals
-    /// and step counters are kept, and a pending autoreset is cancelled. Nothing changes when a
-    /// row is invalid.
+    /// Puts env `i` into the state `obs[i]` (`[num_envs, num_variables]`) and starts a fresh
+    /// episode there (step counter 0, goal unchanged, no pending autoreset). The whole batch is
+    /// checked before any env changes.
     pub fn set_state(&mut self, obs: &[f32]) -> Result<(), PhysicalError> {
-        if !self.seeded {
-            return Err(PhysicalError::NotReset);
-        }
         let (m, d) = (self.board.total_objects(), self.board.num_variables());
-        Self::check_len("obs", obs.len(), self.num_envs, d)?;
+        check_len("obs", obs.len(), self.num_envs, d)?;
         let mut cells = vec![0u16; self.num_envs * m];
-        for (env, (row, c)) in obs
-            .chunks_exact(d)
-            .zip(cells.chunks_exact_mut(m))
-            .enumerate()
-        {
+        for (env, (row, c)) in obs.chunks_exact(d).zip(cells.chunks_exact_mut(m)).enumerate() {
             self.board.pack_state(env, row, c)?;
         }
         self.cells = cells;
+        self.steps.fill(0);
         self.needs_reset.fill(false);
+        self.update_success();
         Ok(())
     }
 
-    /// Goal cells of the controllable objects as `[num_envs, 2 * num_objects]` class indices.
-    pub fn goals(&self, out: &mut [f32]) -> Result<(), PhysicalError> {
-        let n = self.board.num_objects();
-        Self::check_len("goal", out.len(), self.num_envs, 2 * n)?;
-        write_obs(&self.goals, out);
-        Ok(())
+    fn update_success(&mut self) {
+        let (m, n) = (self.board.total_objects(), self.board.num_objects());
+        for (i, s) in self.success.iter_mut().enumerate() {
+            let cells = &self.cells[i * m..(i + 1) * m];
+            *s = self.board.mean_distance(cells, &self.goals[i * n..(i + 1) * n]) == 0.0;
+        }
     }
 
-    /// Replaces the goals (`[num_envs, 2 * num_objects]` class indices of distinct cells).
-    pub fn set_goals(&mut self, goal: &[f32]) -> Result<(), PhysicalError> {
+    /// Goal cells of the controllable objects, `[num_envs, 2 * num_objects]` (`x, y` per object).
+    pub fn goals(&self) -> Vec<i64> {
+        self.goals.iter().flat_map(|&c| [cell_x(c) as i64, cell_y(c) as i64]).collect()
+    }
+
+    /// Replaces the goals (`[num_envs, 2 * num_objects]`, distinct cells of every env). The whole
+    /// batch is checked before any goal changes.
+    pub fn set_goals(&mut self, goal: &[i64]) -> Result<(), PhysicalError> {
         let n = self.board.num_objects();
-        Self::check_len("goal", goal.len(), self.num_envs, 2 * n)?;
+        check_len("goal", goal.len(), self.num_envs, 2 * n)?;
         let mut goals = vec![0u16; self.num_envs * n];
-        for (env, (row, g)) in goal
-            .chunks_exact(2 * n)
-            .zip(goals.chunks_exact_mut(n))
-            .enumerate()
-        {
-            self.board.pack_state(env, row, g)?;
+        let mut row = vec![0f32; 2 * n];
+        for (env, (values, g)) in goal.chunks_exact(2 * n).zip(goals.chunks_exact_mut(n)).enumerate() {
+            for (r, &v) in row.iter_mut().zip(values) {
+                *r = if (0..=crate::rules::MAX_SIDE as i64).contains(&v) { v as f32 } else { -1.0 };
+            }
+            self.board.pack_state(env, &row, g).map_err(|e| match e {
+                PhysicalError::StateValue { env, variable, num_classes, .. } => PhysicalError::GoalValue {
+                    env,
+                    index: variable,
+                    value: values[variable],
+                    num_classes,
+                },
+                other => other,
+            })?;
         }
         self.goals = goals;
+        self.update_success();
         Ok(())
     }
 
@@ -503,7 +505,7 @@ impl PhysicalEnv {
     /// Actions of a collection `policy` for the current states, written to `out` (`[num_envs]`).
     /// The policies draw from their own streams, so they never perturb the dynamics' randomness.
     pub fn policy_actions(&mut self, policy: Policy, out: &mut [i64]) -> Result<(), PhysicalError> {
-        Self::check_len("actions", out.len(), self.num_envs, 1)?;
+        check_len("actions", out.len(), self.num_envs, 1)?;
         let board = &self.board;
         let m = board.total_objects();
         let items: Vec<_> = self
@@ -512,12 +514,7 @@ impl PhysicalEnv {
             .zip(self.policy_rngs.chunks_mut(BLOCK))
             .zip(self.scripts.chunks_mut(BLOCK))
             .zip(out.chunks_mut(BLOCK))
-            .map(|(((cells, rngs), scripts), out)| PolicyBlock {
-                cells,
-                rngs,
-                scripts,
-                out,
-            })
+            .map(|(((cells, rngs), scripts), out)| PolicyBlock { cells, rngs, scripts, out })
             .collect();
         let work = |block: PolicyBlock<'_>| {
             for (i, a) in block.out.iter_mut().enumerate() {
@@ -530,16 +527,8 @@ impl PhysicalEnv {
                 } as i64;
             }
         };
-        run_blocks(items, work);
+        Self::run_blocks(self.pool.as_ref(), items, work);
         Ok(())
     }
 }
 
-/// Runs `work` on every item, in parallel when there is more than one.
-fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(items: Vec<T>, work: F) {
-    if items.len() == 1 {
-        items.into_iter().for_each(work);
-    } else {
-        items.into_par_iter().for_each(work);
-    }
-}

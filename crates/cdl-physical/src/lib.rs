@@ -71,6 +71,17 @@ pub enum PhysicalError {
         value: f32,
         num_classes: usize,
     },
+    /// A goal value is not an integer class index of its coordinate.
+    #[error(
+        "goal[{env}, {index}] = {value} is not a valid class of coordinate {index} \
+         (an integer in 0 .. {num_classes})"
+    )]
+    GoalValue {
+        env: usize,
+        index: usize,
+        value: i64,
+        num_classes: usize,
+    },
     /// Two objects of a state share a cell.
     #[error("obs[{env}]: objects {first} and {second} share the cell (x={x}, y={y})")]
     Overlap {
@@ -80,7 +91,7 @@ pub enum PhysicalError {
         x: u8,
         y: u8,
     },
-    /// `step`, `set_state` or a policy was called before the first `reset`.
-    #[error("call reset() first")]
-    NotReset,
+    /// The private thread pool could not be started.
+    #[error("cannot start a pool of {threads} threads: {message}")]
+    ThreadPool { threads: usize, message: String },
 }

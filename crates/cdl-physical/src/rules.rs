@@ -250,8 +250,8 @@ impl Board {
     }
 
     /// Reward offset `width + height - 2`: the largest L1 distance on the grid.
-    pub fn max_distance(&self) -> f32 {
-        (self.width as f32) + (self.height as f32) - 2.0
+    pub fn max_distance(&self) -> f64 {
+        (self.width as f64) + (self.height as f64) - 2.0
     }
 
     /// The cell next to `cell` in `direction`, or `None` outside the grid.
@@ -321,7 +321,7 @@ impl Board {
 
     /// Mean L1 distance of the controllable objects to their goal cells.
     #[inline]
-    pub fn mean_distance(&self, cells: &[u16], goal: &[u16]) -> f32 {
+    pub fn mean_distance(&self, cells: &[u16], goal: &[u16]) -> f64 {
         let total: u32 = cells[..self.num_objects]
             .iter()
             .zip(goal)
@@ -329,7 +329,7 @@ impl Board {
                 (cell_x(c).abs_diff(cell_x(g)) as u32) + (cell_y(c).abs_diff(cell_y(g)) as u32)
             })
             .sum();
-        total as f32 / self.num_objects as f32
+        total as f64 / self.num_objects as f64
     }
 
     /// Checks one observation row and packs it into cells; `env` is used in error messages.

@@ -326,7 +326,7 @@ fn sample(board: &Board, samples: u64, seed: u64, prune: bool) -> Vec<u64> {
     (0..samples.div_ceil(SAMPLE_CHUNK))
         .into_par_iter()
         .for_each(|chunk| {
-            let mut rng = stream_rng(seed, chunk as usize, 2);
+            let mut rng = stream_rng(seed.wrapping_add(chunk), 2);
             let mut local = vec![0u64; d + 1];
             let (mut cells, mut directions) = ([0u16; MAX_OBJECTS], [0u8; MAX_OBJECTS]);
             let (mut next, mut other) = ([0u16; MAX_OBJECTS], [0u16; MAX_OBJECTS]);

@@ -5,10 +5,9 @@ use cdl_physical::{Board, MoveCounts, PhysicalEnv, PhysicalError, Policy, StepOu
 
 struct Buffers {
     obs: Vec<f32>,
-    reward: Vec<f32>,
+    reward: Vec<f64>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
-    success: Vec<bool>,
 }
 
 impl Buffers {
@@ -19,7 +18,6 @@ impl Buffers {
             reward: vec![0.0; b],
             terminated: vec![false; b],
             truncated: vec![false; b],
-            success: vec![false; b],
         }
     }
 
@@ -29,19 +27,22 @@ impl Buffers {
             reward: &mut self.reward,
             terminated: &mut self.terminated,
             truncated: &mut self.truncated,
-            success: &mut self.success,
         }
     }
 }
 
+fn make(b: usize, random: usize, seed: u64, threads: Option<usize>) -> PhysicalEnv {
+    PhysicalEnv::new(Board::new(5, 5, 5, random, None).unwrap(), b, 100, 30, seed, threads).unwrap()
+}
+
 fn env(b: usize, random: usize) -> PhysicalEnv {
-    PhysicalEnv::new(Board::new(5, 5, 5, random, None).unwrap(), b, 100, 30).unwrap()
+    make(b, random, 0, None)
 }
 
 /// Observations and rewards of `steps` scripted steps (the policy acts on the current states).
-fn trajectory(env: &mut PhysicalEnv, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<i64>) {
+fn trajectory(env: &mut PhysicalEnv, steps: usize) -> (Vec<f32>, Vec<f64>, Vec<i64>) {
     let mut buf = Buffers::new(env);
-    env.reset(Some(seed), &mut buf.obs).unwrap();
+    env.observe(&mut buf.obs).unwrap();
     let (mut obs, mut rewards, mut actions) = (buf.obs.clone(), vec![], vec![]);
     let mut a = vec![0i64; env.num_envs()];
     for _ in 0..steps {
@@ -54,39 +55,44 @@ fn trajectory(env: &mut PhysicalEnv, seed: u64, steps: usize) -> (Vec<f32>, Vec<
     (obs, rewards, actions)
 }
 
-fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .unwrap()
-        .install(f)
+#[test]
+fn results_do_not_depend_on_threads_or_batch_size() {
+    let one = trajectory(&mut make(600, 1, 3, Some(1)), 250);
+    let two = trajectory(&mut make(600, 1, 3, Some(2)), 250);
+    assert_eq!(one, two);
+    // Env b of a batch built with seed s is seeded with s + b: its trajectory does not depend on
+    // the batch it is in.
+    let small = trajectory(&mut make(7, 1, 3, None), 250);
+    let single = trajectory(&mut make(1, 1, 3 + 5, None), 250);
+    let d = 12;
+    for t in 0..=250 {
+        assert_eq!(&small.0[t * 7 * d..(t + 1) * 7 * d], &one.0[t * 600 * d..t * 600 * d + 7 * d]);
+        assert_eq!(&single.0[t * d..(t + 1) * d], &small.0[(t * 7 + 5) * d..(t * 7 + 6) * d]);
+    }
+    assert_ne!(trajectory(&mut make(7, 1, 4, None), 5).0, trajectory(&mut make(7, 1, 3, None), 5).0);
 }
 
 #[test]
-fn results_do_not_depend_on_threads_or_batch_size() {
-    let one = with_threads(1, || trajectory(&mut env(600, 1), 3, 250));
-    let two = with_threads(2, || trajectory(&mut env(600, 1), 3, 250));
-    assert_eq!(one, two);
-    // Env b of a batch of 600 is env b of a batch of 7: streams depend on (seed, b) only.
-    let small = trajectory(&mut env(7, 1), 3, 250);
-    let d = 12;
-    for t in 0..=250 {
-        assert_eq!(
-            &small.0[t * 7 * d..(t + 1) * 7 * d],
-            &one.0[t * 600 * d..t * 600 * d + 7 * d]
-        );
-    }
-    assert_ne!(
-        trajectory(&mut env(7, 1), 4, 5).0,
-        trajectory(&mut env(7, 1), 3, 5).0
-    );
+fn reset_reseeds_and_masks() {
+    let mut e = env(4, 1);
+    let mut buf = Buffers::new(&e);
+    let first = trajectory(&mut e, 30);
+    e.reset(Some(&[0, 1, 2, 3]), None).unwrap();
+    assert_eq!(trajectory(&mut e, 30), first, "reseeding with seed + i repeats the run");
+    e.observe(&mut buf.obs).unwrap();
+    let before = buf.obs.clone();
+    e.reset(None, Some(&[false, true, false, false])).unwrap();
+    e.observe(&mut buf.obs).unwrap();
+    assert_eq!(buf.obs[..12], before[..12]);
+    assert_ne!(buf.obs[12..24], before[12..24]);
+    assert_eq!(buf.obs[24..], before[24..]);
+    assert!(matches!(e.reset(Some(&[1]), None), Err(PhysicalError::Shape { argument: "seeds", .. })));
 }
 
 #[test]
 fn next_step_autoreset() {
-    let mut e = PhysicalEnv::new(Board::new(5, 5, 3, 0, None).unwrap(), 3, 4, 30).unwrap();
+    let mut e = PhysicalEnv::new(Board::new(5, 5, 3, 0, None).unwrap(), 3, 4, 30, 0, None).unwrap();
     let mut buf = Buffers::new(&e);
-    e.reset(Some(0), &mut buf.obs).unwrap();
     for t in 1..=4 {
         e.step(&[0, 0, 0], buf.out()).unwrap();
         assert_eq!(buf.truncated, vec![t == 4; 3]);
@@ -98,25 +104,24 @@ fn next_step_autoreset() {
     assert_eq!(buf.reward, vec![0.0; 3]);
     assert_eq!(buf.truncated, vec![false; 3]);
     assert_ne!(buf.obs, final_obs);
-    assert_eq!(e.episode_steps(), &[0, 0, 0]);
+    assert_eq!(e.elapsed_steps(), &[0, 0, 0]);
     assert_eq!(e.move_counts().0.total(), 12, "reset steps are not moves");
 }
 
 #[test]
 fn reward_and_success_follow_the_goal() {
-    let mut e = PhysicalEnv::new(Board::new(5, 5, 2, 0, None).unwrap(), 1, 100, 30).unwrap();
+    let mut e = PhysicalEnv::new(Board::new(5, 5, 2, 0, None).unwrap(), 1, 100, 30, 1, None).unwrap();
     let mut buf = Buffers::new(&e);
-    e.reset(Some(1), &mut buf.obs).unwrap();
-    e.set_goals(&[0.0, 0.0, 4.0, 4.0]).unwrap();
+    e.set_goals(&[0, 0, 4, 4]).unwrap();
     e.set_state(&[0.0, 1.0, 2.0, 4.0]).unwrap();
     e.step(&[4], buf.out()).unwrap(); // object 0 moves -y onto its goal
     assert_eq!(buf.obs, vec![0.0, 0.0, 2.0, 4.0]);
     assert_eq!(buf.reward, vec![8.0 - 1.0]);
-    assert_eq!(buf.success, vec![false]);
+    assert_eq!(e.success(), &[false]);
     e.step(&[5 + 3], buf.out()).unwrap();
     e.step(&[5 + 3], buf.out()).unwrap();
     assert_eq!(buf.reward, vec![8.0]);
-    assert_eq!(buf.success, vec![true]);
+    assert_eq!(e.success(), &[true]);
     assert_eq!(
         buf.terminated,
         vec![false],
@@ -126,14 +131,13 @@ fn reward_and_success_follow_the_goal() {
 
 #[test]
 fn goals_are_reachable_in_thirty_moves() {
-    let mut e = env(500, 0);
+    let e = env(500, 0);
     let mut buf = Buffers::new(&e);
-    e.reset(Some(2), &mut buf.obs).unwrap();
-    let mut goal = vec![0.0; 500 * 10];
-    e.goals(&mut goal).unwrap();
+    e.observe(&mut buf.obs).unwrap();
+    let goal = e.goals();
     let mut moved = 0;
     for (s, g) in buf.obs.chunks(10).zip(goal.chunks(10)) {
-        let l1: f32 = s.iter().zip(g).map(|(a, b)| (a - b).abs()).sum();
+        let l1: f32 = s.iter().zip(g).map(|(&a, &b)| (a - b as f32).abs()).sum();
         assert!(l1 <= 60.0, "30 moves shift cells by at most 60 in total");
         moved += (l1 > 0.0) as usize;
     }
@@ -144,9 +148,8 @@ fn goals_are_reachable_in_thirty_moves() {
 fn invalid_arguments_change_nothing() {
     let mut e = env(2, 0);
     let mut buf = Buffers::new(&e);
-    assert_eq!(e.step(&[0, 0], buf.out()), Err(PhysicalError::NotReset));
-    e.reset(Some(0), &mut buf.obs).unwrap();
-    let before = e.clone();
+    e.observe(&mut buf.obs).unwrap();
+    let (cells, steps) = (e.cells().to_vec(), e.elapsed_steps().to_vec());
     let err = e.step(&[0, 25], buf.out()).unwrap_err();
     assert_eq!(
         err,
@@ -180,15 +183,18 @@ fn invalid_arguments_change_nothing() {
         ),
         "{err}"
     );
-    assert_eq!(e.cells(), before.cells());
-    assert_eq!(e.episode_steps(), before.episode_steps());
+    let err = e.set_goals(&[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 0, 0, 1, 1, 2, 2, 3, 3, 4, 5]).unwrap_err();
+    assert!(err.to_string().contains("goal[1, 9] = 5"), "{err}");
+    assert_eq!(e.cells(), cells);
+    assert_eq!(e.elapsed_steps(), steps);
+    assert!(PhysicalEnv::new(Board::new(5, 5, 5, 0, None).unwrap(), 0, 100, 30, 0, None).is_err());
+    assert!(PhysicalEnv::new(Board::new(5, 5, 5, 0, None).unwrap(), 1, 100, 30, 0, Some(0)).is_err());
 }
 
 /// Counts of 100K transitions of `policy` on the default board.
 fn counts(policy: Policy) -> MoveCounts {
     let mut e = env(1000, 0);
     let mut buf = Buffers::new(&e);
-    e.reset(Some(0), &mut buf.obs).unwrap();
     let mut a = vec![0i64; 1000];
     for _ in 0..100 {
         e.policy_actions(policy, &mut a).unwrap();
@@ -230,9 +236,9 @@ fn chi_square(observed: &[u64]) -> f64 {
 
 #[test]
 fn uniform_actions_and_random_directions_are_uniform() {
-    let mut e = env(2000, 1);
+    let mut e = make(2000, 1, 5, None);
     let mut buf = Buffers::new(&e);
-    e.reset(Some(5), &mut buf.obs).unwrap();
+    e.observe(&mut buf.obs).unwrap();
     let mut a = vec![0i64; 2000];
     let mut histogram = [0u64; 25];
     for _ in 0..10 {

@@ -32,3 +32,9 @@ impl From<cdl_chemical::ChemicalError> for CoreError {
         CoreError(PyValueError::new_err(err.to_string()))
     }
 }
+
+impl From<cdl_physical::PhysicalError> for CoreError {
+    fn from(err: cdl_physical::PhysicalError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}

@@ -9,6 +9,7 @@ mod chemical;
 mod errors;
 mod graph;
 mod nn;
+mod physical;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -16,5 +17,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     graph::register(m)?;
     chemical::register(m)?;
     nn::register(m)?;
+    physical::register(m)?;
     Ok(())
 }

@@ -3,6 +3,8 @@
 * :class:`ChemicalEnv` -- the chemical environment (Sec. 4.1, App. C.1.1); registered as
   ``cdl/Chemical-v0`` (``gymnasium.make`` gives one env, ``gymnasium.make_vec(...,
   vectorization_mode="vector_entry_point")`` the Rust-batched ``VectorEnv``).
+* :class:`PhysicalEnv` -- the physical (weighted block-pushing) environment (App. C.1.3) with
+  exhaustively enumerated ground truth; registered as ``cdl/Physical-v0`` (same entry points).
 * :class:`~cdl.envs._vector.RustVectorEnv` -- the generic gymnasium ``VectorEnv`` over a Rust
   core (observation/action spaces from :class:`cdl.spec.VariableSpec`, NEXT_STEP autoreset,
   ``set_state``, ``ground_truth_graph``); :class:`~cdl.envs._vector.SingleEnv` is its
@@ -18,6 +20,7 @@ import gymnasium
 
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.envs.chemical import ChemicalEnv
+from cdl.envs.physical import PhysicalEnv
 
 
 def _register(env_id: str, entry_point: str, vector_entry_point: str) -> None:
@@ -28,6 +31,7 @@ def _register(env_id: str, entry_point: str, vector_entry_point: str) -> None:
 
 
 _register("cdl/Chemical-v0", "cdl.envs.chemical:make_single", "cdl.envs.chemical:ChemicalEnv")
+_register("cdl/Physical-v0", "cdl.envs.physical:make_single", "cdl.envs.physical:PhysicalEnv")
 if importlib.util.find_spec("robosuite") is not None:
     _register(
         "cdl/Manipulation-v0",
@@ -44,4 +48,4 @@ def __getattr__(name: str) -> object:
     raise AttributeError(f"module 'cdl.envs' has no attribute {name!r}")
 
 
-__all__ = ["ChemicalEnv", "RustVectorEnv", "SingleEnv"]
+__all__ = ["ChemicalEnv", "PhysicalEnv", "RustVectorEnv", "SingleEnv"]
