@@ -25,6 +25,10 @@ def register(cls: type[DynamicsModel]) -> type[DynamicsModel]:
 
 # Built-in methods register themselves on import (baselines: add their module here).
 from cdl.models import cdl as _cdl  # noqa: E402
+from cdl.models import gnn as _gnn  # noqa: E402, F401
+from cdl.models import mlp as _mlp  # noqa: E402, F401
+from cdl.models import modular as _modular  # noqa: E402, F401
+from cdl.models import reg as _reg  # noqa: E402, F401
 
 CDL = _cdl.CDL
 CDLConfig = _cdl.CDLConfig
