@@ -263,6 +263,25 @@ def test_grasp_then_lift_raises_mov_in_most_trials(scene: TableTopScene) -> None
     assert lifted >= 0.8 * trials
 
 
+def test_fast_substeps_are_bit_identical_to_robosuite_step() -> None:
+    slow, fast = TableTopScene(fast=False), TableTopScene(fast=True)
+    for s in (slow, fast):
+        fresh(s, 42)
+    rng = np.random.default_rng(1)
+    script = [Grasp(obj=0), Lift(np.array([0.0, 0.0, 0.15])), Atomic(rng.uniform(-1, 1, 4))]
+    steps = 0
+    for skill in script:
+        while (a := skill.act(slow.state())) is not None:
+            slow.step_atomic(a.astype(np.float64))
+            fast.step_atomic(a.astype(np.float64))
+            steps += 1
+            np.testing.assert_array_equal(slow.sim.data.qpos, fast.sim.data.qpos)
+            np.testing.assert_array_equal(slow.sim.data.qvel, fast.sim.data.qvel)
+    assert steps > 20 and slow.state()[7] > 0.1  # contacts happened: mov was lifted
+    slow.close()
+    fast.close()
+
+
 def test_reach_open_and_atomic_skills(scene: TableTopScene) -> None:
     reached = 0
     rng = np.random.default_rng(0)

@@ -5,7 +5,9 @@
 
    * plain robosuite ``Lift`` with the same robot, gripper and controller (UR5e, Rethink gripper,
      OSC_POSITION, 10 Hz, no renderer, no cameras): the baseline;
-   * :class:`~cdl.envs.manipulation.scene.TableTopScene` (``step_atomic`` + ``state``);
+   * :class:`~cdl.envs.manipulation.scene.TableTopScene` (``step_atomic`` + ``state``) through
+     robosuite's own ``step`` (``fast=False``) and through the lean sub-step path (default,
+     bit-identical trajectories);
    * :class:`~cdl.envs.manipulation.ManipulationEnv` (``num_envs=1``, the gymnasium layer).
 
    All run the same uniformly random actions; resets are not timed.
@@ -58,18 +60,23 @@ def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
     actions = rng.uniform(-1.0, 1.0, size=(steps, 4))
     lift = make_lift()
     lift.reset()  # type: ignore[attr-defined]
-    scene = TableTopScene(seed=seed)
-    scene.reset()
+    scenes = {fast: TableTopScene(seed=seed, fast=fast) for fast in (False, True)}
+    for scene in scenes.values():
+        scene.reset()
     env = ManipulationEnv(1, horizon=10**9, seed=seed)
     batch = actions.astype(np.float32)[:, None, :]
 
-    def scene_step(a: np.ndarray) -> None:
-        scene.step_atomic(a)
-        scene.state()
+    def stepper(scene: TableTopScene) -> object:
+        def step(a: np.ndarray) -> None:
+            scene.step_atomic(a)
+            scene.state()
+
+        return step
 
     candidates = {
         "robosuite Lift": lift.step,  # type: ignore[attr-defined]
-        "TableTopScene": scene_step,
+        "scene, robosuite step": stepper(scenes[False]),
+        "scene, fast": stepper(scenes[True]),
         "ManipulationEnv": env.step,
     }
     best = dict.fromkeys(candidates, 0.0)
@@ -97,9 +104,9 @@ def run(args: argparse.Namespace) -> None:
     rates = step_rates(steps)
     base = rates["robosuite Lift"]
     print(f"\none env, {steps} random steps per round, best of 3 interleaved rounds")
-    print(f"{'':>18} {'steps/s':>9} {'vs Lift':>8}")
+    print(f"{'':>22} {'steps/s':>9} {'vs Lift':>8}")
     for name, rate in rates.items():
-        print(f"{name:>18} {rate:>9.1f} {rate / base:>7.2f}x")
+        print(f"{name:>22} {rate:>9.1f} {rate / base:>7.2f}x")
     overhead = 1.0 - rates["ManipulationEnv"] / base
     print(f"ManipulationEnv overhead vs plain Lift: {100 * overhead:+.1f}%")
     print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250, end to end)")

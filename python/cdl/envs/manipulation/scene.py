@@ -40,6 +40,7 @@ from robosuite.environments.manipulation.manipulation_env import (
 from robosuite.models.arenas import TableArena
 from robosuite.models.objects import BoxObject, CylinderObject
 from robosuite.models.tasks import ManipulationTask
+from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
 logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
 
@@ -110,6 +111,10 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         control_freq: policy steps per second (the paper: 10 Hz).
         min_separation: smallest distance between the reset centres of two cubes (metres).
         seed: seed of the scene's random stream (robot noise, placements, random walks).
+        fast: run the 49 physics sub-steps after the first of every control step through
+            :meth:`_fast_substeps` (the same OSC arithmetic as robosuite, without its Python
+            layers; the trajectories are identical, a test checks it). False uses
+            robosuite's own ``step``.
     """
 
     def __init__(
@@ -119,8 +124,10 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         control_freq: int = 10,
         min_separation: float = 0.1,
         seed: int | None = None,
+        fast: bool = True,
     ) -> None:
         self.min_separation = float(min_separation)
+        self.fast = bool(fast)
         super().__init__(
             robots=robot,
             controller_configs=osc_position_config(robot),
@@ -177,12 +184,20 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         self._gripper_qvel = np.array(robot._ref_gripper_joint_vel_indexes["right"])
         self._arm_qpos = np.array(robot._ref_joint_pos_indexes)
         self._arm_qvel = np.array(robot._ref_joint_vel_indexes)
+        self._arm_qvel_list = list(robot._ref_joint_vel_indexes)
         joint = model.joint_name2id(self.mov.joints[0])
         self._mov_qpos = int(model.jnt_qposadr[joint])
         self._mov_qvel = int(model.jnt_dofadr[joint])
         self._mov_body = model.body_name2id(self.mov.root_body)
         bodies = [model.body_name2id(o.root_body) for o in (self.unm, self.rand, *self.markers)]
         self._mocap = np.array([model._model.body_mocapid[b] for b in bodies])
+        self._mj_model, self._mj_data = model._model, self.sim.data._data
+        self._arm_actuators = np.array(robot._ref_actuators_indexes_dict["right"])
+        self._arm_ctrl_range = model.actuator_ctrlrange[self._arm_actuators].T.copy()
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        self._mass = np.zeros((model.nv, model.nv))
+        self._substeps = round(self.control_timestep / self.model_timestep)
         self._mocap_z = np.array(
             [CUBE_HALF_SIZE, CUBE_HALF_SIZE] + [MARKER_HALF_HEIGHT] * len(self.markers)
         )
@@ -239,7 +254,10 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         target = np.clip(eef + MAX_DISPLACEMENT * command[:3], EEF_LOW, EEF_HIGH)
         command[:3] = np.clip((target - eef) / MAX_DISPLACEMENT, -1.0, 1.0)
         self._random_walks()
-        self.step(command)
+        if self.fast:
+            self._fast_step(command)
+        else:
+            self.step(command)
 
     def set_state(self, state: npt.NDArray[np.floating]) -> None:
         """Put the scene into ``state`` (23 table-frame values) and restart the episode clock.
@@ -260,6 +278,61 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         self.cur_time = 0.0
 
     # --- internals --------------------------------------------------------------------------
+
+    def _fast_step(self, action: npt.NDArray[np.floating]) -> None:
+        """robosuite's ``step`` (lite physics, no observables, no renderer) with a lean path for
+        the sub-steps that are not policy steps.
+
+        At the first sub-step robosuite's own controller sets the OSC goal and the gripper
+        command (and keeps its bookkeeping). At every later sub-step robosuite recomputes only
+        the arm's OSC torques (the gripper command is constant within a control step):
+        :meth:`_osc_torques` repeats that arithmetic, calling robosuite's own
+        ``opspace_matrices`` / ``nullspace_torques`` / ``orientation_error``.
+        """
+        model, data = self._mj_model, self._mj_data
+        self.timestep += 1
+        mujoco.mj_step1(model, data)
+        self._pre_action(action, True)
+        mujoco.mj_step2(model, data)
+        low, high = self._arm_ctrl_range
+        arm = self.robots[0].part_controllers["right"]
+        for _ in range(self._substeps - 1):
+            mujoco.mj_step1(model, data)
+            data.ctrl[self._arm_actuators] = np.clip(self._osc_torques(arm), low, high)
+            mujoco.mj_step2(model, data)
+        self.cur_time += self.control_timestep
+
+    def _osc_torques(self, arm: Any) -> npt.NDArray[np.float64]:
+        model, data = self._mj_model, self._mj_data
+        site, idx = self._eef_site, self._arm_qvel
+        jacp, jacr = self._jacp, self._jacr
+        mujoco.mj_jacSite(model, data, jacp, None, site)
+        mujoco.mj_jacSite(model, data, None, jacr, site)
+        # Same memory layouts as robosuite's controller (C-ordered Jacobians, the mass matrix
+        # block indexed the same way), so that BLAS and numba take the same paths bit for bit.
+        j_pos = np.ascontiguousarray(jacp[:, idx])
+        j_ori = np.ascontiguousarray(jacr[:, idx])
+        j_full = np.vstack([j_pos, j_ori])
+        ref_pos = np.array(data.site_xpos[site])
+        ref_ori = np.array(data.site_xmat[site].reshape([3, 3]))
+        pos_vel = np.dot(jacp, data.qvel)
+        ori_vel = np.dot(jacr, data.qvel)
+        mujoco.mj_fullM(model, self._mass, data.qM)
+        mass = self._mass[self._arm_qvel_list, :][:, self._arm_qvel_list]
+        # The controller's base site is fixed to the world: its velocity is exactly zero.
+        desired_pos = arm.origin_pos + np.dot(arm.origin_ori, arm.goal_pos)
+        ori_error = orientation_error(np.dot(arm.origin_ori, arm.goal_ori), ref_ori)
+        force = np.multiply(desired_pos - ref_pos, arm.kp[0:3]) + np.multiply(
+            -(pos_vel - 0.0), arm.kd[0:3]
+        )
+        torque = np.multiply(ori_error, arm.kp[3:6]) + np.multiply(-(ori_vel - 0.0), arm.kd[3:6])
+        _, lambda_pos, lambda_ori, nullspace = opspace_matrices(mass, j_full, j_pos, j_ori)
+        wrench = np.concatenate([np.dot(lambda_pos, force), np.dot(lambda_ori, torque)])
+        torques = np.dot(j_full.T, wrench) + data.qfrc_bias[idx]
+        q = np.array(data.qpos[self._arm_qpos])
+        qd = np.array(data.qvel[idx])
+        torques += nullspace_torques(mass, nullspace, arm.initial_joint, q, qd)
+        return torques
 
     def _sample_cube_positions(self) -> npt.NDArray[np.float64]:
         while True:
