@@ -18,6 +18,7 @@ pytest.importorskip("robosuite")
 from scipy import stats
 
 from cdl import graph
+from cdl.data.dataset import TransitionDataset
 from cdl.envs.manipulation import (
     Atomic,
     Grasp,
@@ -374,6 +375,9 @@ def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
     same = data["episode"][1:] == data["episode"][:-1]
     np.testing.assert_array_equal(data["next_obs"][:-1][same], data["obs"][1:][same])
     assert (np.abs(data["action"]) <= 1).all()
+    loaded = TransitionDataset.load(out)  # the training pipeline's reader
+    assert loaded.spec == variables() and len(loaded) == 50 and loaded.env == "manipulation"
+    np.testing.assert_array_equal(loaded.next_obs, data["next_obs"])
     first = (out / "chunk-000001.npz").read_bytes()
     (out / "chunk-000001.npz").unlink()
     again = collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, progress=False)
