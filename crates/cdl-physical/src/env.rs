@@ -156,39 +156,55 @@ struct Episode {
     goal_steps: u32,
 }
 
+/// Resets one env: random placement, goal after `goal_steps` random moves; returns success.
+fn reset_env(
+    board: &Board,
+    episode: Episode,
+    cells: &mut [u16],
+    goal: &mut [u16],
+    rng: &mut Pcg64Mcg,
+) -> bool {
+    random_placement(board, rng, cells);
+    let mut scratch = [0u16; crate::rules::MAX_OBJECTS];
+    let scratch = &mut scratch[..cells.len()];
+    scratch.copy_from_slice(cells);
+    for _ in 0..episode.goal_steps {
+        let action = rng.random_range(0..board.num_actions());
+        random_step(board, rng, scratch, action, None);
+    }
+    goal.copy_from_slice(&scratch[..goal.len()]);
+    board.mean_distance(cells, goal) == 0.0
+}
+
+/// Writes one env's observation; returns its reward and success (one pass over the objects).
+#[inline(always)]
+fn observe_env(board: &Board, cells: &[u16], goal: &[u16], obs: &mut [f32]) -> (f64, bool) {
+    let mut total = 0u32;
+    for (k, (&c, xy)) in cells.iter().zip(obs.chunks_exact_mut(2)).enumerate() {
+        let (x, y) = (cell_x(c), cell_y(c));
+        xy[0] = x as f32;
+        xy[1] = y as f32;
+        if let Some(&g) = goal.get(k) {
+            total += (x.abs_diff(cell_x(g)) + y.abs_diff(cell_y(g))) as u32;
+        }
+    }
+    let distance = total as f64 / goal.len() as f64;
+    (board.max_distance() - distance, total == 0)
+}
+
 impl Block<'_> {
     fn len(&self) -> usize {
         self.steps.len()
     }
 
-    /// Resets env `i` of the block: random placement, goal after `goal_steps` random moves.
+    /// Resets env `i` of the block.
     fn reset(&mut self, board: &Board, episode: Episode, i: usize) {
         let (m, n) = (board.total_objects(), board.num_objects());
         let cells = &mut self.cells[i * m..(i + 1) * m];
-        let rng = &mut self.rngs[i];
-        random_placement(board, rng, cells);
-        let mut scratch = [0u16; crate::rules::MAX_OBJECTS];
-        let scratch = &mut scratch[..m];
-        scratch.copy_from_slice(cells);
-        for _ in 0..episode.goal_steps {
-            let action = rng.random_range(0..board.num_actions());
-            random_step(board, rng, scratch, action, None);
-        }
         let goal = &mut self.goals[i * n..(i + 1) * n];
-        goal.copy_from_slice(&scratch[..n]);
-        self.success[i] = board.mean_distance(cells, goal) == 0.0;
+        self.success[i] = reset_env(board, episode, cells, goal, &mut self.rngs[i]);
         self.steps[i] = 0;
         self.needs_reset[i] = false;
-    }
-
-    /// Writes env `i`'s observation, records its success and returns its reward.
-    fn observe(&mut self, board: &Board, i: usize, obs: &mut [f32]) -> f64 {
-        let (m, n) = (board.total_objects(), board.num_objects());
-        let cells = &self.cells[i * m..(i + 1) * m];
-        write_obs(cells, obs);
-        let distance = board.mean_distance(cells, &self.goals[i * n..(i + 1) * n]);
-        self.success[i] = distance == 0.0;
-        board.max_distance() - distance
     }
 }
 
@@ -211,10 +227,23 @@ pub struct PhysicalEnv {
     random_counts: Vec<MoveCounts>,
 }
 
-fn check_len(argument: &'static str, len: usize, rows: usize, cols: usize) -> Result<(), PhysicalError> {
+fn check_len(
+    argument: &'static str,
+    len: usize,
+    rows: usize,
+    cols: usize,
+) -> Result<(), PhysicalError> {
     if len != rows * cols {
-        let expected = if cols == 1 { format!("({rows},)") } else { format!("({rows}, {cols})") };
-        return Err(PhysicalError::Shape { argument, expected, got: len });
+        let expected = if cols == 1 {
+            format!("({rows},)")
+        } else {
+            format!("({rows}, {cols})")
+        };
+        return Err(PhysicalError::Shape {
+            argument,
+            expected,
+            got: len,
+        });
     }
     Ok(())
 }
@@ -237,23 +266,37 @@ impl PhysicalEnv {
             return config("num_envs", format!("must be >= 1, got {num_envs}"));
         }
         if max_episode_steps < 1 {
-            return config("max_episode_steps", format!("must be >= 1, got {max_episode_steps}"));
+            return config(
+                "max_episode_steps",
+                format!("must be >= 1, got {max_episode_steps}"),
+            );
         }
         let pool = match num_threads {
             None => None,
-            Some(0) => return config("num_threads", "must be >= 1 (or None for the global pool), got 0".into()),
+            Some(0) => {
+                return config(
+                    "num_threads",
+                    "must be >= 1 (or None for the global pool), got 0".into(),
+                );
+            }
             Some(threads) => Some(
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
-                    .map_err(|e| PhysicalError::ThreadPool { threads, message: e.to_string() })?,
+                    .map_err(|e| PhysicalError::ThreadPool {
+                        threads,
+                        message: e.to_string(),
+                    })?,
             ),
         };
         let (m, n) = (board.total_objects(), board.num_objects());
         let seeds: Vec<u64> = (0..num_envs as u64).map(|i| seed.wrapping_add(i)).collect();
         let mut env = PhysicalEnv {
             num_envs,
-            episode: Episode { max_steps: max_episode_steps, goal_steps },
+            episode: Episode {
+                max_steps: max_episode_steps,
+                goal_steps,
+            },
             pool,
             cells: vec![0; num_envs * m],
             goals: vec![0; num_envs * n],
@@ -315,23 +358,31 @@ impl PhysicalEnv {
             .zip(self.rngs.chunks_mut(BLOCK))
             .zip(self.agent_counts.chunks_mut(BLOCK))
             .zip(self.random_counts.chunks_mut(BLOCK))
-            .map(|(((((((cells, goals), steps), needs_reset), success), rngs), agent), random)| Block {
-                cells,
-                goals,
-                steps,
-                needs_reset,
-                success,
-                rngs,
-                agent_counts: agent,
-                random_counts: random,
-            })
+            .map(
+                |(((((((cells, goals), steps), needs_reset), success), rngs), agent), random)| {
+                    Block {
+                        cells,
+                        goals,
+                        steps,
+                        needs_reset,
+                        success,
+                        rngs,
+                        agent_counts: agent,
+                        random_counts: random,
+                    }
+                },
+            )
             .collect();
         (self.pool.as_ref(), blocks)
     }
 
     /// Runs `work` on every item: inline for one item, else in parallel (in the private pool if
     /// there is one).
-    fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(pool: Option<&rayon::ThreadPool>, items: Vec<T>, work: F) {
+    fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(
+        pool: Option<&rayon::ThreadPool>,
+        items: Vec<T>,
+        work: F,
+    ) {
         match pool {
             _ if items.len() == 1 => items.into_iter().for_each(work),
             Some(pool) => pool.install(|| items.into_par_iter().for_each(work)),
@@ -342,7 +393,11 @@ impl PhysicalEnv {
     /// Resets the envs selected by `mask` (all if None), re-seeding env `i`'s dynamics and policy
     /// streams from `seeds[i]` first if given (only the reset envs). Nothing changes when an
     /// argument is invalid.
-    pub fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> Result<(), PhysicalError> {
+    pub fn reset(
+        &mut self,
+        seeds: Option<&[u64]>,
+        mask: Option<&[bool]>,
+    ) -> Result<(), PhysicalError> {
         let b = self.num_envs;
         if let Some(s) = seeds {
             check_len("seeds", s.len(), b, 1)?;
@@ -364,7 +419,11 @@ impl PhysicalEnv {
             }
         };
         let (pool, blocks) = self.blocks();
-        let items: Vec<_> = blocks.into_iter().enumerate().map(|(k, b)| (k * BLOCK, b)).collect();
+        let items: Vec<_> = blocks
+            .into_iter()
+            .enumerate()
+            .map(|(k, b)| (k * BLOCK, b))
+            .collect();
         Self::run_blocks(pool, items, work);
         Ok(())
     }
@@ -386,37 +445,62 @@ impl PhysicalEnv {
         check_len("terminated", out.terminated.len(), b, 1)?;
         check_len("truncated", out.truncated.len(), b, 1)?;
         let num_actions = self.board.num_actions();
-        if let Some(env) = actions.iter().position(|&a| a < 0 || a as usize >= num_actions) {
-            return Err(PhysicalError::Action { env, action: actions[env], num_actions });
+        if let Some(env) = actions
+            .iter()
+            .position(|&a| a < 0 || a as usize >= num_actions)
+        {
+            return Err(PhysicalError::Action {
+                env,
+                action: actions[env],
+                num_actions,
+            });
         }
         let (board, episode) = (self.board.clone(), self.episode);
         let m = board.total_objects();
-        let work = |(mut block, actions, out): (Block<'_>, &[i64], StepOutput<'_>)| {
-            for (i, &action) in actions.iter().enumerate() {
-                let obs = &mut out.obs[i * d..(i + 1) * d];
-                if block.needs_reset[i] {
-                    block.reset(&board, episode, i);
-                    block.observe(&board, i, obs);
-                    out.reward[i] = 0.0;
-                    out.terminated[i] = false;
-                    out.truncated[i] = false;
+        let n = board.num_objects();
+        let work = |(block, actions, out): (Block<'_>, &[i64], StepOutput<'_>)| {
+            let envs = block
+                .cells
+                .chunks_exact_mut(m)
+                .zip(block.goals.chunks_exact_mut(n))
+                .zip(block.steps.iter_mut().zip(block.needs_reset.iter_mut()))
+                .zip(block.success.iter_mut().zip(block.rngs.iter_mut()))
+                .zip(
+                    block
+                        .agent_counts
+                        .iter_mut()
+                        .zip(block.random_counts.iter_mut()),
+                );
+            let outs = out
+                .obs
+                .chunks_exact_mut(d)
+                .zip(out.reward.iter_mut())
+                .zip(out.terminated.iter_mut().zip(out.truncated.iter_mut()));
+            for ((env, &action), out) in envs.zip(actions).zip(outs) {
+                let ((((cells, goal), (steps, needs_reset)), (success, rng)), (agent, random)) =
+                    env;
+                let ((obs, reward), (terminated, truncated)) = out;
+                *terminated = false;
+                if *needs_reset {
+                    *success = reset_env(&board, episode, cells, goal, rng);
+                    *steps = 0;
+                    *needs_reset = false;
+                    observe_env(&board, cells, goal, obs);
+                    *reward = 0.0;
+                    *truncated = false;
                     continue;
                 }
-                let cells = &mut block.cells[i * m..(i + 1) * m];
-                let outcome = random_step(
+                agent.record(random_step(
                     &board,
-                    &mut block.rngs[i],
+                    rng,
                     cells,
                     action as usize,
-                    Some(&mut block.random_counts[i]),
-                );
-                block.agent_counts[i].record(outcome);
-                block.steps[i] += 1;
-                let truncated = block.steps[i] >= episode.max_steps;
-                out.reward[i] = block.observe(&board, i, obs);
-                out.terminated[i] = false;
-                out.truncated[i] = truncated;
-                block.needs_reset[i] = truncated;
+                    Some(random),
+                ));
+                *steps += 1;
+                (*reward, *success) = observe_env(&board, cells, goal, obs);
+                *truncated = *steps >= episode.max_steps;
+                *needs_reset = *truncated;
             }
         };
         let outputs = actions
@@ -426,10 +510,22 @@ impl PhysicalEnv {
             .zip(out.terminated.chunks_mut(BLOCK))
             .zip(out.truncated.chunks_mut(BLOCK))
             .map(|((((actions, obs), reward), terminated), truncated)| {
-                (actions, StepOutput { obs, reward, terminated, truncated })
+                (
+                    actions,
+                    StepOutput {
+                        obs,
+                        reward,
+                        terminated,
+                        truncated,
+                    },
+                )
             });
         let (pool, blocks) = self.blocks();
-        let items: Vec<_> = blocks.into_iter().zip(outputs).map(|(b, (a, o))| (b, a, o)).collect();
+        let items: Vec<_> = blocks
+            .into_iter()
+            .zip(outputs)
+            .map(|(b, (a, o))| (b, a, o))
+            .collect();
         Self::run_blocks(pool, items, work);
         Ok(())
     }
@@ -441,7 +537,11 @@ impl PhysicalEnv {
         let (m, d) = (self.board.total_objects(), self.board.num_variables());
         check_len("obs", obs.len(), self.num_envs, d)?;
         let mut cells = vec![0u16; self.num_envs * m];
-        for (env, (row, c)) in obs.chunks_exact(d).zip(cells.chunks_exact_mut(m)).enumerate() {
+        for (env, (row, c)) in obs
+            .chunks_exact(d)
+            .zip(cells.chunks_exact_mut(m))
+            .enumerate()
+        {
             self.board.pack_state(env, row, c)?;
         }
         self.cells = cells;
@@ -455,13 +555,19 @@ impl PhysicalEnv {
         let (m, n) = (self.board.total_objects(), self.board.num_objects());
         for (i, s) in self.success.iter_mut().enumerate() {
             let cells = &self.cells[i * m..(i + 1) * m];
-            *s = self.board.mean_distance(cells, &self.goals[i * n..(i + 1) * n]) == 0.0;
+            *s = self
+                .board
+                .mean_distance(cells, &self.goals[i * n..(i + 1) * n])
+                == 0.0;
         }
     }
 
     /// Goal cells of the controllable objects, `[num_envs, 2 * num_objects]` (`x, y` per object).
     pub fn goals(&self) -> Vec<i64> {
-        self.goals.iter().flat_map(|&c| [cell_x(c) as i64, cell_y(c) as i64]).collect()
+        self.goals
+            .iter()
+            .flat_map(|&c| [cell_x(c) as i64, cell_y(c) as i64])
+            .collect()
     }
 
     /// Replaces the goals (`[num_envs, 2 * num_objects]`, distinct cells of every env). The whole
@@ -471,12 +577,25 @@ impl PhysicalEnv {
         check_len("goal", goal.len(), self.num_envs, 2 * n)?;
         let mut goals = vec![0u16; self.num_envs * n];
         let mut row = vec![0f32; 2 * n];
-        for (env, (values, g)) in goal.chunks_exact(2 * n).zip(goals.chunks_exact_mut(n)).enumerate() {
+        for (env, (values, g)) in goal
+            .chunks_exact(2 * n)
+            .zip(goals.chunks_exact_mut(n))
+            .enumerate()
+        {
             for (r, &v) in row.iter_mut().zip(values) {
-                *r = if (0..=crate::rules::MAX_SIDE as i64).contains(&v) { v as f32 } else { -1.0 };
+                *r = if (0..=crate::rules::MAX_SIDE as i64).contains(&v) {
+                    v as f32
+                } else {
+                    -1.0
+                };
             }
             self.board.pack_state(env, &row, g).map_err(|e| match e {
-                PhysicalError::StateValue { env, variable, num_classes, .. } => PhysicalError::GoalValue {
+                PhysicalError::StateValue {
+                    env,
+                    variable,
+                    num_classes,
+                    ..
+                } => PhysicalError::GoalValue {
                     env,
                     index: variable,
                     value: values[variable],
@@ -514,7 +633,12 @@ impl PhysicalEnv {
             .zip(self.policy_rngs.chunks_mut(BLOCK))
             .zip(self.scripts.chunks_mut(BLOCK))
             .zip(out.chunks_mut(BLOCK))
-            .map(|(((cells, rngs), scripts), out)| PolicyBlock { cells, rngs, scripts, out })
+            .map(|(((cells, rngs), scripts), out)| PolicyBlock {
+                cells,
+                rngs,
+                scripts,
+                out,
+            })
             .collect();
         let work = |block: PolicyBlock<'_>| {
             for (i, a) in block.out.iter_mut().enumerate() {
@@ -531,4 +655,3 @@ impl PhysicalEnv {
         Ok(())
     }
 }
-

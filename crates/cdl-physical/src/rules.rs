@@ -254,17 +254,15 @@ impl Board {
         (self.width as f64) + (self.height as f64) - 2.0
     }
 
-    /// The cell next to `cell` in `direction`, or `None` outside the grid.
+    /// The cell next to `cell` in `direction`, or `None` outside the grid. Branch-free: a step
+    /// to `-1` wraps to 255, which is outside every grid (sides are at most 255).
     #[inline(always)]
     pub fn neighbour(&self, cell: u16, direction: u8) -> Option<u16> {
-        let (x, y) = (cell_x(cell), cell_y(cell));
-        match direction {
-            MINUS_X => (x > 0).then(|| cell - 1),
-            PLUS_Y => (y + 1 < self.height).then(|| cell + 256),
-            PLUS_X => (x + 1 < self.width).then(|| cell + 1),
-            MINUS_Y => (y > 0).then(|| cell - 256),
-            _ => Some(cell),
-        }
+        const DX: [u8; NUM_DIRECTIONS] = [0, u8::MAX, 0, 1, 0];
+        const DY: [u8; NUM_DIRECTIONS] = [0, 0, 1, 0, u8::MAX];
+        let x = cell_x(cell).wrapping_add(DX[direction as usize]);
+        let y = cell_y(cell).wrapping_add(DY[direction as usize]);
+        (x < self.width && y < self.height).then_some(pack(x, y))
     }
 
     /// Attempts to move object `k` one cell in `direction` (the atomic rule of the module docs).

@@ -32,7 +32,15 @@ impl Buffers {
 }
 
 fn make(b: usize, random: usize, seed: u64, threads: Option<usize>) -> PhysicalEnv {
-    PhysicalEnv::new(Board::new(5, 5, 5, random, None).unwrap(), b, 100, 30, seed, threads).unwrap()
+    PhysicalEnv::new(
+        Board::new(5, 5, 5, random, None).unwrap(),
+        b,
+        100,
+        30,
+        seed,
+        threads,
+    )
+    .unwrap()
 }
 
 fn env(b: usize, random: usize) -> PhysicalEnv {
@@ -66,10 +74,19 @@ fn results_do_not_depend_on_threads_or_batch_size() {
     let single = trajectory(&mut make(1, 1, 3 + 5, None), 250);
     let d = 12;
     for t in 0..=250 {
-        assert_eq!(&small.0[t * 7 * d..(t + 1) * 7 * d], &one.0[t * 600 * d..t * 600 * d + 7 * d]);
-        assert_eq!(&single.0[t * d..(t + 1) * d], &small.0[(t * 7 + 5) * d..(t * 7 + 6) * d]);
+        assert_eq!(
+            &small.0[t * 7 * d..(t + 1) * 7 * d],
+            &one.0[t * 600 * d..t * 600 * d + 7 * d]
+        );
+        assert_eq!(
+            &single.0[t * d..(t + 1) * d],
+            &small.0[(t * 7 + 5) * d..(t * 7 + 6) * d]
+        );
     }
-    assert_ne!(trajectory(&mut make(7, 1, 4, None), 5).0, trajectory(&mut make(7, 1, 3, None), 5).0);
+    assert_ne!(
+        trajectory(&mut make(7, 1, 4, None), 5).0,
+        trajectory(&mut make(7, 1, 3, None), 5).0
+    );
 }
 
 #[test]
@@ -78,7 +95,11 @@ fn reset_reseeds_and_masks() {
     let mut buf = Buffers::new(&e);
     let first = trajectory(&mut e, 30);
     e.reset(Some(&[0, 1, 2, 3]), None).unwrap();
-    assert_eq!(trajectory(&mut e, 30), first, "reseeding with seed + i repeats the run");
+    assert_eq!(
+        trajectory(&mut e, 30),
+        first,
+        "reseeding with seed + i repeats the run"
+    );
     e.observe(&mut buf.obs).unwrap();
     let before = buf.obs.clone();
     e.reset(None, Some(&[false, true, false, false])).unwrap();
@@ -86,7 +107,13 @@ fn reset_reseeds_and_masks() {
     assert_eq!(buf.obs[..12], before[..12]);
     assert_ne!(buf.obs[12..24], before[12..24]);
     assert_eq!(buf.obs[24..], before[24..]);
-    assert!(matches!(e.reset(Some(&[1]), None), Err(PhysicalError::Shape { argument: "seeds", .. })));
+    assert!(matches!(
+        e.reset(Some(&[1]), None),
+        Err(PhysicalError::Shape {
+            argument: "seeds",
+            ..
+        })
+    ));
 }
 
 #[test]
@@ -110,7 +137,8 @@ fn next_step_autoreset() {
 
 #[test]
 fn reward_and_success_follow_the_goal() {
-    let mut e = PhysicalEnv::new(Board::new(5, 5, 2, 0, None).unwrap(), 1, 100, 30, 1, None).unwrap();
+    let mut e =
+        PhysicalEnv::new(Board::new(5, 5, 2, 0, None).unwrap(), 1, 100, 30, 1, None).unwrap();
     let mut buf = Buffers::new(&e);
     e.set_goals(&[0, 0, 4, 4]).unwrap();
     e.set_state(&[0.0, 1.0, 2.0, 4.0]).unwrap();
@@ -183,12 +211,24 @@ fn invalid_arguments_change_nothing() {
         ),
         "{err}"
     );
-    let err = e.set_goals(&[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 0, 0, 1, 1, 2, 2, 3, 3, 4, 5]).unwrap_err();
+    let err = e
+        .set_goals(&[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 0, 0, 1, 1, 2, 2, 3, 3, 4, 5])
+        .unwrap_err();
     assert!(err.to_string().contains("goal[1, 9] = 5"), "{err}");
     assert_eq!(e.cells(), cells);
     assert_eq!(e.elapsed_steps(), steps);
     assert!(PhysicalEnv::new(Board::new(5, 5, 5, 0, None).unwrap(), 0, 100, 30, 0, None).is_err());
-    assert!(PhysicalEnv::new(Board::new(5, 5, 5, 0, None).unwrap(), 1, 100, 30, 0, Some(0)).is_err());
+    assert!(
+        PhysicalEnv::new(
+            Board::new(5, 5, 5, 0, None).unwrap(),
+            1,
+            100,
+            30,
+            0,
+            Some(0)
+        )
+        .is_err()
+    );
 }
 
 /// Counts of 100K transitions of `policy` on the default board.

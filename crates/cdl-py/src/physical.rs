@@ -65,10 +65,23 @@ impl PhysicalCore {
         goal_steps: u32,
         num_threads: Option<usize>,
     ) -> PyResult<Self> {
-        let board = Board::new(width, height, num_objects, num_random_objects, weights.as_deref())
-            .map_err(CoreError::from)?;
-        let env = PhysicalEnv::new(board, num_envs, episode_length, goal_steps, seed, num_threads)
-            .map_err(CoreError::from)?;
+        let board = Board::new(
+            width,
+            height,
+            num_objects,
+            num_random_objects,
+            weights.as_deref(),
+        )
+        .map_err(CoreError::from)?;
+        let env = PhysicalEnv::new(
+            board,
+            num_envs,
+            episode_length,
+            goal_steps,
+            seed,
+            num_threads,
+        )
+        .map_err(CoreError::from)?;
         Ok(PhysicalCore { env })
     }
 
@@ -100,7 +113,12 @@ impl PhysicalCore {
     /// Weight ranks of all objects (controllable, then random; higher is heavier).
     #[getter]
     fn weights(&self) -> Vec<usize> {
-        self.env.board().weights().iter().map(|&w| w as usize).collect()
+        self.env
+            .board()
+            .weights()
+            .iter()
+            .map(|&w| w as usize)
+            .collect()
     }
 
     #[getter]
@@ -123,8 +141,14 @@ impl PhysicalCore {
         seeds: Option<PyReadonlyArray1<'_, u64>>,
         mask: Option<PyReadonlyArray1<'_, bool>>,
     ) -> PyResult<()> {
-        let seeds = seeds.as_ref().map(|s| slice("seeds", s.as_slice())).transpose()?;
-        let mask = mask.as_ref().map(|m| slice("mask", m.as_slice())).transpose()?;
+        let seeds = seeds
+            .as_ref()
+            .map(|s| slice("seeds", s.as_slice()))
+            .transpose()?;
+        let mask = mask
+            .as_ref()
+            .map(|m| slice("mask", m.as_slice()))
+            .transpose()?;
         let obs = slice_mut("obs", obs.as_slice_mut())?;
         let env = &mut self.env;
         py.detach(|| -> Result<(), CoreError> {
@@ -170,8 +194,12 @@ impl PhysicalCore {
     fn observe<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
         let (b, d) = (self.env.num_envs(), self.env.board().num_variables());
         let mut obs = vec![0.0; b * d];
-        self.env.observe(&mut obs).expect("buffer has the right size");
-        Array2::from_shape_vec((b, d), obs).expect("b * d entries").into_pyarray(py)
+        self.env
+            .observe(&mut obs)
+            .expect("buffer has the right size");
+        Array2::from_shape_vec((b, d), obs)
+            .expect("b * d entries")
+            .into_pyarray(py)
     }
 
     /// Writes whether each env's controllable objects are all on their goal cells into `out`.
@@ -277,8 +305,14 @@ fn physical_ground_truth<'py>(
     prune: bool,
     cache_dir: Option<PathBuf>,
 ) -> PyResult<(Bound<'py, PyArray2<bool>>, bool, u64)> {
-    let board = Board::new(width, height, num_objects, num_random_objects, weights.as_deref())
-        .map_err(CoreError::from)?;
+    let board = Board::new(
+        width,
+        height,
+        num_objects,
+        num_random_objects,
+        weights.as_deref(),
+    )
+    .map_err(CoreError::from)?;
     let method = match method {
         "auto" => TruthMethod::Auto,
         "exact" => TruthMethod::Exact,
@@ -305,7 +339,10 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PhysicalCore>()?;
     m.add_function(wrap_pyfunction!(physical_ground_truth, m)?)?;
     let names = Outcome::ALL.iter().map(|o| o.name());
-    m.add("PHYSICAL_OUTCOMES", pyo3::types::PyTuple::new(m.py(), names)?)?;
+    m.add(
+        "PHYSICAL_OUTCOMES",
+        pyo3::types::PyTuple::new(m.py(), names)?,
+    )?;
     m.add("PHYSICAL_EXACT_LIMIT", truth::EXACT_LIMIT)?;
     m.add("PHYSICAL_DEFAULT_SAMPLES", truth::DEFAULT_SAMPLES)?;
     Ok(())

@@ -289,6 +289,15 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
         return arr
 
 
+def _single_info(info: dict[str, Any]) -> dict[str, Any]:
+    """Env 0's entries of a vector env's info (gymnasium's ``_key`` masks dropped)."""
+    return {
+        k: v[0].item() if hasattr(v[0], "item") else v[0]
+        for k, v in info.items()
+        if not k.startswith("_")
+    }
+
+
 class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
     """A single gymnasium ``Env`` over a ``num_envs=1`` :class:`RustVectorEnv`.
 
@@ -325,8 +334,8 @@ class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
-        obs, _ = self.vector_env.reset(seed=seed, options=options)
-        return obs[0].copy(), {}
+        obs, info = self.vector_env.reset(seed=seed, options=options)
+        return obs[0].copy(), _single_info(info)
 
     def step(
         self, action: Any
@@ -338,5 +347,11 @@ class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
             actions = a.astype(np.int64).reshape(1)
         else:
             actions = np.asarray(action, dtype=np.float32)[None]
-        obs, reward, terminated, truncated, _ = self.vector_env.step(actions)
-        return obs[0].copy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), {}
+        obs, reward, terminated, truncated, info = self.vector_env.step(actions)
+        return (
+            obs[0].copy(),
+            float(reward[0]),
+            bool(terminated[0]),
+            bool(truncated[0]),
+            _single_info(info),
+        )

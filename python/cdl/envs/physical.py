@@ -166,7 +166,9 @@ def ground_truth(
         raise ValueError(f"method must be 'auto', 'exact' or 'sample', got {method!r}")
     if samples is not None and method != "sample":
         raise ValueError("samples is only used with method='sample'")
-    n_samples = _core.PHYSICAL_DEFAULT_SAMPLES if samples is None else _int_arg("samples", samples, 1)
+    n_samples = (
+        _core.PHYSICAL_DEFAULT_SAMPLES if samples is None else _int_arg("samples", samples, 1)
+    )
     graph, exact, transitions = _core.physical_ground_truth(
         _int_arg("width", width, 2),
         _int_arg("height", height, 2),
