@@ -194,6 +194,8 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         self._mj_model, self._mj_data = model._model, self.sim.data._data
         self._arm_actuators = np.array(robot._ref_actuators_indexes_dict["right"])
         self._arm_ctrl_range = model.actuator_ctrlrange[self._arm_actuators].T.copy()
+        self._gripper_actuators = np.array(robot._ref_actuators_indexes_dict["right_gripper"])
+        self._gripper_ctrl_range = model.actuator_ctrlrange[self._gripper_actuators].T.copy()
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
         self._mass = np.zeros((model.nv, model.nv))
@@ -283,19 +285,29 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         """robosuite's ``step`` (lite physics, no observables, no renderer) with a lean path for
         the sub-steps that are not policy steps.
 
-        At the first sub-step robosuite's own controller sets the OSC goal and the gripper
-        command (and keeps its bookkeeping). At every later sub-step robosuite recomputes only
-        the arm's OSC torques (the gripper command is constant within a control step):
+        At the first sub-step robosuite's own controllers set the OSC goal and the gripper
+        command and compute the torques (the robot's history buffers, which only robosuite's
+        observables read, are skipped). At every later sub-step robosuite recomputes only the
+        arm's OSC torques (the gripper command is constant within a control step):
         :meth:`_osc_torques` repeats that arithmetic, calling robosuite's own
         ``opspace_matrices`` / ``nullspace_torques`` / ``orientation_error``.
         """
         model, data = self._mj_model, self._mj_data
+        robot = self.robots[0]
+        composite = robot.composite_controller
+        arm, gripper = (
+            composite.part_controllers["right"],
+            composite.part_controllers["right_gripper"],
+        )
+        low, high = self._arm_ctrl_range
         self.timestep += 1
         mujoco.mj_step1(model, data)
-        self._pre_action(action, True)
+        composite.update_state()
+        composite.set_goal(action)
+        data.ctrl[self._arm_actuators] = np.clip(arm.run_controller(), low, high)
+        grip_low, grip_high = self._gripper_ctrl_range
+        data.ctrl[self._gripper_actuators] = np.clip(gripper.run_controller(), grip_low, grip_high)
         mujoco.mj_step2(model, data)
-        low, high = self._arm_ctrl_range
-        arm = self.robots[0].part_controllers["right"]
         for _ in range(self._substeps - 1):
             mujoco.mj_step1(model, data)
             data.ctrl[self._arm_actuators] = np.clip(self._osc_torques(arm), low, high)
