@@ -104,7 +104,31 @@ class Skill(abc.ABC):
     def _act(self, state: npt.NDArray[np.float64]) -> np.ndarray | None: ...
 
 
-class Reach(Skill):
+class _TargetSkill(Skill):
+    """A skill aimed at a fixed point ``target`` or at the live position of object ``obj``."""
+
+    def __init__(self, target: npt.ArrayLike | None, obj: int | None) -> None:
+        super().__init__()
+        if (target is None) == (obj is None):
+            raise ValueError(f"{self.name} needs exactly one of target= and obj=")
+        if obj is not None:
+            object_position(np.zeros(23), obj)
+        self.target = None if target is None else _point(target, "target")
+        self.obj = obj
+
+    def _target(self, state: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return self.target if self.obj is None else object_position(state, self.obj)
+
+
+def _hover(state: npt.NDArray[np.float64], point: np.ndarray, gripper: float) -> np.ndarray | None:
+    """The move towards ``HOVER`` above ``point``, or None once there."""
+    above = np.append(point[:2], min(point[2] + HOVER, EEF_HIGH[2]))
+    if np.linalg.norm(above - state[0:3]) < 2 * TOLERANCE:
+        return None
+    return _move(state, above, gripper)
+
+
+class Reach(_TargetSkill):
     """Move the end-effector to ``target`` (a point, or the live position of object ``obj``)
     holding the gripper command ``gripper``; done within ``TOLERANCE``."""
 
@@ -113,46 +137,38 @@ class Reach(Skill):
     def __init__(
         self, target: npt.ArrayLike | None = None, obj: int | None = None, gripper: float = OPEN
     ) -> None:
-        super().__init__()
-        if (target is None) == (obj is None):
-            raise ValueError("reach needs exactly one of target= and obj=")
-        self.target = None if target is None else _point(target, "target")
-        self.obj = obj
+        super().__init__(target, obj)
         self.gripper = float(gripper)
 
     def _act(self, state: npt.NDArray[np.float64]) -> np.ndarray | None:
-        target = self.target if self.obj is None else object_position(state, self.obj)
+        target = self._target(state)
         if np.linalg.norm(target - state[0:3]) < TOLERANCE:
             return None
         return _move(state, target, self.gripper)
 
 
-class Grasp(Skill):
+class Grasp(_TargetSkill):
     """Open, hover ``HOVER`` above the target (object ``obj``'s live position or a point),
-    descend onto it and close the fingers for ``close_steps`` steps."""
+    descend onto it (until within ``TOLERANCE`` or stalled) and close the fingers for
+    ``close_steps`` steps."""
 
     name = "grasp"
 
     def __init__(
         self, target: npt.ArrayLike | None = None, obj: int | None = None, close_steps: int = 6
     ) -> None:
-        super().__init__()
-        if (target is None) == (obj is None):
-            raise ValueError("grasp needs exactly one of target= and obj=")
-        self.target = None if target is None else _point(target, "target")
-        self.obj = obj
+        super().__init__(target, obj)
         self.close_steps = int(close_steps)
         self.phase = "hover"
         self.closed = 0
         self.last_z = np.inf
 
     def _act(self, state: npt.NDArray[np.float64]) -> np.ndarray | None:
-        target = self.target if self.obj is None else object_position(state, self.obj)
+        target = self._target(state)
         eef = state[0:3]
         if self.phase == "hover":
-            above = np.append(target[:2], min(target[2] + HOVER, EEF_HIGH[2]))
-            if np.linalg.norm(above - eef) >= 2 * TOLERANCE:
-                return _move(state, above, OPEN)
+            if (action := _hover(state, target, OPEN)) is not None:
+                return action
             self.phase = "descend"
         if self.phase == "descend":
             stalled = self.last_z - eef[2] < 1e-3
@@ -204,9 +220,8 @@ class Push(Skill):
             self.end = np.clip(p + self.Delta, POINT_LOW, POINT_HIGH)
         eef = state[0:3]
         if self.phase == "hover":
-            above = np.append(self.start[:2], min(self.start[2] + HOVER, EEF_HIGH[2]))
-            if np.linalg.norm(above - eef) >= 2 * TOLERANCE:
-                return _move(state, above, CLOSED)
+            if (action := _hover(state, self.start, CLOSED)) is not None:
+                return action
             self.phase = "descend"
         if self.phase == "descend":
             if np.linalg.norm(self.start - eef) >= TOLERANCE:
