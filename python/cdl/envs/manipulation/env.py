@@ -110,8 +110,8 @@ class _SceneCore:
         self.scenes = [TableTopScene(robot=robot, horizon=horizon) for _ in range(num_envs)]
         self.horizon = horizon
         self.task = task
-        base = np.random.SeedSequence(seed).entropy if seed is None else seed
-        self.streams = [np.random.default_rng(int(base) + i) for i in range(num_envs)]
+        base = int(np.random.default_rng().integers(2**62)) if seed is None else int(seed)
+        self.streams = [np.random.default_rng(base + i) for i in range(num_envs)]
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.pending_reset = np.zeros(num_envs, dtype=np.bool_)
         self.goal = np.zeros((num_envs, 3))

@@ -112,7 +112,7 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         min_separation: smallest distance between the reset centres of two cubes (metres).
         seed: seed of the scene's random stream (robot noise, placements, random walks).
         fast: run the 49 physics sub-steps after the first of every control step through
-            :meth:`_fast_substeps` (the same OSC arithmetic as robosuite, without its Python
+            :meth:`_fast_step` (the same OSC arithmetic as robosuite, without its Python
             layers; the trajectories are identical, a test checks it). False uses
             robosuite's own ``step``.
     """

@@ -62,7 +62,7 @@ PUSH_OFFSET = np.array([0.1, 0.1, 0.04])
 [0, PUSH_OFFSET[2]]`` around the object."""
 
 
-def object_position(state: npt.NDArray[np.floating], obj: int) -> npt.NDArray[np.floating]:
+def object_position(state: npt.NDArray[np.floating], obj: int) -> npt.NDArray[np.float64]:
     """Position (table frame) of object ``obj`` (an index into :data:`OBJECTS`)."""
     if not 0 <= obj < len(OBJECTS):
         raise ValueError(f"obj must be an index into {OBJECTS}, got {obj}")
@@ -117,7 +117,10 @@ class _TargetSkill(Skill):
         self.obj = obj
 
     def _target(self, state: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        return self.target if self.obj is None else object_position(state, self.obj)
+        if self.obj is not None:
+            return object_position(state, self.obj)
+        assert self.target is not None
+        return self.target
 
 
 def _hover(state: npt.NDArray[np.float64], point: np.ndarray, gripper: float) -> np.ndarray | None:
