@@ -167,6 +167,8 @@ def _prepare(out: Path, settings: CollectSettings) -> None:
     from cdl.envs.manipulation.env import variables
 
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".chunk-*.npz.tmp-*"):  # chunks in flight when a run was killed
+        stale.unlink()
     meta = out / "collect.json"
     wanted = asdict(settings)
     if meta.exists():
