@@ -60,7 +60,7 @@ def test_variables_spaces_and_shapes() -> None:
     obs, info = env.reset(seed=0)
     assert obs.dtype == np.float32 and obs.shape == (3, 12) and info == {}
     assert env.observation_space.contains(obs)
-    obs, reward, terminated, truncated, _ = env.step(np.array([0, 7, 19]))
+    obs, reward, terminated, _, _ = env.step(np.array([0, 7, 19]))
     assert obs.shape == (3, 12) and reward.shape == (3,) and terminated.dtype == np.bool_
     assert env.observation_space.contains(obs)
     # Action k * C + c sets object k to color c.
@@ -163,10 +163,7 @@ def test_next_colors_match_exact_cpt_probabilities() -> None:
             # Objects 1 and 2 are resampled: p(c1, c2) = p1(c1 | c0') p2(c2 | c0', c1).
             p1 = cpt_probs(params, 1, new)
             joint = np.array(
-                [
-                    p1[c1] * cpt_probs(params, 2, np.array([new[0], c1, 0]))
-                    for c1 in range(c)
-                ]
+                [p1[c1] * cpt_probs(params, 2, np.array([new[0], c1, 0])) for c1 in range(c)]
             ).ravel()
             observed = np.bincount(nxt[:, 1] * c + nxt[:, 2], minlength=c * c)
         else:
@@ -311,9 +308,7 @@ def test_graph_specifications() -> None:
     np.testing.assert_array_equal(ChemicalEnv(num_objects=n, graph="0->1->2->3->4").dag(), chain)
     np.testing.assert_array_equal(ChemicalEnv(num_objects=n, graph="chain5").dag(), chain)
     np.testing.assert_array_equal(ChemicalEnv(num_objects=n, graph=chain).dag(), chain)
-    np.testing.assert_array_equal(
-        ChemicalEnv(num_objects=n, graph=chain.astype(int)).dag(), chain
-    )
+    np.testing.assert_array_equal(ChemicalEnv(num_objects=n, graph=chain.astype(int)).dag(), chain)
     collider = ChemicalEnv(num_objects=n, graph="{0-3}->4").dag()
     np.testing.assert_array_equal(collider, ChemicalEnv(num_objects=n, graph="collider").dag())
     full = ChemicalEnv(num_objects=n, graph="full").dag()

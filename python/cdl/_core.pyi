@@ -27,6 +27,99 @@ def graph_abstraction(
 def graph_influence(graph: npt.NDArray[np.bool_], steps: int) -> npt.NDArray[np.bool_]:
     """``(steps, d, d + 1)``: which ``s_j(t + k)`` each ``s_i(t)`` / ``a(t)`` can affect."""
 
+# --- cdl-chemical ----------------------------------------------------------------------------
+
+@final
+class ChemicalCore:
+    """``B`` chemical environments in Rust (Python API: ``cdl.envs.ChemicalEnv``)."""
+
+    def __new__(
+        cls,
+        num_envs: int,
+        num_objects: int,
+        num_colors: int,
+        graph: str | None,
+        adjacency: npt.NDArray[np.bool_] | None,
+        seed: int,
+        position_std: float,
+        ood_position_std: float | None,
+        episode_length: int,
+        goal_interventions: int,
+        num_threads: int | None,
+    ) -> ChemicalCore: ...
+    @staticmethod
+    def from_params(
+        w1: npt.NDArray[np.float32],
+        b1: npt.NDArray[np.float32],
+        w2: npt.NDArray[np.float32],
+        b2: npt.NDArray[np.float32],
+        dag: npt.NDArray[np.bool_],
+        num_envs: int,
+        seed: int,
+        position_std: float,
+        ood_position_std: float | None,
+        episode_length: int,
+        goal_interventions: int,
+        num_threads: int | None,
+    ) -> ChemicalCore:
+        """Envs from explicit CPT parameters (torch layout) and DAG."""
+    @property
+    def num_envs(self) -> int: ...
+    @property
+    def num_objects(self) -> int: ...
+    @property
+    def num_colors(self) -> int: ...
+    @property
+    def position_std(self) -> float: ...
+    @property
+    def episode_length(self) -> int: ...
+    @property
+    def goal_interventions(self) -> int: ...
+    @property
+    def ood_position_std(self) -> float | None: ...
+    @ood_position_std.setter
+    def ood_position_std(self, std: float | None) -> None: ...
+    def reset(
+        self,
+        obs: npt.NDArray[np.float32],
+        seeds: npt.NDArray[np.uint64] | None,
+        mask: npt.NDArray[np.bool_] | None,
+    ) -> None:
+        """Reset the envs of ``mask`` (all if None), reseeding from ``seeds``; write ``obs``."""
+    def step(
+        self,
+        actions: npt.NDArray[np.int64],
+        obs: npt.NDArray[np.float32],
+        reward: npt.NDArray[np.float64],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+    ) -> None:
+        """One step of every env, written into the buffers (NEXT_STEP autoreset)."""
+    def set_state(self, obs: npt.NDArray[np.float32]) -> None:
+        """Put env ``i`` into state ``obs[i]`` and start a fresh episode there."""
+    def observe(self) -> npt.NDArray[np.float32]:
+        """The current observations ``[B, 3N]``."""
+    def ground_truth_graph(self) -> npt.NDArray[np.bool_]:
+        """The exact one-step graph ``(3N, 3N + 1)``."""
+    def dag(self) -> npt.NDArray[np.bool_]:
+        """The object DAG ``(N, N)``, row = child, column = parent."""
+    def goals(self) -> npt.NDArray[np.int64]:
+        """The goal colors ``[B, N]``."""
+    def set_goals(self, goals: npt.NDArray[np.int64]) -> None:
+        """Replace the goal colors ``[B, N]``."""
+    def elapsed_steps(self) -> npt.NDArray[np.int64]:
+        """Steps taken in the current episode of each env ``[B]``."""
+    def export_params(
+        self,
+    ) -> tuple[
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.bool_],
+    ]:
+        """``(w1, b1, w2, b2, dag)``: CPT parameters in torch layout and the DAG."""
+
 # --- cdl-nn ----------------------------------------------------------------------------------
 
 def max_features_forward(

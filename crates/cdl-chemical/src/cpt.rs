@@ -38,9 +38,18 @@ pub struct Cpt {
     w2: Vec<f32>,
     /// `[N, C]`.
     b2: Vec<f32>,
-    /// `[N, N*C, H]`: `w1` transposed, so that an input column is contiguous.
+    /// `H` rounded up to a multiple of [`LANES`]; the padded hidden units have zero weights.
+    hp: usize,
+    /// `[N, N*C, HP]`: `w1` transposed and padded, so that an input column is contiguous.
     w1t: Vec<f32>,
+    /// `[N, HP]`: `b1` padded.
+    b1p: Vec<f32>,
+    /// `[N, C, HP]`: `w2` padded.
+    w2p: Vec<f32>,
 }
+
+/// Width of the blocks the MLP kernels work in (one AVX register, two SSE registers).
+pub const LANES: usize = 8;
 
 impl Cpt {
     /// Random MLPs for `n` objects with `c` colors from `seed` (the default init).
@@ -92,14 +101,22 @@ impl Cpt {
                 )));
             }
         }
-        let mut w1t = vec![0.0; w1.len()];
+        let hp = h.div_ceil(LANES) * LANES;
+        let mut w1t = vec![0.0; n * inputs * hp];
+        let mut b1p = vec![0.0; n * hp];
+        let mut w2p = vec![0.0; n * c * hp];
         for j in 0..n {
             let src = &w1[j * h * inputs..(j + 1) * h * inputs];
-            let dst = &mut w1t[j * h * inputs..(j + 1) * h * inputs];
+            let dst = &mut w1t[j * inputs * hp..(j + 1) * inputs * hp];
             for r in 0..h {
                 for col in 0..inputs {
-                    dst[col * h + r] = src[r * inputs + col];
+                    dst[col * hp + r] = src[r * inputs + col];
                 }
+            }
+            b1p[j * hp..j * hp + h].copy_from_slice(&b1[j * h..(j + 1) * h]);
+            for k in 0..c {
+                let row = (j * c + k) * h;
+                w2p[(j * c + k) * hp..(j * c + k) * hp + h].copy_from_slice(&w2[row..row + h]);
             }
         }
         Ok(Cpt {
@@ -110,7 +127,10 @@ impl Cpt {
             b1,
             w2,
             b2,
+            hp,
             w1t,
+            b1p,
+            w2p,
         })
     }
 
@@ -134,34 +154,49 @@ impl Cpt {
         (&self.w1, &self.b1, &self.w2, &self.b2)
     }
 
+    /// Length of the scratch buffer [`Cpt::logits`] and [`Cpt::sample`] need (`LANES * C`).
+    pub fn scratch_len(&self) -> usize {
+        LANES * self.c
+    }
+
     /// Logits of object `j`'s next color into `logits` (`[C]`), using the colors of `parents`.
-    /// `hidden` is scratch of length `4N`.
+    /// `scratch` has [`Cpt::scratch_len`] entries.
+    ///
+    /// The hidden layer is processed in blocks of [`LANES`] units; for up to 16 objects the
+    /// whole hidden layer stays in registers. Both kernels add in the same order, so the results
+    /// are identical.
     #[inline]
     pub fn logits(
         &self,
         j: usize,
         parents: &[usize],
         colors: &[u8],
-        hidden: &mut [f32],
+        scratch: &mut [f32],
         logits: &mut [f32],
     ) {
-        let (h, inputs, c) = (self.h, self.n * self.c, self.c);
-        hidden.copy_from_slice(&self.b1[j * h..(j + 1) * h]);
-        let w1t = &self.w1t[j * inputs * h..(j + 1) * inputs * h];
-        for &p in parents {
-            let col = (p * c + colors[p] as usize) * h;
-            for (x, w) in hidden.iter_mut().zip(&w1t[col..col + h]) {
-                *x += w;
-            }
+        let (hp, c) = (self.hp, self.c);
+        let inputs = self.n * c;
+        let m = Mlp {
+            w1t: &self.w1t[j * inputs * hp..(j + 1) * inputs * hp],
+            b1: &self.b1p[j * hp..(j + 1) * hp],
+            w2: &self.w2p[j * c * hp..(j + 1) * c * hp],
+            b2: &self.b2[j * c..(j + 1) * c],
+            c,
+            hp,
+        };
+        #[cfg(target_arch = "x86_64")]
+        match hp / 4 {
+            2 => return sse::logits::<2>(&m, parents, colors, logits),
+            4 => return sse::logits::<4>(&m, parents, colors, logits),
+            6 => return sse::logits::<6>(&m, parents, colors, logits),
+            8 => return sse::logits::<8>(&m, parents, colors, logits),
+            10 => return sse::logits::<10>(&m, parents, colors, logits),
+            12 => return sse::logits::<12>(&m, parents, colors, logits),
+            14 => return sse::logits::<14>(&m, parents, colors, logits),
+            16 => return sse::logits::<16>(&m, parents, colors, logits),
+            _ => {}
         }
-        for x in hidden.iter_mut() {
-            *x = x.max(0.0);
-        }
-        let w2 = &self.w2[j * c * h..(j + 1) * c * h];
-        let b2 = &self.b2[j * c..(j + 1) * c];
-        for ((out, row), b) in logits.iter_mut().zip(w2.chunks_exact(h)).zip(b2) {
-            *out = b + dot(row, hidden);
-        }
+        m.logits_blocks(parents, colors, scratch, logits)
     }
 
     /// Samples object `j`'s next color by inverting the softmax CDF at `u` in `[0, 1)`.
@@ -171,15 +206,15 @@ impl Cpt {
         j: usize,
         parents: &[usize],
         colors: &[u8],
-        hidden: &mut [f32],
+        scratch: &mut [f32],
         logits: &mut [f32],
         u: f32,
     ) -> u8 {
-        self.logits(j, parents, colors, hidden, logits);
+        self.logits(j, parents, colors, scratch, logits);
         let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut total = 0.0;
         for l in logits.iter_mut() {
-            *l = (*l - max).exp();
+            *l = exp_nonpositive(*l - max);
             total += *l;
         }
         let target = u * total;
@@ -196,9 +231,9 @@ impl Cpt {
 
     /// Probabilities of object `j`'s next color (f64, for tests and exact computations).
     pub fn probs(&self, j: usize, parents: &[usize], colors: &[u8]) -> Vec<f64> {
-        let mut hidden = vec![0.0; self.h];
+        let mut scratch = vec![0.0; self.scratch_len()];
         let mut logits = vec![0.0; self.c];
-        self.logits(j, parents, colors, &mut hidden, &mut logits);
+        self.logits(j, parents, colors, &mut scratch, &mut logits);
         let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
         let exp: Vec<f64> = logits.iter().map(|&l| (l as f64 - max).exp()).collect();
         let total: f64 = exp.iter().sum();
@@ -206,22 +241,135 @@ impl Cpt {
     }
 }
 
-/// Dot product with 8 independent accumulators (vectorises without reassociation flags).
+/// `e^x` for `x <= 0` with a relative error below `3e-7` (a few float32 ulps): `2^n * e^y` with
+/// `n` the nearest integer to `x log2(e)`, `y = x - n ln(2)` (Cody-Waite, two-part `ln 2`) and a
+/// degree-6 Taylor polynomial for `e^y`, `|y| <= ln(2) / 2`. Branch-free and without libm calls,
+/// so it vectorises.
 #[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
+fn exp_nonpositive(x: f32) -> f32 {
+    // Below -87 the result would be subnormal; such a class has no mass at float32 precision.
+    let x = x.max(-87.0);
+    // Round to nearest by the 1.5 * 2^23 trick (valid for |t| < 2^22).
+    const SHIFT: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let y = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + y * (1.0
+            + y * (0.5
+                + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0))))));
+    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+}
+
+/// One object's padded MLP.
+struct Mlp<'a> {
+    w1t: &'a [f32],
+    b1: &'a [f32],
+    w2: &'a [f32],
+    b2: &'a [f32],
+    c: usize,
+    hp: usize,
+}
+
+impl Mlp<'_> {
+    /// Any width: one block of hidden units at a time, the per-class accumulators in `lanes`.
+    fn logits_blocks(
+        &self,
+        parents: &[usize],
+        colors: &[u8],
+        lanes: &mut [f32],
+        logits: &mut [f32],
+    ) {
+        let hp = self.hp;
+        lanes.fill(0.0);
+        for k in 0..hp / LANES {
+            let mut h = [0.0f32; LANES];
+            h.copy_from_slice(&self.b1[k * LANES..(k + 1) * LANES]);
+            for &p in parents {
+                let col = (p * self.c + colors[p] as usize) * hp + k * LANES;
+                for (x, w) in h.iter_mut().zip(&self.w1t[col..col + LANES]) {
+                    *x += w;
+                }
+            }
+            for x in h.iter_mut() {
+                *x = x.max(0.0);
+            }
+            for (cls, acc) in lanes.chunks_exact_mut(LANES).enumerate() {
+                let row = &self.w2[cls * hp + k * LANES..cls * hp + (k + 1) * LANES];
+                for ((a, w), x) in acc.iter_mut().zip(row).zip(&h) {
+                    *a += w * x;
+                }
+            }
+        }
+        for ((out, acc), b) in logits
+            .iter_mut()
+            .zip(lanes.chunks_exact(LANES))
+            .zip(self.b2)
+        {
+            *out = b + reduce(acc);
         }
     }
-    let mut sum = (acc[0] + acc[4]) + (acc[1] + acc[5]) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    for (x, y) in ra.iter().zip(rb) {
-        sum += x * y;
+}
+
+/// The kernel for up to 16 objects on x86-64: the hidden layer as `V` SSE registers (baseline
+/// x86-64, no runtime dispatch). It adds in the same order as [`Mlp::logits_blocks`] (lane `l`
+/// of the 8-lane accumulators is lane `l % 4` of the low or high register), so both kernels give
+/// bitwise identical results.
+#[cfg(target_arch = "x86_64")]
+mod sse {
+    use std::arch::x86_64::{
+        _mm_add_ps, _mm_loadu_ps, _mm_max_ps, _mm_mul_ps, _mm_setzero_ps, _mm_storeu_ps,
+    };
+
+    use super::Mlp;
+
+    #[inline(always)]
+    pub(super) fn logits<const V: usize>(
+        m: &Mlp<'_>,
+        parents: &[usize],
+        colors: &[u8],
+        logits: &mut [f32],
+    ) {
+        let hp = 4 * V;
+        assert!(m.b1.len() == hp && m.w2.len() == m.c * hp && logits.len() == m.c);
+        // SAFETY: SSE is part of the x86-64 baseline; every pointer below reads `hp` floats
+        // from a slice checked to hold them (b1, each w1t column, each w2 row).
+        unsafe {
+            let zero = _mm_setzero_ps();
+            let mut h = [zero; V];
+            for (v, x) in h.iter_mut().enumerate() {
+                *x = _mm_loadu_ps(m.b1.as_ptr().add(4 * v));
+            }
+            for &p in parents {
+                let col = (p * m.c + colors[p] as usize) * hp;
+                let w = m.w1t[col..col + hp].as_ptr();
+                for (v, x) in h.iter_mut().enumerate() {
+                    *x = _mm_add_ps(*x, _mm_loadu_ps(w.add(4 * v)));
+                }
+            }
+            for x in h.iter_mut() {
+                *x = _mm_max_ps(*x, zero);
+            }
+            for ((out, row), b) in logits.iter_mut().zip(m.w2.chunks_exact(hp)).zip(m.b2) {
+                let r = row.as_ptr();
+                let (mut lo, mut hi) = (zero, zero);
+                for k in 0..V / 2 {
+                    lo = _mm_add_ps(lo, _mm_mul_ps(_mm_loadu_ps(r.add(8 * k)), h[2 * k]));
+                    hi = _mm_add_ps(hi, _mm_mul_ps(_mm_loadu_ps(r.add(8 * k + 4)), h[2 * k + 1]));
+                }
+                let mut t = [0.0f32; 4];
+                _mm_storeu_ps(t.as_mut_ptr(), _mm_add_ps(lo, hi));
+                *out = b + ((t[0] + t[1]) + (t[2] + t[3]));
+            }
+        }
     }
-    sum
+}
+
+/// Sum of [`LANES`] partial sums in a fixed order.
+#[inline(always)]
+fn reduce(acc: &[f32]) -> f32 {
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
 }
 
 /// A `rows x cols` matrix (row-major) with orthonormal rows or columns (whichever are fewer),
@@ -293,7 +441,7 @@ mod tests {
         let colors = [2u8, 4, 0];
         let parents = [0, 1];
         let probs = cpt.probs(2, &parents, &colors);
-        let (mut hidden, mut logits) = (vec![0.0; 12], vec![0.0; 5]);
+        let (mut scratch, mut logits) = (vec![0.0; cpt.scratch_len()], vec![0.0; 5]);
         let mut cum = 0.0;
         for (k, p) in probs.iter().enumerate() {
             if *p < 1e-4 {
@@ -301,10 +449,79 @@ mod tests {
                 continue;
             }
             let u = (cum + 0.5 * p) as f32;
-            let s = cpt.sample(2, &parents, &colors, &mut hidden, &mut logits, u);
+            let s = cpt.sample(2, &parents, &colors, &mut scratch, &mut logits, u);
             assert_eq!(s as usize, k);
             cum += p;
         }
+    }
+
+    #[test]
+    fn kernels_agree_bitwise() {
+        // The register kernel (<= 16 objects) and the block kernel give identical logits, and
+        // both match a plain float64 forward pass.
+        for n in [3, 6, 10] {
+            let c = 5;
+            let cpt = Cpt::random(n, c, n as u64);
+            let colors: Vec<u8> = (0..n).map(|i| (i * 7 % c) as u8).collect();
+            let parents: Vec<usize> = (0..n - 1).collect();
+            let inputs = n * c;
+            let m = Mlp {
+                w1t: &cpt.w1t[(n - 1) * inputs * cpt.hp..n * inputs * cpt.hp],
+                b1: &cpt.b1p[(n - 1) * cpt.hp..n * cpt.hp],
+                w2: &cpt.w2p[(n - 1) * c * cpt.hp..n * c * cpt.hp],
+                b2: &cpt.b2[(n - 1) * c..n * c],
+                c,
+                hp: cpt.hp,
+            };
+            let (mut fixed, mut blocks) = (vec![0.0; c], vec![0.0; c]);
+            cpt.logits(
+                n - 1,
+                &parents,
+                &colors,
+                &mut vec![0.0; c * LANES],
+                &mut fixed,
+            );
+            m.logits_blocks(&parents, &colors, &mut vec![0.0; c * LANES], &mut blocks);
+            assert_eq!(fixed, blocks, "n = {n}");
+            let h = 4 * n;
+            let (w1, b1, w2, b2) = cpt.parts();
+            let j = n - 1;
+            let hidden: Vec<f64> = (0..h)
+                .map(|r| {
+                    let pre = b1[j * h + r] as f64
+                        + parents
+                            .iter()
+                            .map(|&p| w1[(j * h + r) * inputs + p * c + colors[p] as usize] as f64)
+                            .sum::<f64>();
+                    pre.max(0.0)
+                })
+                .collect();
+            for k in 0..c {
+                let exact = b2[j * c + k] as f64
+                    + (0..h)
+                        .map(|r| w2[(j * c + k) * h + r] as f64 * hidden[r])
+                        .sum::<f64>();
+                assert!(
+                    (exact - fixed[k] as f64).abs() < 1e-4,
+                    "{exact} vs {}",
+                    fixed[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        for i in 0..200_000 {
+            let x = -(i as f32) * 1e-3 * 0.435;
+            let (fast, exact) = (exp_nonpositive(x) as f64, (x as f64).exp());
+            assert!(
+                ((fast - exact) / exact).abs() < 3e-7,
+                "x = {x}: {fast} vs {exact}"
+            );
+        }
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1000.0) < 1e-37);
     }
 
     #[test]

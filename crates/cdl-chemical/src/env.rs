@@ -132,7 +132,7 @@ impl Model {
                 m,
                 self.dag.parents(m),
                 colors,
-                &mut s.hidden,
+                &mut s.lanes,
                 &mut s.logits,
                 u,
             );
@@ -157,7 +157,7 @@ impl Model {
             } else {
                 let u = rng.random::<f32>();
                 self.cpt
-                    .sample(j, parents, colors, &mut s.hidden, &mut s.logits, u)
+                    .sample(j, parents, colors, &mut s.lanes, &mut s.logits, u)
             };
         }
         goals.copy_from_slice(colors);
@@ -171,7 +171,7 @@ impl Model {
 
 #[derive(Debug, Clone)]
 struct Scratch {
-    hidden: Vec<f32>,
+    lanes: Vec<f32>,
     logits: Vec<f32>,
 }
 
@@ -309,7 +309,7 @@ impl ChemicalEnv {
                     })?,
             ),
         };
-        let (n, h, c) = (model.n(), model.cpt.hidden(), model.c());
+        let (n, lanes, c) = (model.n(), model.cpt.scratch_len(), model.c());
         let chunks = (0..num_envs)
             .step_by(CHUNK)
             .map(|start| {
@@ -324,7 +324,7 @@ impl ChemicalEnv {
                         .map(|e| Pcg64Mcg::seed_from_u64(seed.wrapping_add((start + e) as u64)))
                         .collect(),
                     scratch: Scratch {
-                        hidden: vec![0.0; h],
+                        lanes: vec![0.0; lanes],
                         logits: vec![0.0; c],
                     },
                 }
@@ -370,13 +370,16 @@ impl ChemicalEnv {
         Ok(())
     }
 
-    fn check_len(
-        name: &str,
-        got: usize,
-        expected: usize,
-        shape: String,
-    ) -> Result<(), ChemicalError> {
+    /// Checks that a flat buffer holds `shape` (one or two dimensions); formats only on error.
+    #[inline]
+    fn check_len(name: &str, got: usize, shape: &[usize]) -> Result<(), ChemicalError> {
+        let expected: usize = shape.iter().product();
         if got != expected {
+            let dims: Vec<String> = shape.iter().map(ToString::to_string).collect();
+            let shape = match dims.as_slice() {
+                [one] => format!("({one},)"),
+                _ => format!("({})", dims.join(", ")),
+            };
             return Err(ChemicalError::Shape(format!(
                 "{name} must have shape {shape} ({expected} entries), got {got} entries"
             )));
@@ -400,10 +403,10 @@ impl ChemicalEnv {
     ) -> Result<(), ChemicalError> {
         let b = self.num_envs;
         if let Some(s) = seeds {
-            Self::check_len("seeds", s.len(), b, format!("({b},)"))?;
+            Self::check_len("seeds", s.len(), &[b])?;
         }
         if let Some(m) = mask {
-            Self::check_len("reset_mask", m.len(), b, format!("({b},)"))?;
+            Self::check_len("reset_mask", m.len(), &[b])?;
         }
         let (model, cfg) = (&self.model, &self.cfg);
         let work = |(ci, chunk): (usize, &mut Chunk)| {
@@ -432,7 +435,7 @@ impl ChemicalEnv {
     /// Writes the current observations `[B, 3N]` (per object: color, x, y) into `obs`.
     pub fn observe(&self, obs: &mut [f32]) -> Result<(), ChemicalError> {
         let (b, d, n) = (self.num_envs, self.obs_dim(), self.model.n());
-        Self::check_len("obs", obs.len(), b * d, format!("({b}, {d})"))?;
+        Self::check_len("obs", obs.len(), &[b, d])?;
         for (chunk, o) in self.chunks.iter().zip(obs.chunks_mut(CHUNK * d)) {
             for e in 0..chunk.len() {
                 chunk.write_obs(e, n, &mut o[e * d..(e + 1) * d]);
@@ -453,11 +456,11 @@ impl ChemicalEnv {
         truncated: &mut [bool],
     ) -> Result<(), ChemicalError> {
         let (b, d) = (self.num_envs, self.obs_dim());
-        Self::check_len("actions", actions.len(), b, format!("({b},)"))?;
-        Self::check_len("obs", obs.len(), b * d, format!("({b}, {d})"))?;
-        Self::check_len("reward", reward.len(), b, format!("({b},)"))?;
-        Self::check_len("terminated", terminated.len(), b, format!("({b},)"))?;
-        Self::check_len("truncated", truncated.len(), b, format!("({b},)"))?;
+        Self::check_len("actions", actions.len(), &[b])?;
+        Self::check_len("obs", obs.len(), &[b, d])?;
+        Self::check_len("reward", reward.len(), &[b])?;
+        Self::check_len("terminated", terminated.len(), &[b])?;
+        Self::check_len("truncated", truncated.len(), &[b])?;
         let num_actions = (self.model.n() * self.model.c()) as i64;
         if let Some(env) = actions.iter().position(|&a| !(0..num_actions).contains(&a)) {
             return Err(ChemicalError::Action {
@@ -497,7 +500,7 @@ impl ChemicalEnv {
             self.model.n(),
             self.model.c(),
         );
-        Self::check_len("obs", obs.len(), b * d, format!("({b}, {d})"))?;
+        Self::check_len("obs", obs.len(), &[b, d])?;
         for (i, row) in obs.chunks_exact(d).enumerate() {
             for (j, o) in row.chunks_exact(3).enumerate() {
                 let color = o[0];
@@ -543,7 +546,7 @@ impl ChemicalEnv {
     /// Replaces the goal colors (`[B, N]`, each in `[0, C)`).
     pub fn set_goals(&mut self, goals: &[i64]) -> Result<(), ChemicalError> {
         let (b, n, c) = (self.num_envs, self.model.n(), self.model.c());
-        Self::check_len("goal", goals.len(), b * n, format!("({b}, {n})"))?;
+        Self::check_len("goal", goals.len(), &[b, n])?;
         if let Some(at) = goals.iter().position(|&g| !(0..c as i64).contains(&g)) {
             return Err(ChemicalError::State {
                 env: at / n,

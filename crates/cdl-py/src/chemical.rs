@@ -1,13 +1,16 @@
 //! Bindings for `cdl-chemical`: the batched chemical environment as `ChemicalCore`.
 //!
 //! Buffers are owned by Python and written in place; batches of more than one chunk run with
-//! the GIL released.
+//! the GIL released. `step` is the hot path (a single env steps in about a microsecond), so it
+//! takes its buffers without numpy's dynamic borrow tracking, which would cost more than the
+//! step: it checks flags and that the buffers are disjoint instead.
 
 use cdl_chemical::{CHUNK, ChemicalEnv, Config, Cpt, Dag, Model};
 use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::npyffi::NPY_ARRAY_WRITEABLE;
 use numpy::{
-    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArray3, PyReadwriteArray1, PyReadwriteArray2, PyUntypedArrayMethods,
+    IntoPyArray, PyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1,
+    PyReadonlyArray2, PyReadonlyArray3, PyReadwriteArray2, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -23,6 +26,27 @@ fn contiguous_mut<'a, T>(
     slice: Result<&'a mut [T], numpy::AsSliceError>,
 ) -> PyResult<&'a mut [T]> {
     slice.map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
+}
+
+/// The data of a C-contiguous, writeable (if `write`) array as a byte range, for the overlap
+/// check of [`ChemicalCore::step`].
+fn checked_range<T: numpy::Element, D: numpy::ndarray::Dimension>(
+    name: &str,
+    array: &Bound<'_, PyArray<T, D>>,
+    write: bool,
+) -> PyResult<(usize, usize)> {
+    if !array.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a C-contiguous array"
+        )));
+    }
+    // SAFETY: `as_array_ptr` points to the live array object we hold a reference to.
+    let flags = unsafe { (*array.as_array_ptr()).fields.flags };
+    if write && flags & NPY_ARRAY_WRITEABLE == 0 {
+        return Err(PyValueError::new_err(format!("{name} must be writeable")));
+    }
+    let start = array.data() as usize;
+    Ok((start, start + array.len() * std::mem::size_of::<T>()))
 }
 
 fn to_vec<T: Copy + numpy::Element, D: numpy::ndarray::Dimension>(
@@ -236,17 +260,36 @@ impl ChemicalCore {
     fn step(
         &mut self,
         py: Python<'_>,
-        actions: PyReadonlyArray1<'_, i64>,
-        mut obs: PyReadwriteArray2<'_, f32>,
-        mut reward: PyReadwriteArray1<'_, f64>,
-        mut terminated: PyReadwriteArray1<'_, bool>,
-        mut truncated: PyReadwriteArray1<'_, bool>,
+        actions: &Bound<'_, PyArray1<i64>>,
+        obs: &Bound<'_, PyArray2<f32>>,
+        reward: &Bound<'_, PyArray1<f64>>,
+        terminated: &Bound<'_, PyArray1<bool>>,
+        truncated: &Bound<'_, PyArray1<bool>>,
     ) -> PyResult<()> {
-        let actions = contiguous("actions", actions.as_slice())?;
-        let obs = contiguous_mut("obs", obs.as_slice_mut())?;
-        let reward = contiguous_mut("reward", reward.as_slice_mut())?;
-        let terminated = contiguous_mut("terminated", terminated.as_slice_mut())?;
-        let truncated = contiguous_mut("truncated", truncated.as_slice_mut())?;
+        let ranges = [
+            checked_range("actions", actions, false)?,
+            checked_range("obs", obs, true)?,
+            checked_range("reward", reward, true)?,
+            checked_range("terminated", terminated, true)?,
+            checked_range("truncated", truncated, true)?,
+        ];
+        for (a, &(s1, e1)) in ranges.iter().enumerate() {
+            if ranges[a + 1..].iter().any(|&(s2, e2)| s1 < e2 && s2 < e1) {
+                return Err(PyValueError::new_err("step buffers must not overlap"));
+            }
+        }
+        // SAFETY: each array is C-contiguous (and writeable where written), the five memory
+        // ranges are disjoint, and the arrays live for this call; so the slices neither alias
+        // each other nor outlive their data.
+        let (actions, obs, reward, terminated, truncated) = unsafe {
+            (
+                actions.as_slice().expect("checked contiguous"),
+                obs.as_slice_mut().expect("checked contiguous"),
+                reward.as_slice_mut().expect("checked contiguous"),
+                terminated.as_slice_mut().expect("checked contiguous"),
+                truncated.as_slice_mut().expect("checked contiguous"),
+            )
+        };
         let env = &mut self.env;
         let result = if env.num_envs() <= CHUNK {
             env.step(actions, obs, reward, terminated, truncated)

@@ -27,7 +27,7 @@ index, so that the hot path does no per-element work in Python.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, Protocol
+from typing import Any, Protocol
 
 import gymnasium
 import numpy as np
@@ -115,7 +115,7 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
             env's own buffers, which the next call overwrites (the zero-allocation fast path).
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
+    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares an instance attribute)
         "autoreset_mode": AutoresetMode.NEXT_STEP,
         "render_modes": [],
     }
@@ -167,7 +167,7 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
         Without a seed the envs continue their random streams.
         """
         seeds = self._seeds(seed)
-        if seed is not None:
+        if seeds is not None:
             super().reset(seed=int(seeds[0]))
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
@@ -306,7 +306,7 @@ class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
     ``set_state`` (on a ``[d]`` state) are forwarded.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
     def __init__(self, vector_env: RustVectorEnv, render_mode: str | None = None) -> None:
         if vector_env.num_envs != 1:
@@ -344,7 +344,7 @@ class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
             a = np.asarray(action)
             if a.shape != () or not np.issubdtype(a.dtype, np.integer):
                 raise TypeError(f"action must be an int, got {action!r}")
-            actions = a.astype(np.int64).reshape(1)
+            actions: npt.NDArray[Any] = a.astype(np.int64).reshape(1)
         else:
             actions = np.asarray(action, dtype=np.float32)[None]
         obs, reward, terminated, truncated, info = self.vector_env.step(actions)

@@ -75,6 +75,10 @@ def _std_arg(name: str, value: Any) -> float:
     return value
 
 
+def _optional_std(name: str, value: Any) -> float | None:
+    return None if value is None else _std_arg(name, value)
+
+
 def _threads_arg(num_threads: int | None) -> int | None:
     if num_threads is None:
         return None
@@ -139,7 +143,7 @@ class ChemicalEnv(RustVectorEnv):
                 adjacency,
                 seed,
                 _std_arg("position_std", position_std),
-                None if ood_position_std is None else _std_arg("ood_position_std", ood_position_std),
+                _optional_std("ood_position_std", ood_position_std),
                 _int_arg("episode_length", episode_length, 1),
                 _int_arg("goal_interventions", goal_interventions, 0),
                 _threads_arg(num_threads),
@@ -186,7 +190,7 @@ class ChemicalEnv(RustVectorEnv):
         missing = [k for k in _PARAM_KEYS if k not in params]
         if missing:
             raise ValueError(f"params is missing {missing} (needs {list(_PARAM_KEYS)})")
-        arrays = {}
+        arrays: dict[str, npt.NDArray[Any]] = {}
         for key in _PARAM_KEYS:
             a = np.asarray(params[key])
             want = np.bool_ if key == "dag" else np.float32
@@ -208,7 +212,7 @@ class ChemicalEnv(RustVectorEnv):
             _int_arg("num_envs", num_envs, 1),
             _int_arg("seed", seed, 0),
             _std_arg("position_std", position_std),
-            None if ood_position_std is None else _std_arg("ood_position_std", ood_position_std),
+            _optional_std("ood_position_std", ood_position_std),
             _int_arg("episode_length", episode_length, 1),
             _int_arg("goal_interventions", goal_interventions, 0),
             _threads_arg(num_threads),
@@ -240,7 +244,7 @@ class ChemicalEnv(RustVectorEnv):
 
     @ood_position_std.setter
     def ood_position_std(self, value: float | None) -> None:
-        self._chem.ood_position_std = None if value is None else _std_arg("ood_position_std", value)
+        self._chem.ood_position_std = _optional_std("ood_position_std", value)
 
     @property
     def goal(self) -> npt.NDArray[np.int64]:
