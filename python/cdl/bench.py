@@ -75,6 +75,15 @@ def _bench_manipulation(args: argparse.Namespace) -> None:
 ENV_BENCHES["manipulation"] = _bench_manipulation
 
 
+def _bench_chemical(args: argparse.Namespace) -> None:
+    from cdl.envs.chemical import benchmark
+
+    benchmark(args)
+
+
+ENV_BENCHES["chemical"] = _bench_chemical
+
+
 def _bench_env(args: argparse.Namespace) -> None:
     if not args.rest or args.rest[0] not in ENV_BENCHES:
         raise SystemExit(f"usage: cdl bench env {{{','.join(sorted(ENV_BENCHES))}}}")

@@ -29,6 +29,7 @@ itself; positions have only their diagonal (Assumption A3).
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -40,7 +41,7 @@ from cdl import _core
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.spec import ActionSpec, Variable, VariableSpec
 
-__all__ = ["GRAPH_NAMES", "ChemicalEnv", "chemical_variables", "make_single"]
+__all__ = ["GRAPH_NAMES", "ChemicalEnv", "benchmark", "chemical_variables", "make_single"]
 
 GRAPH_NAMES = ("chain", "collider", "full", "tree", "jungle", "bidiag", "fork", "random")
 """Named DAG families; each works for any ``num_objects`` (``"chain10"`` etc. also accepted)."""
@@ -300,7 +301,60 @@ def make_single(**kwargs: Any) -> SingleEnv:
     return SingleEnv(ChemicalEnv(num_envs=1, **kwargs), render_mode=render_mode)
 
 
-def default_num_threads() -> int:
-    """Threads rayon's global pool uses (``RAYON_NUM_THREADS`` or the CPU count)."""
-    value = os.environ.get("RAYON_NUM_THREADS", "")
-    return int(value) if value.isdigit() and int(value) > 0 else (os.cpu_count() or 1)
+RELEASE_STEPS_PER_SECOND = {"full": 911.0, "chain": 860.0, "collider": 2592.0}
+"""The authors' Python chemical env (10 objects, resets included) on one core of this machine."""
+
+
+def benchmark(args: argparse.Namespace) -> None:
+    """``cdl bench env chemical``: env steps/s with autoreset on full, chain and collider (N = 10,
+    C = 5) for B = 1, 256, 4096 on the ``copy=False`` fast path (uniform random actions drawn
+    outside the timing; best of 5 rounds of ``--steps`` batched steps), the ratio to the authors'
+    release; then the single-env overheads: ``copy=True`` and ``gymnasium.make``."""
+    import gymnasium
+
+    from cdl.bench import best_time
+
+    threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"rayon threads: {threads}; load average before: {load}")
+    print(
+        f"{'graph':>9} {'B':>5} {'steps/round':>12} {'env-steps/s':>14} {'us/call':>9} "
+        f"{'x release':>10}"
+    )
+    rng = np.random.default_rng(0)
+    for graph, reference in RELEASE_STEPS_PER_SECOND.items():
+        for b in (1, 256, 4096):
+            env = ChemicalEnv(num_envs=b, graph=graph, copy=False)
+            rounds = args.steps or max(100, 200_000 // b)
+            actions = list(rng.integers(0, env.variables.action.n, size=(64, b)))
+
+            def run(env: ChemicalEnv = env, actions: list[Any] = actions, rounds: int = rounds):
+                for t in range(rounds):
+                    env.step(actions[t % 64])
+
+            seconds = best_time(run)
+            rate = rounds * b / seconds
+            print(
+                f"{graph:>9} {b:>5} {rounds:>12} {rate:>14,.0f} {1e6 * seconds / rounds:>9.2f} "
+                f"{rate / reference:>9,.0f}x"
+            )
+    release = ", ".join(f"{g} {r:,.0f}" for g, r in RELEASE_STEPS_PER_SECOND.items())
+    print(f"(release: {release} steps/s, its Python env on one core of this machine)")
+    rounds = args.steps or 200_000
+    actions = list(rng.integers(0, 50, size=(64, 1)))
+    copied = ChemicalEnv(num_envs=1, graph="full")
+    single = gymnasium.make("cdl/Chemical-v0", graph="full")
+    single.reset(seed=0)
+    ints = [int(a[0]) for a in actions]
+
+    def run_copy() -> None:
+        for t in range(rounds):
+            copied.step(actions[t % 64])
+
+    def run_single() -> None:
+        for t in range(rounds):
+            single.step(ints[t % 64])
+
+    for name, fn in (("B = 1, copy=True", run_copy), ("gymnasium.make (full)", run_single)):
+        seconds = best_time(fn)
+        print(f"{name:>24}: {1e6 * seconds / rounds:.2f} us/step ({rounds / seconds:,.0f} steps/s)")
