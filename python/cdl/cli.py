@@ -107,8 +107,56 @@ def _run_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="learn a causal dynamics model (CDL or a baseline) on an environment",
+        description="Collect transitions from the environment (chemical: random policy, "
+        "physical: scripted policy), train the dynamics model and report its causal graph, "
+        "state partition and abstraction. Writes DIR/result.json (scores, graph, partition, "
+        "metrics vs the ground truth), DIR/graph.png, TensorBoard logs in DIR/tb and "
+        "checkpoints every few minutes; --resume DIR continues an interrupted run exactly. "
+        "Defaults are the paper's settings (App. C.2).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--env", choices=["chemical", "physical"], default="chemical")
+    p.add_argument("--graph", default="collider", help="chemical DAG: collider, chain, full, ...")
+    p.add_argument("--num-objects", type=int, default=10, help="chemical objects N")
+    p.add_argument("--num-colors", type=int, default=5, help="chemical colors C")
+    p.add_argument("--method", default="cdl", help="cdl, or a baseline: reg, modular, gnn, mlp")
+    p.add_argument("--seed", type=int, default=0, help="seeds the env, data, model and training")
+    p.add_argument("--out", help="run directory (default runs/ENV-GRAPHN-METHOD-seedS)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.add_argument("--steps", type=int, help="training updates (default 500000, the paper's)")
+    p.add_argument("--max-minutes", type=float, help="stop after this much training time")
+    p.add_argument("--num-transitions", type=int, help="default: chemical 100K, physical 2M")
+    p.add_argument("--data", metavar="DIR", help="train on this dataset instead of collecting")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
+    p.add_argument("--horizon", type=int, default=3, help="prediction steps H of the loss")
+    p.add_argument("--threshold", type=float, help="CMI edge threshold (default: the paper's)")
+    p.add_argument("--ema-discount", type=float, help="CMI moving-average discount (0.999)")
+    p.add_argument("--eval-every", type=int, default=10, help="CMI evaluation period (updates)")
+    p.add_argument("--eval-batch", type=int, default=32, help="held-out CMI batch size")
+    p.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (Rust kernels: all)")
+    p.add_argument(
+        "--model-arg", action="append", metavar="KEY=VALUE", help="model config field (JSON)"
+    )
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (JSON)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from cdl.train import main
+
+    return main(args)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_graph,
+    _add_train,
     _add_bench,
     _add_collect,
 ]

@@ -1,0 +1,608 @@
+"""Training a dynamics model on transitions of an environment (``cdl train``).
+
+One :class:`TrainConfig` holds every setting; :func:`train_dynamics` runs the loop below, which
+reads top to bottom:
+
+1. seed torch and numpy from ``config.seed`` (the only place randomness is seeded);
+2. build the env, collect its transitions (chemical: random policy; physical: scripted policy)
+   or load a dataset, and split it into train / held-out data by episode (10% held out);
+3. build the model from the env's variable spec (``METHODS[config.method]``);
+4. per update: sample ``H``-step segments, take an Adam step on ``model.loss``; every
+   ``eval_every`` updates call ``model.on_eval`` on a held-out batch (CDL: the CMI estimate and
+   its moving average); log to TensorBoard and the progress bar (steps/s, losses, graph F1);
+   checkpoint every ``checkpoint_minutes``;
+5. at the end write the final checkpoint, ``result.json`` and ``graph.png``.
+
+Run directory ``DIR`` (``config.out``)::
+
+    DIR/train_config.json      the TrainConfig
+    DIR/env_params.npz         the env's exported parameters (chemical CPTs), to rebuild it
+    DIR/data/                  the transition dataset (cdl.data format)
+    DIR/checkpoints/step-N/    model.safetensors + model.json, state.pt (optimizer, RNG states,
+                               sampler states, step, wall time)
+    DIR/checkpoint             name of the newest complete checkpoint (written last, atomically)
+    DIR/tb/                    TensorBoard logs
+    DIR/result.json, graph.png
+
+A checkpoint holds everything the loop's future depends on, and it is taken between updates, so
+``train_dynamics(config, resume=True)`` continues exactly where the checkpoint left off: an
+interrupted and resumed run ends with the same weights and graph as an uninterrupted run with
+the same seed and thread count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from cdl.data import (
+    DEFAULT_POLICY,
+    DEFAULT_TRANSITIONS,
+    SegmentSampler,
+    TransitionDataset,
+    collect,
+    make_env,
+)
+from cdl.models import METHODS, DynamicsModel
+from cdl.models.base import check_config_fields
+
+__all__ = ["TrainConfig", "TrainResult", "load_run", "train", "train_dynamics"]
+
+Callback = Callable[[int, DynamicsModel, dict[str, float]], None]
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Every setting of a training run (defaults: the paper's chemical collider run)."""
+
+    env: str = "chemical"
+    """``"chemical"`` or ``"physical"``."""
+    graph: str = "collider"
+    """Chemical object DAG: ``collider``, ``chain``, ``full``, ... (chemical only)."""
+    num_objects: int = 10
+    """Chemical objects N (chemical only)."""
+    num_colors: int = 5
+    """Chemical colors C (chemical only)."""
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Further keyword arguments of the env constructor."""
+    method: str = "cdl"
+    """Model: a key of :data:`cdl.models.METHODS`."""
+    model: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Overrides of the method's ``Config`` fields (defaults: ``Config.for_env``)."""
+    seed: int = 0
+    out: str | None = None
+    """Run directory; ``None`` trains in memory without files."""
+    num_transitions: int | None = None
+    """Transitions to collect (default: the paper's, chemical 100K, physical 2M)."""
+    collect_envs: int = 64
+    """Envs stepped together during collection."""
+    data: str | None = None
+    """Train on this dataset directory instead of collecting."""
+    heldout_fraction: float = 0.1
+    horizon: int = 3
+    """Prediction steps H of the multi-step loss."""
+    batch_size: int = 32
+    lr: float = 3e-4
+    steps: int = 500_000
+    """Number of updates."""
+    max_minutes: float | None = None
+    """Stop after this much training wall time (the run then is not reproducible to the step)."""
+    eval_every: int = 10
+    """Call ``model.on_eval`` (CDL: CMI) every this many updates."""
+    eval_batch: int = 32
+    log_every: int = 100
+    checkpoint_minutes: float = 5.0
+    checkpoint_every: int | None = None
+    """Also checkpoint every this many updates."""
+    num_threads: int = 1
+    """torch intra-op threads. The heavy part of CDL (the fused feature kernel) runs on the Rust
+    thread pool (``RAYON_NUM_THREADS``, default all cores); on a 2-core machine one torch thread
+    for the remaining small tensor ops is fastest, as OpenMP threads otherwise contend with it."""
+    progress: bool = True
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first invalid field."""
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {sorted(METHODS)}, got {self.method!r}")
+        if self.env not in DEFAULT_TRANSITIONS:
+            raise ValueError(f"env must be one of {sorted(DEFAULT_TRANSITIONS)}, got {self.env!r}")
+        positive = ("horizon", "batch_size", "steps", "eval_every", "eval_batch", "log_every")
+        for name in (*positive, "collect_envs", "num_threads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_transitions is not None and self.num_transitions < 2:
+            raise ValueError(f"num_transitions must be >= 2, got {self.num_transitions}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0 < self.heldout_fraction < 1:
+            raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
+        if self.max_minutes is not None and self.max_minutes <= 0:
+            raise ValueError(f"max_minutes must be > 0, got {self.max_minutes}")
+        if self.checkpoint_minutes <= 0:
+            raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        self.model_config()  # unknown or invalid model fields
+
+    def env_arguments(self) -> dict[str, Any]:
+        """Keyword arguments of the env constructor (besides ``num_envs`` and ``seed``)."""
+        base: dict[str, Any] = {}
+        if self.env == "chemical":
+            base = {
+                "num_objects": self.num_objects,
+                "num_colors": self.num_colors,
+                "graph": self.graph,
+            }
+        return {**base, **self.env_kwargs}
+
+    def model_config(self) -> Any:
+        """The method's ``Config``: ``Config.for_env`` with :attr:`model` applied."""
+        cls = METHODS[self.method].Config
+        check_config_fields(cls, self.model)
+        graph = self.graph if self.env == "chemical" else None
+        base = cls.for_env(self.env, graph).to_dict()
+        cfg = cls.from_dict({**base, **self.model})
+        cfg.validate()
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        check_config_fields(cls, data)
+        return cls(**data)
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a run produced (also written to ``result.json``)."""
+
+    model: DynamicsModel
+    summary: dict[str, Any]
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _atomic_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _env_params(env: Any) -> dict[str, npt.NDArray[Any]] | None:
+    export = getattr(env, "export_params", None)
+    return dict(export()) if export is not None else None
+
+
+def _build_env(config: TrainConfig, run_dir: Path | None) -> Any:
+    """The env of the run; rebuilt from ``env_params.npz`` when a run directory has one."""
+    params_path = run_dir / "env_params.npz" if run_dir is not None else None
+    if params_path is not None and params_path.exists():
+        from cdl.envs import ChemicalEnv
+
+        with np.load(params_path) as data:
+            params = {k: data[k] for k in data.files}
+        kwargs = {
+            k: v
+            for k, v in config.env_arguments().items()
+            if k not in ("num_objects", "num_colors", "graph")
+        }
+        return ChemicalEnv.from_params(
+            params, num_envs=config.collect_envs, seed=config.seed, **kwargs
+        )
+    return make_env(config.env, config.collect_envs, config.seed, **config.env_arguments())
+
+
+def _graph_metrics(model: DynamicsModel, truth: npt.NDArray[np.bool_] | None) -> dict[str, float]:
+    from cdl.eval.metrics import graph_metrics
+
+    graph = model.causal_graph()
+    if graph is None or truth is None or graph.shape != truth.shape:
+        return {}
+    m = graph_metrics(graph, truth)
+    return {k: float(m[k]) for k in ("accuracy", "precision", "recall", "f1")}
+
+
+def _checkpoint_dir(run_dir: Path) -> Path | None:
+    pointer = run_dir / "checkpoint"
+    if not pointer.exists():
+        return None
+    path = run_dir / "checkpoints" / pointer.read_text().strip()
+    return path if path.exists() else None
+
+
+def _save_checkpoint(
+    run_dir: Path,
+    model: DynamicsModel,
+    optimizer: torch.optim.Optimizer,
+    samplers: dict[str, SegmentSampler],
+    step: int,
+    wall_time: float,
+) -> None:
+    """Write ``checkpoints/step-N`` completely, then point ``checkpoint`` at it."""
+    name = f"step-{step:09d}"
+    root = run_dir / "checkpoints"
+    tmp = root / (name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    model.save(tmp / "model")
+    state = {
+        "step": step,
+        "wall_time": wall_time,
+        "optimizer": optimizer.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "samplers": {k: s.state for k, s in samplers.items()},
+    }
+    torch.save(state, tmp / "state.pt")
+    final = root / name
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    pointer = run_dir / "checkpoint"
+    previous = _checkpoint_dir(run_dir)
+    ptmp = run_dir / "checkpoint.tmp"
+    ptmp.write_text(name)
+    os.replace(ptmp, pointer)
+    if previous is not None and previous != final:
+        shutil.rmtree(previous, ignore_errors=True)
+
+
+def load_run(run_dir: str | os.PathLike[str]) -> DynamicsModel:
+    """The model of a run directory's newest checkpoint."""
+    path = _checkpoint_dir(Path(run_dir))
+    if path is None:
+        raise ValueError(f"{run_dir} has no checkpoint (no 'checkpoint' file)")
+    return DynamicsModel.load(path / "model")
+
+
+def _versions() -> dict[str, str]:
+    import cdl
+
+    return {
+        "cdl": cdl.__version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+# ---------------------------------------------------------------------------------- the loop
+def train(
+    config: TrainConfig, resume: bool = False, callback: Callback | None = None
+) -> TrainResult:
+    """Train as described in the module docstring and return the model and the summary.
+
+    With ``resume=True``, ``config.out`` must hold a run; its newest checkpoint is continued
+    (``config.steps`` / ``max_minutes`` may differ from the original run; other settings must
+    match the stored ones). ``callback(step, model, info)`` runs after every update.
+    """
+    config.validate()
+    run_dir = Path(config.out) if config.out is not None else None
+    if resume:
+        if run_dir is None:
+            raise ValueError("resume=True needs config.out, the run directory")
+        stored_path = run_dir / "train_config.json"
+        if not stored_path.exists():
+            raise ValueError(f"{run_dir} is not a training run: {stored_path} does not exist")
+        stored = TrainConfig.from_dict(json.loads(stored_path.read_text()))
+        ignore = (
+            "steps",
+            "max_minutes",
+            "progress",
+            "out",
+            "checkpoint_minutes",
+            "checkpoint_every",
+        )
+        diff = [
+            f.name
+            for f in dataclasses.fields(TrainConfig)
+            if f.name not in ignore and getattr(stored, f.name) != getattr(config, f.name)
+        ]
+        if diff:
+            raise ValueError(f"config differs from the stored run {run_dir} in {diff}")
+
+    # 1. Seeding: the one place.
+    torch.set_num_threads(config.num_threads)
+    torch.manual_seed(config.seed)
+
+    # 2. Environment and data.
+    env = _build_env(config, run_dir)
+    truth = env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
+    data_dir = Path(config.data) if config.data else (run_dir / "data" if run_dir else None)
+    if data_dir is not None and (data_dir / "spec.json").exists():
+        dataset = TransitionDataset.load(data_dir)
+    elif config.data:
+        raise ValueError(f"data={config.data!r} is not a transition dataset directory")
+    else:
+        if run_dir is not None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            params = _env_params(env)
+            if params is not None:
+                np.savez(run_dir / "env_params.npz", **params)
+        count = config.num_transitions or DEFAULT_TRANSITIONS[config.env]
+        dataset = collect(
+            env,
+            count,
+            policy=DEFAULT_POLICY[config.env],
+            seed=config.seed,
+            out_dir=data_dir,
+            env_name=config.env,
+            env_kwargs=config.env_arguments(),
+        )
+    if dataset.spec != env.variables:
+        raise ValueError(
+            f"the dataset's variables ({len(dataset.spec)}) do not match the env "
+            f"{config.env!r} ({len(env.variables)}): wrong data directory or env settings"
+        )
+    train_data, heldout = dataset.split(config.heldout_fraction, seed=config.seed)
+    samplers = {
+        "train": SegmentSampler(train_data, config.horizon, seed=config.seed + 1),
+        "heldout": SegmentSampler(heldout, 1, seed=config.seed + 2),
+    }
+
+    # 3. Model and optimizer.
+    model = METHODS[config.method](env.variables, config.model_config())
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start, wall_time = 0, 0.0
+    if resume:
+        assert run_dir is not None
+        path = _checkpoint_dir(run_dir)
+        if path is None:
+            raise ValueError(f"{run_dir} has no checkpoint to resume from")
+        loaded = DynamicsModel.load(path / "model")
+        if loaded.spec != model.spec or type(loaded) is not type(model):
+            raise ValueError(f"checkpoint {path} does not match the env or method of the run")
+        model.load_state_dict(loaded.state_dict())
+        state = torch.load(path / "state.pt", weights_only=False)
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        for key, sampler in samplers.items():
+            sampler.state = state["samplers"][key]
+        start, wall_time = int(state["step"]), float(state["wall_time"])
+    elif run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_json(run_dir / "train_config.json", config.to_dict())
+
+    writer = None
+    if run_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=config.steps, initial=start, disable=not config.progress, unit="upd", smoothing=0.05
+    )
+
+    # 4. The loop.
+    step = start
+    begin = time.perf_counter() - wall_time
+    last_checkpoint = time.perf_counter()
+    metrics: dict[str, float] = {}
+    model.train()
+    while step < config.steps:
+        obs, actions = samplers["train"].sample(config.batch_size)
+        loss, info = model.loss(obs, actions, step)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+
+        if step % config.eval_every == 0:
+            info.update(
+                model.on_eval(*samplers["heldout"].sample_transitions(config.eval_batch), step)
+            )
+        if step % config.log_every == 0 or step == config.steps:
+            info["loss"] = float(loss.detach())
+            metrics = _graph_metrics(model, truth)
+            if writer is not None:
+                for key, value in {**info, **metrics}.items():
+                    writer.add_scalar(f"train/{key}", value, step)
+            shown = {"loss": f"{info['loss']:.3g}"}
+            if "f1" in metrics:
+                shown["f1"] = f"{metrics['f1']:.3f}"
+            bar.set_postfix(shown, refresh=False)
+        bar.update(1)
+        wall_time = time.perf_counter() - begin
+        if run_dir is not None and (
+            time.perf_counter() - last_checkpoint > 60 * config.checkpoint_minutes
+            or (config.checkpoint_every and step % config.checkpoint_every == 0)
+        ):
+            _save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time)
+            last_checkpoint = time.perf_counter()
+        if callback is not None:
+            callback(step, model, info)
+        if config.max_minutes is not None and wall_time > 60 * config.max_minutes:
+            break
+    bar.close()
+    model.eval()
+
+    # 5. Final checkpoint and results.
+    summary = _summary(config, model, truth, step, wall_time, env)
+    if run_dir is not None:
+        _save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time)
+        _atomic_json(run_dir / "result.json", summary)
+        scores = model.graph_scores()
+        if scores is not None and model.threshold is not None:
+            from matplotlib import pyplot as plt
+
+            from cdl.plots import graph_heatmap
+
+            fig = graph_heatmap(
+                scores,
+                truth,
+                threshold=model.threshold,
+                names=list(model.spec.names),
+                title=f"{config.method} on {_env_label(config)} (seed {config.seed})",
+                path=run_dir / "graph.png",
+            )
+            plt.close(fig)
+    if writer is not None:
+        writer.close()
+    return TrainResult(model, summary)
+
+
+def _env_label(config: TrainConfig) -> str:
+    if config.env == "chemical":
+        return f"chemical {config.graph}{config.num_objects}"
+    return config.env
+
+
+def _summary(
+    config: TrainConfig,
+    model: DynamicsModel,
+    truth: npt.NDArray[np.bool_] | None,
+    step: int,
+    wall_time: float,
+    env: Any,
+) -> dict[str, Any]:
+    from cdl import graph as cgraph
+
+    scores = model.graph_scores()
+    learned = model.causal_graph()
+    summary: dict[str, Any] = {
+        "method": config.method,
+        "env": _env_label(config),
+        "seed": config.seed,
+        "steps": step,
+        "wall_time_s": round(wall_time, 3),
+        "threshold": model.threshold,
+        "variables": list(model.spec.names),
+        "scores": scores.tolist() if scores is not None else None,
+        "graph": learned.tolist() if learned is not None else None,
+        "ground_truth": truth.tolist() if truth is not None else None,
+        "config": config.to_dict(),
+        "model_config": model.config.to_dict(),
+        "versions": _versions(),
+    }
+    if learned is not None:
+        summary["partition"] = cgraph.partition(learned).to_dict()
+        summary["abstraction"] = cgraph.abstraction(learned).kept.tolist()
+    if truth is not None:
+        summary["true_partition"] = cgraph.partition(truth).to_dict()
+    summary["metrics"] = _graph_metrics(model, truth)
+    if scores is not None and truth is not None:
+        from cdl.eval.metrics import score_metrics
+
+        sm = score_metrics(scores, truth, model.threshold)
+        summary["score_metrics"] = {k: float(v) for k, v in sm.items()}
+    return summary
+
+
+def train_dynamics(config: TrainConfig, resume: bool = False) -> DynamicsModel:
+    """Train a dynamics model (see :func:`train`) and return it."""
+    return train(config, resume=resume).model
+
+
+# ---------------------------------------------------------------------------------- CLI
+def _key_values(items: list[str] | None, flag: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"{flag} expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.replace("-", "_")] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.replace("-", "_")] = raw
+    return out
+
+
+def config_from_args(args: Any) -> tuple[TrainConfig, bool]:
+    """The :class:`TrainConfig` of parsed ``cdl train`` arguments, and whether to resume."""
+    if args.resume:
+        stored = Path(args.resume) / "train_config.json"
+        if not stored.exists():
+            raise SystemExit(f"--resume {args.resume}: no train_config.json there")
+        config = TrainConfig.from_dict(json.loads(stored.read_text()))
+        config.out = str(args.resume)
+        if args.steps is not None:
+            config.steps = args.steps
+        if args.max_minutes is not None:
+            config.max_minutes = args.max_minutes
+        config.progress = not args.no_progress
+        return config, True
+    model = _key_values(args.model_arg, "--model-arg")
+    for flag, key in (("threshold", "threshold"), ("ema_discount", "ema_discount")):
+        if getattr(args, flag) is not None:
+            model[key] = getattr(args, flag)
+    config = TrainConfig(
+        env=args.env,
+        graph=args.graph,
+        num_objects=args.num_objects,
+        num_colors=args.num_colors,
+        env_kwargs=_key_values(args.env_arg, "--env-arg"),
+        method=args.method,
+        model=model,
+        seed=args.seed,
+        num_transitions=args.num_transitions,
+        data=args.data,
+        horizon=args.horizon,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        eval_every=args.eval_every,
+        eval_batch=args.eval_batch,
+        checkpoint_minutes=args.checkpoint_minutes,
+        num_threads=args.threads,
+        max_minutes=args.max_minutes,
+        progress=not args.no_progress,
+    )
+    if args.steps is not None:
+        config.steps = args.steps
+    label = f"{args.env}-{args.graph}{args.num_objects}" if args.env == "chemical" else args.env
+    config.out = args.out or str(Path("runs") / f"{label}-{args.method}-seed{args.seed}")
+    if (Path(config.out) / "train_config.json").exists():
+        raise SystemExit(
+            f"{config.out} already holds a run: continue it with --resume {config.out}, "
+            "or choose another --out"
+        )
+    return config, False
+
+
+def main(args: Any) -> int:
+    """``cdl train``: train, then print the learned graph, its partition and its metrics."""
+    from cdl.cli import _format_graph
+
+    config, resume = config_from_args(args)
+    try:
+        result = train(config, resume=resume)
+    except ValueError as exc:
+        raise SystemExit(f"cdl train: {exc}") from exc
+    s = result.summary
+    names = s["variables"]
+    print(
+        f"\n{s['env']}, {s['method']}, seed {s['seed']}: {s['steps']} updates in "
+        f"{s['wall_time_s']:.0f} s"
+    )
+    if s["graph"] is not None:
+        from cdl import graph as cgraph
+
+        g = np.array(s["graph"], dtype=bool)
+        print(f"learned causal graph (CMI >= {s['threshold']}; rows = effect, columns = cause):")
+        print(_format_graph(g, names))
+        print(cgraph.partition(g).describe(names))
+        kept = s["abstraction"]
+        print(f"      abstraction: phi(s) = ({', '.join(names[i] for i in kept)})")
+    m = s["metrics"]
+    if m:
+        exact = "exact" if m["accuracy"] == 1.0 else "not exact"
+        print(
+            f"vs ground truth: accuracy {m['accuracy']:.4f}, precision {m['precision']:.3f}, "
+            f"recall {m['recall']:.3f}, F1 {m['f1']:.3f} ({exact}; diagonal excluded)"
+        )
+    if config.out:
+        print(
+            f"results: {config.out}/result.json, {config.out}/graph.png, TensorBoard logs in "
+            f"{config.out}/tb"
+        )
+    return 0
