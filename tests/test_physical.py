@@ -14,6 +14,14 @@ from cdl.envs import PhysicalEnv
 from cdl.envs.physical import OUTCOMES, ground_truth, physical_variables
 
 STAY, MINUS_X, PLUS_Y, PLUS_X, MINUS_Y = range(5)
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    """Keep the on-disk ground-truth cache of these tests out of the user's cache."""
+    monkeypatch.setenv("CDL_CACHE_DIR", str(tmp_path / "cache"))
+
+
 DELTA = {STAY: (0, 0), MINUS_X: (-1, 0), PLUS_Y: (0, 1), PLUS_X: (1, 0), MINUS_Y: (0, -1)}
 
 
@@ -372,27 +380,27 @@ def test_sampled_ground_truth_is_flagged_and_a_subgraph():
     few = ground_truth(4, 4, 3, 1, method="sample", samples=2000, seed=3, cache=False)
     assert not few.exact and few.transitions == 2000
     assert not (few.graph & ~exact.graph).any()
-    env = PhysicalEnv(width=8, height=8, num_objects=6, num_random_objects=1)
+    env = PhysicalEnv(width=6, height=6, num_objects=6)
     with pytest.warns(UserWarning, match="sampling estimate"):
         g = env.ground_truth_graph()
-    assert g.shape == (14, 15)
+    assert g.shape == (12, 13) and g.all()
 
 
-def test_ground_truth_disk_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("CDL_CACHE_DIR", str(tmp_path))
+def test_ground_truth_disk_cache(tmp_path):
+    cache = tmp_path / "cache"  # CDL_CACHE_DIR, see _private_cache
     truth = ground_truth(4, 2, 2, 0, weights=[3.0, 1.0])
-    files = list(tmp_path.iterdir())
+    files = list(cache.iterdir())
     assert len(files) == 1 and files[0].name == "physical-truth-v1-4x2-n2-r0-w1.0.txt"
     lines = files[0].read_text().splitlines()
     assert lines[2] == "exact 1" and len(lines) == 4 + 4
     # A new process reads the file: emulate with a board not yet in memory, from a hand-edited file.
     name = "physical-truth-v1-3x2-n1-r0-w0.txt"
-    (tmp_path / name).write_text(
+    (cache / name).write_text(
         "cdl physical ground truth v1\nboard 3x2-n1-r0-w0\nexact 0\ntransitions 5\n111\n111\n"
     )
     cached = ground_truth(3, 2, 1, 0)
     assert cached.graph.all() and not cached.exact and cached.transitions == 5
-    (tmp_path / "physical-truth-v1-2x3-n1-r0-w0.txt").write_text("garbage")
+    (cache / "physical-truth-v1-2x3-n1-r0-w0.txt").write_text("garbage")
     fresh = ground_truth(2, 3, 1, 0)
     assert fresh.exact and fresh.graph.tolist() == [[True, False, True], [False, True, True]]
     assert truth.exact

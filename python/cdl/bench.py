@@ -75,6 +75,15 @@ def _bench_manipulation(args: argparse.Namespace) -> None:
 ENV_BENCHES["manipulation"] = _bench_manipulation
 
 
+def _bench_physical(args: argparse.Namespace) -> None:
+    from cdl.envs.physical import benchmark
+
+    benchmark(args)
+
+
+ENV_BENCHES["physical"] = _bench_physical
+
+
 def _bench_chemical(args: argparse.Namespace) -> None:
     from cdl.envs.chemical import benchmark
 

@@ -14,7 +14,10 @@
 //! valid value of `i`) covers all pairs, because `f_j(u) != f_j(v)` implies that `u` or `v`
 //! differs from the first member in `f_j`. The work is split over placements of the first two
 //! objects (rayon); a cause (or the action) whose column is already full for every effect is
-//! skipped (pruning cannot change the result: a full column stays full). It costs at most
+//! skipped (pruning cannot change the result: a full column stays full). For the action column
+//! only `e = 0` (every distractor stays) is needed: `f(s, a, e) = g(h(s, e), a)` with `h` the
+//! distractors' moves and `g` the agent's, and as `s` ranges over all placements so does
+//! `h(s, 0) = s`, which already covers every `h(s, e)`. It costs at most
 //! `placements * 5^R * actions * (d + 2)` transitions and is used when
 //! `placements * 5^R * actions <= EXACT_LIMIT`.
 //!
@@ -34,7 +37,7 @@ use crate::env::{random_placement, stream_rng};
 use crate::rules::{Board, MAX_OBJECTS, NUM_DIRECTIONS, cell_x, cell_y, diff_mask, occupant, pack};
 
 /// Largest `placements * 5^R * actions` enumerated exactly by [`TruthMethod::Auto`].
-pub const EXACT_LIMIT: u64 = 1 << 31;
+pub const EXACT_LIMIT: u64 = 1 << 30;
 /// Samples drawn by [`TruthMethod::Auto`] when enumeration is infeasible.
 pub const DEFAULT_SAMPLES: u64 = 1 << 21;
 /// Samples per independently seeded work item (results do not depend on the thread count).
@@ -256,6 +259,11 @@ impl Walker<'_> {
             [0u16; MAX_OBJECTS],
         );
         for code in 0..NUM_DIRECTIONS.pow(r as u32) {
+            // The action column needs only `e = 0` (see the module docs); the other `e` serve
+            // the causes with something to compare.
+            if code > 0 && alternatives.is_empty() {
+                break;
+            }
             decode_directions(code, directions);
             for a in 0..board.num_actions() {
                 let next = &mut next[..m];
@@ -263,7 +271,7 @@ impl Walker<'_> {
                 board.transition(next, a, directions);
                 if a == 0 {
                     base[..m].copy_from_slice(next);
-                } else if check_action {
+                } else if check_action && code == 0 {
                     self.local[d] |= diff_mask(&base[..m], next);
                 }
                 for &(i, first) in alternatives {

@@ -162,9 +162,11 @@ fn sampling_finds_a_subgraph_and_is_deterministic() {
 
 #[test]
 fn auto_samples_when_enumeration_is_infeasible() {
-    let board = Board::new(8, 8, 6, 1, None).unwrap();
+    // 36 * 35 * ... * 31 placements x 30 actions > EXACT_LIMIT; dense, so pruning stops early.
+    let board = Board::new(6, 6, 6, 0, None).unwrap();
     assert!(exhaustive_size(&board).unwrap() > cdl_physical::truth::EXACT_LIMIT);
     let truth = ground_truth(&board, TruthMethod::Auto, true);
     assert!(!truth.exact);
     assert_eq!(truth.transitions, cdl_physical::truth::DEFAULT_SAMPLES);
+    assert!(truth.graph.iter().all(|&e| e));
 }

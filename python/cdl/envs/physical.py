@@ -447,29 +447,66 @@ RELEASE_STEPS_PER_SECOND = 29_000.0
 """The authors' Python physical env, 5 objects, resets included, one core of this machine."""
 
 
+def _best_times(fn: Any, repeats: int = 5) -> tuple[float, float]:
+    """Best wall time and best CPU time (all threads of the process) of ``repeats`` calls of
+    ``fn`` in seconds, after one warm-up call."""
+    fn()
+    wall = cpu = float("inf")
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        wall = min(wall, time.perf_counter() - w)
+        cpu = min(cpu, time.process_time() - c)
+    return wall, cpu
+
+
 def benchmark(args: argparse.Namespace) -> None:
-    """Env steps/s with autoreset for B = 1, 256, 4096 (copy=False fast path, fixed actions
-    from the scripted policy precomputed outside the timing), the ratio to the release, and
-    the time of the exhaustive ground truth with and without pruning."""
-    seconds = float(getattr(args, "seconds", 1.0) or 1.0)
-    print(f"{'B':>6} {'threads':>8} {'steps/s':>14} {'x release':>10}")
+    """``cdl bench env physical [exhaustive]``: env steps/s with autoreset for B = 1, 256, 4096
+    (``copy=False`` fast path, actions of the scripted policy precomputed outside the timing;
+    best of 5 rounds of ``--steps`` batched steps) per wall second and per CPU second (all
+    threads; on a shared machine the latter shows what the cores deliver), with ratios to the
+    release; move outcomes of 100K transitions of each policy; the time of the exact ground truth
+    (pruned; ``exhaustive`` also times the full enumeration without pruning)."""
+    threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"rayon threads: {threads}; load average before: {load}")
+    print(
+        f"{'B':>6} {'steps/round':>12} {'env-steps/s':>14} {'x release':>10} "
+        f"{'per CPU-s':>14} {'x release':>10}"
+    )
+    release = RELEASE_STEPS_PER_SECOND
     for b in (1, 256, 4096):
         env = PhysicalEnv(num_envs=b, seed=0, copy=False)
-        actions = np.stack([env.scripted_actions().copy() for _ in range(16)])
-        steps, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            for a in actions:
-                env.step(a)
-            steps += len(actions) * b
-        rate = steps / (time.perf_counter() - start)
-        threads = os.environ.get("RAYON_NUM_THREADS", str(os.cpu_count()))
-        print(f"{b:>6} {threads:>8} {rate:>14,.0f} {rate / RELEASE_STEPS_PER_SECOND:>9.0f}x")
-    for prune in (True, False):
+        rounds = args.steps or max(200, 400_000 // b)
+        actions = [env.scripted_actions().copy() for _ in range(64)]
+
+        def run(env: PhysicalEnv = env, actions: list[Any] = actions, rounds: int = rounds) -> None:
+            for t in range(rounds):
+                env.step(actions[t % 64])
+
+        wall, cpu = _best_times(run)
+        rate, cpu_rate = rounds * b / wall, rounds * b / cpu
+        print(
+            f"{b:>6} {rounds:>12} {rate:>14,.0f} {rate / release:>9.0f}x "
+            f"{cpu_rate:>14,.0f} {cpu_rate / release:>9.0f}x"
+        )
+    print(f"(release: {RELEASE_STEPS_PER_SECOND:,.0f} steps/s, its Python env on one core)")
+    print(f"{'policy':>9} " + " ".join(f"{k:>15}" for k in (*OUTCOMES, "blocked (all)")))
+    for policy in ("scripted", "uniform"):
+        env = PhysicalEnv(num_envs=1000, seed=0, copy=False)
+        for _ in range(100):
+            env.step(env.policy_actions(policy))
+        c = env.move_counts()
+        print(
+            f"{policy:>9} "
+            + " ".join(f"{c.agent[k]:>15,}" for k in OUTCOMES)
+            + f" {c.blocked:>15,}"
+        )
+    for prune in (True, False) if "exhaustive" in args.rest[1:] else (True,):
         start = time.perf_counter()
         truth = ground_truth(method="exact", prune=prune, cache=False)
         elapsed = time.perf_counter() - start
-        edges = int(truth.graph.sum())
         print(
             f"ground truth 5x5 / 5 objects, exact, prune={prune}: {elapsed:.2f} s "
-            f"({truth.transitions:,} tuples, {edges} of {truth.graph.size} edges)"
+            f"({truth.transitions:,} tuples; {int(truth.graph.sum())} of {truth.graph.size} edges)"
         )
