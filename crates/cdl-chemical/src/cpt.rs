@@ -46,6 +46,8 @@ pub struct Cpt {
     b1p: Vec<f32>,
     /// `[N, C, HP]`: `w2` padded.
     w2p: Vec<f32>,
+    /// Whether the CPU has AVX (checked once; the AVX kernel gives the same bits as SSE).
+    avx: bool,
 }
 
 /// Width of the blocks the MLP kernels work in (one AVX register, two SSE registers).
@@ -131,6 +133,10 @@ impl Cpt {
             w1t,
             b1p,
             w2p,
+            #[cfg(target_arch = "x86_64")]
+            avx: std::arch::is_x86_feature_detected!("avx"),
+            #[cfg(not(target_arch = "x86_64"))]
+            avx: false,
         })
     }
 
@@ -184,6 +190,23 @@ impl Cpt {
             c,
             hp,
         };
+        #[cfg(target_arch = "x86_64")]
+        if self.avx {
+            // SAFETY: `avx` is set only where the CPU supports AVX.
+            unsafe {
+                match hp / LANES {
+                    1 => return avx::logits::<1>(&m, parents, colors, logits),
+                    2 => return avx::logits::<2>(&m, parents, colors, logits),
+                    3 => return avx::logits::<3>(&m, parents, colors, logits),
+                    4 => return avx::logits::<4>(&m, parents, colors, logits),
+                    5 => return avx::logits::<5>(&m, parents, colors, logits),
+                    6 => return avx::logits::<6>(&m, parents, colors, logits),
+                    7 => return avx::logits::<7>(&m, parents, colors, logits),
+                    8 => return avx::logits::<8>(&m, parents, colors, logits),
+                    _ => {}
+                }
+            }
+        }
         #[cfg(target_arch = "x86_64")]
         match hp / 4 {
             2 => return sse::logits::<2>(&m, parents, colors, logits),
@@ -253,13 +276,17 @@ fn exp_nonpositive(x: f32) -> f32 {
     const SHIFT: f32 = 12_582_912.0;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let shifted = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = shifted - SHIFT;
     let y = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + y * (1.0
             + y * (0.5
                 + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0))))));
-    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+    // The low mantissa bits of `shifted` hold `n` (offset by those of SHIFT): `2^n` is built
+    // from them without a float-to-int conversion.
+    let two_n = f32::from_bits(shifted.to_bits().wrapping_sub(SHIFT.to_bits() - 127) << 23);
+    two_n * p
 }
 
 /// One object's padded MLP.
@@ -360,6 +387,61 @@ mod sse {
                 }
                 let mut t = [0.0f32; 4];
                 _mm_storeu_ps(t.as_mut_ptr(), _mm_add_ps(lo, hi));
+                *out = b + ((t[0] + t[1]) + (t[2] + t[3]));
+            }
+        }
+    }
+}
+
+/// The same kernel with the hidden layer as `K` AVX registers of [`LANES`] floats, for CPUs that
+/// have AVX (detected at run time). No FMA: every product is rounded before it is added, exactly
+/// as in the SSE kernel, so the results are bitwise identical.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::{
+        _mm_add_ps, _mm_storeu_ps, _mm256_add_ps, _mm256_castps256_ps128, _mm256_extractf128_ps,
+        _mm256_loadu_ps, _mm256_max_ps, _mm256_mul_ps, _mm256_setzero_ps,
+    };
+
+    use super::{LANES, Mlp};
+
+    /// # Safety
+    /// The CPU must support AVX.
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn logits<const K: usize>(
+        m: &Mlp<'_>,
+        parents: &[usize],
+        colors: &[u8],
+        logits: &mut [f32],
+    ) {
+        let hp = LANES * K;
+        assert!(m.b1.len() == hp && m.w2.len() == m.c * hp && logits.len() == m.c);
+        // SAFETY: every pointer below reads `hp` floats from a slice checked to hold them.
+        unsafe {
+            let zero = _mm256_setzero_ps();
+            let mut h = [zero; K];
+            for (k, x) in h.iter_mut().enumerate() {
+                *x = _mm256_loadu_ps(m.b1.as_ptr().add(LANES * k));
+            }
+            for &p in parents {
+                let col = (p * m.c + colors[p] as usize) * hp;
+                let w = m.w1t[col..col + hp].as_ptr();
+                for (k, x) in h.iter_mut().enumerate() {
+                    *x = _mm256_add_ps(*x, _mm256_loadu_ps(w.add(LANES * k)));
+                }
+            }
+            for x in h.iter_mut() {
+                *x = _mm256_max_ps(*x, zero);
+            }
+            for ((out, row), b) in logits.iter_mut().zip(m.w2.chunks_exact(hp)).zip(m.b2) {
+                let r = row.as_ptr();
+                let mut acc = zero;
+                for (k, x) in h.iter().enumerate() {
+                    acc = _mm256_add_ps(acc, _mm256_mul_ps(_mm256_loadu_ps(r.add(LANES * k)), *x));
+                }
+                let half = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1));
+                let mut t = [0.0f32; 4];
+                _mm_storeu_ps(t.as_mut_ptr(), half);
                 *out = b + ((t[0] + t[1]) + (t[2] + t[3]));
             }
         }
@@ -483,6 +565,17 @@ mod tests {
             );
             m.logits_blocks(&parents, &colors, &mut vec![0.0; c * LANES], &mut blocks);
             assert_eq!(fixed, blocks, "n = {n}");
+            #[cfg(target_arch = "x86_64")]
+            {
+                let mut sse_out = vec![0.0; c];
+                match cpt.hp / 4 {
+                    4 => sse::logits::<4>(&m, &parents, &colors, &mut sse_out),
+                    6 => sse::logits::<6>(&m, &parents, &colors, &mut sse_out),
+                    10 => sse::logits::<10>(&m, &parents, &colors, &mut sse_out),
+                    _ => unreachable!(),
+                }
+                assert_eq!(sse_out, blocks, "sse, n = {n}");
+            }
             let h = 4 * n;
             let (w1, b1, w2, b2) = cpt.parts();
             let j = n - 1;
