@@ -347,3 +347,79 @@ def test_protocols_follow_the_paper() -> None:
     assert m.sigmas == (1.0,)
     with pytest.raises(ValueError, match="no prediction protocol"):
         protocol_for("atari", chem)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation of a run directory
+
+
+def test_evaluate_run_is_deterministic_and_stored(tmp_path) -> None:
+    import json
+
+    from cdl.eval.runs import CurveLogger, evaluate, read_curves
+    from cdl.train import TrainConfig, train
+
+    run = tmp_path / "run"
+    config = TrainConfig(
+        env="chemical",
+        graph="chain",
+        num_objects=2,
+        method="reg",
+        steps=20,
+        num_transitions=400,
+        num_threads=1,
+        progress=False,
+        out=str(run),
+    )
+    train(config, callback=CurveLogger(run, every=5))
+    first = evaluate(run, num_starts=30, horizon=3)
+    second = evaluate(run, num_starts=30, horizon=3)
+    assert first == second
+    stored = json.loads((run / "result.json").read_text())["evaluation"]
+    assert stored == json.loads(json.dumps(first))
+    assert first["method"] == "reg" and first["num_parameters"] > 0
+    graph = first["graph"]
+    assert 0.0 <= graph["best_accuracy"] <= 1.0 and graph["best_f1"] >= graph["f1"]
+    pred = first["prediction"]
+    assert pred["horizon"] == 3 and pred["num_starts"] <= 30
+    assert set(pred["ood"]) == {"1", "10", "100", "1000"}
+    assert all(0.0 <= a <= 1.0 for a in pred["id"]["accuracy"])
+    curves = read_curves(run)
+    np.testing.assert_array_equal(curves["step"], [5, 10, 15, 20])
+    assert np.isfinite(curves["eval_log_prob"]).all()
+    # A resumed run logs some steps again: the last record of a step wins.
+    with open(run / "curves.jsonl", "a") as fh:
+        fh.write(json.dumps({"step": 20, "eval_log_prob": 1.5}) + "\n")
+    assert read_curves(run)["eval_log_prob"][-1] == 1.5
+    assert read_curves(tmp_path) == {}
+
+
+def test_evaluate_rejects_a_directory_without_a_run(tmp_path) -> None:
+    from cdl.eval.runs import evaluate
+
+    with pytest.raises(ValueError, match=r"no result\.json"):
+        evaluate(tmp_path)
+
+
+def test_cli_eval_prints_a_summary(tmp_path, capsys) -> None:
+    from cdl.cli import main
+    from cdl.train import TrainConfig, train
+
+    run = tmp_path / "mlp"
+    train(
+        TrainConfig(
+            env="chemical",
+            graph="collider",
+            num_objects=2,
+            method="mlp",
+            steps=5,
+            num_transitions=300,
+            num_threads=1,
+            progress=False,
+            out=str(run),
+        )
+    )
+    assert main(["eval", str(run), "--num-starts", "20", "--horizon", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "mlp" in out and "params" in out and "1-step accuracy: ID" in out
+    assert "OOD sigma=1000" in out

@@ -107,6 +107,62 @@ def _run_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate training runs: graph metrics, k-step ID/OOD prediction, parameter count",
+        description="Evaluate each run directory written by `cdl train`: graph accuracy, "
+        "precision, recall, F1 at the method's threshold and at the best-F1 threshold, ROC AUC; "
+        "k-step prediction (k = 1..K) from held-out start states on in-distribution and "
+        "out-of-distribution states (the paper's protocol per env). The numbers are stored in "
+        "DIR/result.json under 'evaluation'; evaluating twice gives the same numbers.",
+    )
+    p.add_argument("runs", nargs="+", metavar="DIR", help="run directories")
+    p.add_argument(
+        "--num-starts", type=int, default=5000, help="held-out start states (default 5000)"
+    )
+    p.add_argument("--horizon", type=int, default=5, help="prediction steps K (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="start-state / OOD noise seed (default 0)")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from cdl.eval.runs import main
+
+    return main(args)
+
+
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="run the paper's grid (graphs x methods x seeds) on Ray and write a report",
+        description="Train and evaluate the paper's grid: chemical graphs {collider, chain, "
+        "full} (or the physical env) x methods {cdl, reg, modular, gnn, mlp} x seeds, on a local "
+        "Ray instance (one run per core) or a cluster (--address), and write DIR/report.md with "
+        "the paper's Table 1 / App. Table 4 / Fig. 6 equivalents and figures. Finished runs are "
+        "skipped and checkpointed ones resumed, so rerunning the command continues.",
+    )
+    p.add_argument("env", choices=["chemical", "physical"], help="environment")
+    p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-quick])")
+    p.add_argument("--quick", action="store_true", help="smoke budget: ~10 minutes on 2 cores")
+    p.add_argument("--steps", type=int, help="training updates per run (paper 500K / 2M)")
+    p.add_argument("--seeds", type=int, help="seeds per cell (paper 3)")
+    p.add_argument("--num-transitions", type=int, help="transitions per dataset (paper 100K/2M)")
+    p.add_argument("--num-starts", type=int, help="prediction start states (paper 5000)")
+    p.add_argument("--methods", nargs="+", help="subset of methods (default all five)")
+    p.add_argument("--graphs", nargs="+", help="subset of chemical graphs (default all three)")
+    p.add_argument("--address", help="address of an existing Ray cluster (default: local)")
+    p.add_argument("--num-cpus", type=int, help="local Ray CPUs (default: all cores)")
+    p.add_argument("--serial", action="store_true", help="run in this process, without Ray")
+    p.set_defaults(func=_run_reproduce)
+
+
+def _run_reproduce(args: argparse.Namespace) -> int:
+    from cdl.reproduce import main
+
+    return main(args)
+
+
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
@@ -159,6 +215,8 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_train,
     _add_bench,
     _add_collect,
+    _add_eval,
+    _add_reproduce,
 ]
 
 

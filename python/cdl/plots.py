@@ -48,9 +48,14 @@ METHOD_COLORS: dict[str, str] = {
 }
 
 
+_LABEL_TO_METHOD = {"monolithic": "mlp"}
+
+
 def _color(method: str, index: int) -> str:
-    if method in METHOD_COLORS:
-        return METHOD_COLORS[method]
+    key = method.lower()
+    key = _LABEL_TO_METHOD.get(key, key)
+    if key in METHOD_COLORS:
+        return METHOD_COLORS[key]
     palette = ["#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"]
     return palette[index % len(palette)]
 

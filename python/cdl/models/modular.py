@@ -18,7 +18,7 @@ from torch import Tensor
 from cdl.models import register
 from cdl.models.base import ModelConfig
 from cdl.models.cdl import CDLConfig
-from cdl.models.layers import PerInputFeatures, PerVariableMLP, masked_max
+from cdl.models.layers import PerInputFeatures, PerVariableMLP
 from cdl.models.predictor import PredictorModel, check_std_range, check_widths
 from cdl.spec import VariableSpec
 
@@ -82,9 +82,9 @@ class Modular(PredictorModel):
             d, cfg.feature_dim, tuple(cfg.predictor_hidden), self.heads.out_dim
         )
 
-    def pool(self, features: Tensor, context: object) -> Tensor:
-        """``[S, J, f, N]`` features -> ``[J, f, N]``: the max over every input."""
-        return masked_max(features)
+    def pool(self, groups: list[Tensor], context: object) -> Tensor:
+        """``h_j = max_i f_j^i`` over every input, ``[J, f, N]`` (the fused kernel when linear)."""
+        return self.features.pool(groups)
 
     def network(self, groups: list[Tensor], context: object) -> Tensor:
-        return self.predictor(self.pool(self.features(groups), context))
+        return self.predictor(self.pool(groups, context))

@@ -119,7 +119,8 @@ class Reg(Modular):
         diag = self.encoder.to_slots(self._diag)[:, :, None]
         return torch.where(diag, torch.ones_like(mask), mask)
 
-    def pool(self, features: Tensor, context: object) -> Tensor:
+    def pool(self, groups: list[Tensor], context: object) -> Tensor:
+        features = self.features(groups)  # [S, J, f, N]
         if context is None:  # inference: the thresholded graph, diagonal on
             keep = (self.edge_probs() >= self.config.threshold) | self._diag
             mask = self.encoder.to_slots(keep).to(features.dtype)[:, :, None, None]

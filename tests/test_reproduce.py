@@ -1,0 +1,156 @@
+"""``cdl reproduce``: the grid, skipping finished runs, and the report on a small fake grid."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdl.eval.metrics import score_metrics
+from cdl.reproduce import Budget, build_report, grid_jobs, reproduce
+
+
+def _fake_run(root: Path, graph: str, method: str, seed: int, rng: np.random.Generator) -> None:
+    """A result.json as ``evaluate`` writes it, with hand-chosen numbers."""
+    d = 3
+    truth = np.eye(d, d + 1, dtype=bool)
+    truth[1, 0] = truth[0, d] = True
+    run = root / "runs" / graph / method / f"seed{seed}"
+    run.mkdir(parents=True)
+    result = {
+        "method": method,
+        "seed": seed,
+        "threshold": 0.5 if method == "reg" else None,
+        "variables": ["a", "b", "c"],
+        "ground_truth": truth.tolist(),
+        "scores": None,
+    }
+    evaluation = {"method": method, "num_parameters": {"reg": 120, "mlp": 50}[method]}
+    if method == "reg":
+        scores = np.where(truth, 0.9, 0.1) + rng.uniform(-0.05, 0.05, truth.shape)
+        scores[2, 0] = 0.7  # one false positive at threshold 0.5
+        result["scores"] = scores.tolist()
+        evaluation["graph"] = score_metrics(scores, truth, 0.5)
+    ood_id = 0.9 + 0.01 * seed
+    ood = ood_id if method == "reg" else 0.3
+    evaluation["prediction"] = {
+        "metric": "accuracy",
+        "num_starts": 100,
+        "horizon": 2,
+        "protocol": {"figure_sigma": 1000.0},
+        "id": {"accuracy": [ood_id, ood_id - 0.1], "log_likelihood": [-1.0, -2.0]},
+        "ood": {
+            "1": {"accuracy": [ood_id, ood_id - 0.1], "log_likelihood": [-1.0, -2.0]},
+            "1000": {"accuracy": [ood, ood], "log_likelihood": [-5.0, -5.0]},
+        },
+    }
+    result["evaluation"] = evaluation
+    (run / "result.json").write_text(json.dumps(result))
+    with open(run / "curves.jsonl", "w") as fh:
+        for step in (10, 20):
+            rec = {"step": step, "eval_log_prob": -3.0 + step / 10}
+            if method == "reg":
+                rec["f1"] = step / 20
+            fh.write(json.dumps(rec) + "\n")
+
+
+def test_report_on_a_fake_grid(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    for seed in (0, 1):
+        for method in ("reg", "mlp"):
+            _fake_run(tmp_path, "collider", method, seed, rng)
+    budget = Budget(steps=20, num_transitions=100, seeds=2, num_starts=100, horizon=2)
+    path = build_report(tmp_path, "chemical", budget, methods=("reg", "mlp"), graphs=("collider",))
+    text = path.read_text()
+    # Table 1: Reg's accuracy at the best-F1 threshold is 100% (the scores separate the truth),
+    # 8 of 9 at 0.5 (one false positive among the 9 off-diagonal entries); the paper's 99.4.
+    assert "| Chemical (collider) | 100.0 ± 0.0 (88.9 ± 0.0) | 99.4 ± 0.4 |" in text
+    assert "| F1 | Reg | 1.000 ± 0.000 / 0.937 ± 0.046 |" in text
+    # Fig. 6 table: ID and OOD means over the two seeds.
+    assert "| Reg | 0.905 ± 0.005 | 0.905 ± 0.005 | n/a | n/a |" in text
+    assert "| Monolithic | 0.905 ± 0.005 | 0.300 ± 0.000 | n/a | n/a |" in text
+    assert "| Monolithic | OOD sigma=1000 | 0.300 | 0.300 |" in text
+    assert "| Reg | 120 |" in text and "| Monolithic | 50 |" in text
+    assert "Evaluated runs: 4 of 4." in text
+    for name in (
+        "graph-collider-reg.png",
+        "prediction-collider.png",
+        "kstep-collider.png",
+        "curves-collider.png",
+    ):
+        assert (tmp_path / "figures" / name).stat().st_size > 1000
+        assert f"figures/{name}" in text
+
+
+def test_report_marks_missing_runs(tmp_path) -> None:
+    _fake_run(tmp_path, "collider", "mlp", 0, np.random.default_rng(0))
+    budget = Budget(steps=20, num_transitions=100, seeds=1)
+    text = build_report(tmp_path, "chemical", budget, methods=("reg", "mlp")).read_text()
+    assert "Evaluated runs: 1 of 6." in text and "Missing runs" in text
+    assert "Table 1" not in text  # no graph method ran
+
+
+def test_grid_jobs_follow_the_paper_grid(tmp_path) -> None:
+    budget = Budget.for_env("chemical")
+    assert (budget.steps, budget.num_transitions, budget.seeds) == (500_000, 100_000, 3)
+    jobs = grid_jobs("chemical", tmp_path, budget)
+    assert len(jobs) == 3 * 5 * 3
+    assert {(j.graph, j.method, j.seed) for j in jobs} == {
+        (g, m, s)
+        for g in ("collider", "chain", "full")
+        for m in ("cdl", "reg", "modular", "gnn", "mlp")
+        for s in range(3)
+    }
+    reg = next(j for j in jobs if j.method == "reg")
+    assert reg.train["model"]["penalty_start"] == 100_000
+    # Every method of one (graph, seed) trains on the same dataset.
+    by_cell = {}
+    for j in jobs:
+        by_cell.setdefault((j.graph, j.seed), set()).add(j.data_dir)
+    assert all(len(dirs) == 1 for dirs in by_cell.values())
+    quick = Budget.for_env("chemical", quick=True, steps=1000)
+    assert quick.steps == 1000 and quick.seeds == 1
+    quick_reg = next(j for j in grid_jobs("chemical", tmp_path, quick) if j.method == "reg")
+    assert quick_reg.train["model"]["penalty_start"] == 200  # 20% of training, as in the paper
+    assert len(grid_jobs("physical", tmp_path, Budget.for_env("physical"))) == 5 * 3
+    with pytest.raises(ValueError, match="unknown methods"):
+        grid_jobs("chemical", tmp_path, budget, methods=("cdl", "nope"))
+
+
+def test_tiny_grid_runs_skips_finished_and_reports(tmp_path, capsys) -> None:
+    budget = Budget(steps=30, num_transitions=600, seeds=1, num_starts=50, horizon=2, num_objects=2)
+    kwargs = {"methods": ("reg", "mlp"), "graphs": ("chain",), "serial": True}
+    path = reproduce("chemical", tmp_path, budget, **kwargs)
+    out = capsys.readouterr().out
+    assert "2 runs in the grid, 0 already finished" in out
+    text = path.read_text()
+    assert "Evaluated runs: 2 of 2." in text
+    result = json.loads((tmp_path / "runs/chain/reg/seed0/result.json").read_text())
+    assert result["steps"] == 30 and result["evaluation"]["prediction"]["horizon"] == 2
+    lines = (tmp_path / "runs/chain/reg/seed0/curves.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == list(range(1, 31))
+    # Both methods trained on the one dataset of (chain, seed 0).
+    configs = [
+        json.loads((tmp_path / f"runs/chain/{m}/seed0/train_config.json").read_text())
+        for m in ("reg", "mlp")
+    ]
+    assert configs[0]["data"] == configs[1]["data"] == str(tmp_path / "data" / "chain-seed0")
+    # A second invocation finds everything finished and only rebuilds the report.
+    before = (tmp_path / "runs/chain/reg/seed0/result.json").stat().st_mtime_ns
+    reproduce("chemical", tmp_path, budget, **kwargs)
+    assert "2 runs in the grid, 2 already finished" in capsys.readouterr().out
+    assert (tmp_path / "runs/chain/reg/seed0/result.json").stat().st_mtime_ns == before
+    with pytest.raises(ValueError, match="grid with other settings"):
+        reproduce("chemical", tmp_path, Budget(steps=31, num_transitions=600, seeds=1), **kwargs)
+
+
+def test_tiny_grid_on_a_local_ray_instance(tmp_path, capsys) -> None:
+    pytest.importorskip("ray")
+    budget = Budget(steps=10, num_transitions=300, seeds=1, num_starts=20, horizon=2, num_objects=2)
+    path = reproduce(
+        "chemical", tmp_path, budget, methods=("mlp",), graphs=("collider",), num_cpus=1
+    )
+    assert "[1/1] collider/mlp/seed0 done" in capsys.readouterr().out
+    assert "Evaluated runs: 1 of 1." in path.read_text()
