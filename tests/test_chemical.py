@@ -458,6 +458,7 @@ def test_export_and_from_params_round_trip(tmp_path) -> None:
 # --- gymnasium ------------------------------------------------------------------------------
 
 
+@pytest.mark.filterwarnings("ignore:.*infinity.*:UserWarning")  # positions are unbounded
 def test_gymnasium_make_passes_check_env() -> None:
     env = gymnasium.make("cdl/Chemical-v0", num_objects=4, num_colors=3, graph="chain")
     check_env(env.unwrapped, skip_render_check=True)
