@@ -601,6 +601,21 @@ impl PhysicalEnv {
                     value: values[variable],
                     num_classes,
                 },
+                PhysicalError::Overlap {
+                    argument: _,
+                    env,
+                    first,
+                    second,
+                    x,
+                    y,
+                } => PhysicalError::Overlap {
+                    argument: "goal",
+                    env,
+                    first,
+                    second,
+                    x,
+                    y,
+                },
                 other => other,
             })?;
         }

@@ -82,9 +82,10 @@ pub enum PhysicalError {
         value: i64,
         num_classes: usize,
     },
-    /// Two objects of a state share a cell.
-    #[error("obs[{env}]: objects {first} and {second} share the cell (x={x}, y={y})")]
+    /// Two objects of a state (or two goal cells) share a cell.
+    #[error("{argument}[{env}]: objects {first} and {second} share the cell (x={x}, y={y})")]
     Overlap {
+        argument: &'static str,
         env: usize,
         first: usize,
         second: usize,

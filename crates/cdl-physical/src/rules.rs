@@ -359,6 +359,7 @@ impl Board {
             if let Some(first) = occupant(&cells[..second], cells[second]) {
                 let (x, y) = (cell_x(cells[second]), cell_y(cells[second]));
                 return Err(PhysicalError::Overlap {
+                    argument: "obs",
                     env,
                     first,
                     second,
@@ -519,6 +520,7 @@ mod tests {
         assert_eq!(
             err,
             PhysicalError::Overlap {
+                argument: "obs",
                 env: 2,
                 first: 0,
                 second: 1,

@@ -215,6 +215,14 @@ fn invalid_arguments_change_nothing() {
         .set_goals(&[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 0, 0, 1, 1, 2, 2, 3, 3, 4, 5])
         .unwrap_err();
     assert!(err.to_string().contains("goal[1, 9] = 5"), "{err}");
+    let err = e
+        .set_goals(&[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 0, 0, 1, 1, 2, 2, 3, 3, 1, 1])
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("goal[1]: objects 1 and 4 share"),
+        "{err}"
+    );
     assert_eq!(e.cells(), cells);
     assert_eq!(e.elapsed_steps(), steps);
     assert!(PhysicalEnv::new(Board::new(5, 5, 5, 0, None).unwrap(), 0, 100, 30, 0, None).is_err());
