@@ -102,6 +102,15 @@ def _bench_env(args: argparse.Namespace) -> None:
 TARGETS: dict[str, Target] = {"graph": _bench_graph, "env": _bench_env}
 
 
+def _bench_methods(args: argparse.Namespace) -> None:
+    from cdl.reproduce import benchmark_methods
+
+    benchmark_methods(args)
+
+
+TARGETS["methods"] = _bench_methods
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", choices=sorted(TARGETS), help="what to benchmark")
     p.add_argument("rest", nargs="*", help="target-specific positional arguments")

@@ -753,3 +753,60 @@ def _print_parameter_counts(env: str, budget: Budget, methods: Sequence[str]) ->
     print("parameters per method:")
     for m, count in parameter_counts(env, budget, methods).items():
         print(f"  {METHOD_LABELS.get(m, m):>10}: {count:>10,}")
+
+
+def benchmark_methods(args: Any) -> None:
+    """``cdl bench methods``: update and prediction cost of every method at the paper's sizes on
+    chemical (10 objects), and the grid time those costs imply on this machine."""
+    import torch
+
+    from cdl.bench import best_time
+    from cdl.data import make_env
+    from cdl.models import METHODS
+    from cdl.models.predictor import num_parameters
+
+    torch.set_num_threads(1)
+    spec = make_env("chemical", 1, 0, num_objects=10).variables
+    d = len(spec)
+    rng = np.random.default_rng(0)
+    obs = torch.from_numpy(rng.normal(0, 0.01, (32, 4, d)).astype(np.float32))
+    obs[:, :, 0::3] = torch.from_numpy(rng.integers(0, 5, (32, 4, 10)).astype(np.float32))
+    actions = torch.from_numpy(rng.integers(0, spec.action.n, (32, 3)))
+    steps = args.steps or PAPER_STEPS["chemical"]
+    print(
+        f"chemical, 10 objects, batch 32, H = 3, one thread; grid = 3 graphs x 3 seeds, "
+        f"{steps:,} updates, 5K x 5 x 5 prediction steps per run"
+    )
+    print(
+        f"{'method':>10} {'params':>9} {'ms/update':>10} {'ms/1K pred':>11} {'grid h (1 core)':>16}"
+    )
+    total = 0.0
+    for name in METHODS_ORDER:
+        cls = METHODS[name]
+        model = cls(spec, cls.Config.for_env("chemical", "collider"))
+        opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+
+        def update(model: Any = model, opt: Any = opt) -> None:
+            loss, _ = model.loss(obs, actions, 1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        model.train()
+        t_update = best_time(update, repeats=3)
+        model.eval()
+        batch = obs[:, 0].repeat(4, 1)[:100]
+        act = actions[:, 0].repeat(4)[:100]
+        with torch.no_grad():
+            t_pred = best_time(lambda m=model, x=batch, a=act: m.predict(x, a), repeats=3) * 10
+        run_s = steps * t_update + 5000 * 5 * 5 * t_pred / 1000
+        total += 9 * run_s
+        print(
+            f"{METHOD_LABELS[name]:>10} {num_parameters(model):>9,} {1e3 * t_update:>10.1f} "
+            f"{1e3 * t_pred:>11.1f} {9 * run_s / 3600:>16.1f}"
+        )
+    cores = os.cpu_count() or 1
+    print(
+        f"full chemical grid: {total / 3600:.0f} core-hours, ~{total / 3600 / cores:.0f} h on "
+        f"{cores} cores (load average now {os.getloadavg()[0]:.1f})"
+    )
