@@ -472,6 +472,8 @@ def test_step_and_state_errors_change_nothing():
         env.set_state(bad)
     with pytest.raises(ValueError, match="goal"):
         env.set_goal(np.array([[0, 0, 1, 1, 2, 2, 3, 3, 4, 9]] * 3))
+    with pytest.raises(ValueError, match=r"goal\[0\]: objects 0 and 1 share"):
+        env.set_goal(np.array([[0, 0, 0, 0, 1, 1, 2, 2, 3, 3]] * 3))
     with pytest.raises(TypeError, match="goal"):
         env.set_goal(np.zeros((3, 10)))
     np.testing.assert_array_equal(env.observation(), before)
