@@ -154,3 +154,26 @@ def test_tiny_grid_on_a_local_ray_instance(tmp_path, capsys) -> None:
     )
     assert "[1/1] collider/mlp/seed0 done" in capsys.readouterr().out
     assert "Evaluated runs: 1 of 1." in path.read_text()
+
+
+def test_a_failing_run_does_not_stop_the_others(tmp_path, monkeypatch, capsys) -> None:
+    import cdl.reproduce as rep
+
+    real = rep.run_job
+
+    def flaky(job):
+        if job.method == "reg":
+            raise RuntimeError("boom")
+        return real(job)
+
+    monkeypatch.setattr(rep, "run_job", flaky)
+    budget = Budget(steps=5, num_transitions=300, seeds=1, num_starts=20, horizon=2, num_objects=2)
+    with pytest.raises(
+        RuntimeError, match=r"(?s)1 run\(s\) failed.*collider/reg/seed0: RuntimeError: boom"
+    ):
+        reproduce(
+            "chemical", tmp_path, budget, methods=("reg", "mlp"), graphs=("collider",), serial=True
+        )
+    assert "collider/reg/seed0 FAILED" in capsys.readouterr().out
+    text = (tmp_path / "report.md").read_text()
+    assert "Evaluated runs: 1 of 2." in text

@@ -325,14 +325,27 @@ def _run_all(
     serial: bool,
     address: str | None,
     num_cpus: int | None,
-) -> None:
+) -> list[str]:
+    """Run ``jobs``; a failing run is reported and the others go on. Returns the failures."""
+    failures: list[str] = []
+
+    def report(n: int, job: Job, info: dict[str, Any] | None, error: Exception | None) -> None:
+        if error is None:
+            assert info is not None
+            print(f"[{n}/{len(jobs)}] {job.label} done in {info['wall_time_s']:.0f} s")
+        else:
+            failures.append(f"{job.label}: {type(error).__name__}: {error}")
+            print(f"[{n}/{len(jobs)}] {job.label} FAILED: {failures[-1]}")
+
     if not jobs:
-        return
+        return failures
     if serial:
         for n, job in enumerate(jobs, 1):
-            info = run_job(job)
-            print(f"[{n}/{len(jobs)}] {info['label']} done in {info['wall_time_s']:.0f} s")
-        return
+            try:
+                report(n, job, run_job(job), None)
+            except Exception as exc:
+                report(n, job, None, exc)
+        return failures
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - ray is an optional extra
@@ -350,15 +363,18 @@ def _run_all(
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
         pending = {remote.remote(job): job for job in jobs}
-        done_count = 0
+        count = 0
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             job = pending.pop(done[0])
-            done_count += 1
-            info = ray.get(done[0])
-            print(f"[{done_count}/{len(jobs)}] {job.label} done in {info['wall_time_s']:.0f} s")
+            count += 1
+            try:
+                report(count, job, ray.get(done[0]), None)
+            except Exception as exc:
+                report(count, job, None, exc)
     finally:
         ray.shutdown()
+    return failures
 
 
 def reproduce(
@@ -396,9 +412,15 @@ def reproduce(
         if job.data_dir not in seen:
             seen.add(job.data_dir)
             collect_data(job)
-    _run_all(todo, serial=serial, address=address, num_cpus=num_cpus)
+    failures = _run_all(todo, serial=serial, address=address, num_cpus=num_cpus)
     elapsed = time.perf_counter() - start
-    return build_report(root, env, budget, wall_time_s=elapsed, methods=methods, graphs=graphs)
+    path = build_report(root, env, budget, wall_time_s=elapsed, methods=methods, graphs=graphs)
+    if failures:
+        raise RuntimeError(
+            f"{len(failures)} run(s) failed (the report at {path} covers the others; rerun to "
+            "retry them):\n" + "\n".join(failures)
+        )
+    return path
 
 
 # ------------------------------------------------------------------------------------ report
@@ -797,8 +819,12 @@ def benchmark_methods(args: Any) -> None:
         model.eval()
         batch = obs[:, 0].repeat(4, 1)[:100]
         act = actions[:, 0].repeat(4)[:100]
-        with torch.no_grad():
-            t_pred = best_time(lambda m=model, x=batch, a=act: m.predict(x, a), repeats=3) * 10
+
+        def predict(model: Any = model, x: Any = batch, a: Any = act) -> None:
+            with torch.no_grad():
+                model.predict(x, a)
+
+        t_pred = best_time(predict, repeats=3) * 10  # per 1000 predictions
         run_s = steps * t_update + 5000 * 5 * 5 * t_pred / 1000
         total += 9 * run_s
         print(

@@ -172,7 +172,7 @@ def kstep_scores(
     targets: npt.NDArray[np.float32],
     scored: Sequence[int],
     *,
-    batch_size: int = 1000,
+    batch_size: int = 256,
 ) -> dict[str, list[float]]:
     """k = 1..K accuracy (over the scored categorical variables, if any) and log-likelihood (sum
     over the scored variables), averaged over start states."""
