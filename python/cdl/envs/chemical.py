@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -305,21 +306,33 @@ RELEASE_STEPS_PER_SECOND = {"full": 911.0, "chain": 860.0, "collider": 2592.0}
 """The authors' Python chemical env (10 objects, resets included) on one core of this machine."""
 
 
+def _wall_and_cpu(fn: Any, repeats: int = 5) -> tuple[float, float]:
+    """Best wall time and best process CPU time (all threads) of ``repeats`` calls, in seconds,
+    after one warm-up call. On a shared machine the CPU time shows the cost of the work itself."""
+    fn()
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(repeats):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        fn()
+        wall = min(wall, time.perf_counter() - start)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return wall, cpu
+
+
 def benchmark(args: argparse.Namespace) -> None:
     """``cdl bench env chemical``: env steps/s with autoreset on full, chain and collider (N = 10,
     C = 5) for B = 1, 256, 4096 on the ``copy=False`` fast path (uniform random actions drawn
     outside the timing; best of 5 rounds of ``--steps`` batched steps), the ratio to the authors'
-    release; then the single-env overheads: ``copy=True`` and ``gymnasium.make``."""
+    release (and env steps per CPU-second of the process, which a busy machine distorts less);
+    then the single-env overheads: ``copy=True`` and ``gymnasium.make``."""
     import gymnasium
-
-    from cdl.bench import best_time
 
     threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"rayon threads: {threads}; load average before: {load}")
     print(
         f"{'graph':>9} {'B':>5} {'steps/round':>12} {'env-steps/s':>14} {'us/call':>9} "
-        f"{'x release':>10}"
+        f"{'x release':>10} {'per CPU-s':>12}"
     )
     rng = np.random.default_rng(0)
     for graph, reference in RELEASE_STEPS_PER_SECOND.items():
@@ -332,11 +345,11 @@ def benchmark(args: argparse.Namespace) -> None:
                 for t in range(rounds):
                     env.step(actions[t % 64])
 
-            seconds = best_time(run)
+            seconds, cpu = _wall_and_cpu(run)
             rate = rounds * b / seconds
             print(
                 f"{graph:>9} {b:>5} {rounds:>12} {rate:>14,.0f} {1e6 * seconds / rounds:>9.2f} "
-                f"{rate / reference:>9,.0f}x"
+                f"{rate / reference:>9,.0f}x {rounds * b / cpu:>12,.0f}"
             )
     release = ", ".join(f"{g} {r:,.0f}" for g, r in RELEASE_STEPS_PER_SECOND.items())
     print(f"(release: {release} steps/s, its Python env on one core of this machine)")
@@ -356,5 +369,5 @@ def benchmark(args: argparse.Namespace) -> None:
             single.step(ints[t % 64])
 
     for name, fn in (("B = 1, copy=True", run_copy), ("gymnasium.make (full)", run_single)):
-        seconds = best_time(fn)
+        seconds, _ = _wall_and_cpu(fn)
         print(f"{name:>24}: {1e6 * seconds / rounds:.2f} us/step ({rounds / seconds:,.0f} steps/s)")
