@@ -605,7 +605,7 @@ def build_report(
                     path=fig_dir / name,
                 )
                 plt.close(fig)
-                lines.append(f"![{m} {g}](figures/{name})")
+                lines.append(f"![{m} {_graph_dir(env, g)}](figures/{name})")
 
     # Prediction.
     lines += ["", "## Prediction on ID and OOD states (Fig. 6, App. D.2.2)", ""]
@@ -647,7 +647,7 @@ def build_report(
             bars, ylabel=ylabel, title=_graph_label(env, g, budget), path=fig_dir / name
         )
         plt.close(fig)
-        lines += ["", f"![1-step {g}](figures/{name})", ""]
+        lines += ["", f"![1-step {_graph_dir(env, g)}](figures/{name})", ""]
 
         # k-step curves and table.
         conditions = ["id", *sigmas]
@@ -683,7 +683,7 @@ def build_report(
             path=fig_dir / name,
         )
         plt.close(fig)
-        lines += ["", f"![k-step {g}](figures/{name})", ""]
+        lines += ["", f"![k-step {_graph_dir(env, g)}](figures/{name})", ""]
 
         # Learning curves.
         histories = {}
@@ -699,15 +699,20 @@ def build_report(
                 histories, title=_graph_label(env, g, budget), path=fig_dir / name
             )
             plt.close(fig)
-            lines += [f"![learning curves {g}](figures/{name})", ""]
+            lines += [f"![learning curves {_graph_dir(env, g)}](figures/{name})", ""]
 
     lines += [
         "",
         "## Notes",
         "",
         "- Graph metrics exclude the diagonal (present for every method by Assumption A3).",
-        "- Prediction start states come from the held-out 10% of episodes; OOD start states "
-        "replace the positions (chemical) by N(0, sigma^2) draws and score only the colors.",
+        "- Prediction start states come from the held-out 10% of episodes"
+        + (
+            "; OOD start states replace the positions by N(0, sigma^2) draws and only the "
+            "colors are scored."
+            if env == "chemical"
+            else " (in-distribution only, as in the paper)."
+        ),
         "- The paper reports mean ± std over 3 seeds at 500K updates (chemical); numbers from a "
         "smaller budget are not comparable to them and say so above.",
     ]
