@@ -11,8 +11,10 @@
    * :class:`~cdl.envs.manipulation.ManipulationEnv` (``num_envs=1``, the gymnasium layer).
 
    All run the same uniformly random actions; resets are not timed.
-2. Collection throughput of :func:`~cdl.envs.manipulation.collect` with 1 and 2 workers
-   (end to end: worker start-up, robosuite import, file writes included).
+2. Collection throughput of :func:`~cdl.envs.manipulation.collect` with 1 worker (in this
+   process) and 2 worker processes: end to end (spawning, robosuite import, numba compilation
+   and file writes included) and steady state (once every worker has delivered its first
+   episode).
 """
 
 from __future__ import annotations
@@ -87,13 +89,16 @@ def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
     return best
 
 
-def collection_rates(transitions: int, workers: tuple[int, ...] = (1, 2)) -> dict[int, float]:
-    """Transitions/s of :func:`collect` (fresh directory each) per worker count."""
+def collection_rates(
+    transitions: int, workers: tuple[int, ...] = (1, 2)
+) -> dict[int, tuple[float, float]]:
+    """``(end to end, steady state)`` transitions/s of :func:`collect` (a fresh directory
+    each) per worker count."""
     rates = {}
     for w in workers:
         with tempfile.TemporaryDirectory() as tmp:
             result = collect(tmp, transitions, w, episodes_per_chunk=1, progress=False)
-            rates[w] = result.transitions_per_second
+            rates[w] = (result.transitions_per_second, result.steady_transitions_per_second)
     return rates
 
 
@@ -109,8 +114,12 @@ def run(args: argparse.Namespace) -> None:
         print(f"{name:>22} {rate:>9.1f} {rate / base:>7.2f}x")
     overhead = 1.0 - rates["ManipulationEnv"] / base
     print(f"ManipulationEnv overhead vs plain Lift: {100 * overhead:+.1f}%")
-    print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250, end to end)")
+    print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250)")
+    print(f"{'workers':>8} {'end to end/s':>13} {'ratio':>6} {'steady/s':>9} {'ratio':>6}")
     col = collection_rates(transitions)
-    for w, rate in col.items():
-        print(f"{w:>2} worker(s): {rate:>8.1f} transitions/s  {rate / col[1]:.2f}x")
+    for w, (total, steady) in col.items():
+        print(
+            f"{w:>8} {total:>13.1f} {total / col[1][0]:>5.2f}x "
+            f"{steady:>9.1f} {steady / col[1][1]:>5.2f}x"
+        )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

@@ -68,6 +68,9 @@ class CollectResult:
     """Chunks written by this call (the rest existed already)."""
     collected_rows: int
     seconds: float
+    steady_transitions_per_second: float
+    """Rate once every worker has delivered its first episode (start-up excluded; 0 when no
+    episode ended after that)."""
 
     @property
     def transitions_per_second(self) -> float:
@@ -146,6 +149,7 @@ def _make_scene(settings: CollectSettings) -> Any:
 def _worker(
     settings: CollectSettings, out: str, transitions: int, tasks: Any, results: Any
 ) -> None:
+    pid = os.getpid()
     try:
         scene = _make_scene(settings)
         while True:
@@ -154,7 +158,7 @@ def _worker(
                 break
             rows = _chunk_rows(settings, transitions, index)
             arrays = collect_chunk(
-                scene, settings, index, rows, report=lambda n: results.put(("rows", n))
+                scene, settings, index, rows, report=lambda n: results.put(("rows", (pid, n)))
             )
             _write_chunk(chunk_path(Path(out), index), arrays)
             results.put(("chunk", index))
@@ -233,20 +237,21 @@ def collect(
     ]
     done_rows = transitions - sum(_chunk_rows(settings, transitions, k) for k in missing)
     start = time.perf_counter()
-    bar = _progress_bar(transitions, done_rows, progress)
+    serial = workers == 1 or len(missing) <= 1
+    meter = _Meter(_progress_bar(transitions, done_rows, progress), 1 if serial else workers)
     try:
-        if workers == 1 or len(missing) <= 1:
+        if serial:
             scene = _make_scene(settings)
             for k in missing:
                 rows = _chunk_rows(settings, transitions, k)
                 _write_chunk(
-                    chunk_path(path, k), collect_chunk(scene, settings, k, rows, bar.update)
+                    chunk_path(path, k), collect_chunk(scene, settings, k, rows, meter.update)
                 )
             scene.close()
         else:
-            _collect_parallel(path, settings, transitions, missing, workers, bar)
+            _collect_parallel(path, settings, transitions, missing, workers, meter)
     finally:
-        bar.close()
+        meter.close()
     return CollectResult(
         out=path,
         transitions=transitions,
@@ -254,6 +259,7 @@ def collect(
         collected_chunks=len(missing),
         collected_rows=transitions - done_rows,
         seconds=time.perf_counter() - start,
+        steady_transitions_per_second=meter.steady_rate(),
     )
 
 
@@ -263,12 +269,12 @@ def _collect_parallel(
     transitions: int,
     missing: list[int],
     workers: int,
-    bar: Any,
+    meter: _Meter,
 ) -> None:
     ctx = mp.get_context("spawn")
     tasks: Any = ctx.Queue()
     results: Any = ctx.Queue()
-    workers = min(workers, len(missing))
+    workers = meter.workers = min(workers, len(missing))
     for k in missing:
         tasks.put(k)
     for _ in range(workers):
@@ -294,7 +300,7 @@ def _collect_parallel(
                     ) from None
                 continue
             if kind == "rows":
-                bar.update(value)
+                meter.update(value[1], source=value[0])
             elif kind == "exit":
                 running -= 1
             elif kind == "error":
@@ -304,6 +310,35 @@ def _collect_parallel(
             if p.is_alive():
                 p.terminate()
             p.join()
+
+
+class _Meter:
+    """The progress bar, and the steady-state rate: rows delivered after every worker has
+    delivered its first episode, over the time since that moment."""
+
+    def __init__(self, bar: Any, workers: int) -> None:
+        self.bar = bar
+        self.workers = workers
+        self.sources: set[int] = set()
+        self.ready_at: float | None = None
+        self.rows_after = 0
+
+    def update(self, n: int, source: int = 0) -> None:
+        self.bar.update(n)
+        if self.ready_at is not None:
+            self.rows_after += n
+            return
+        self.sources.add(source)
+        if len(self.sources) >= self.workers:
+            self.ready_at = time.perf_counter()
+
+    def steady_rate(self) -> float:
+        if self.ready_at is None or self.rows_after == 0:
+            return 0.0
+        return self.rows_after / (time.perf_counter() - self.ready_at)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 class _NoBar:
