@@ -76,9 +76,13 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         "collection; the data do not depend on --workers.",
     )
     p.add_argument("env", choices=["manipulation"], help="environment")
-    p.add_argument("--transitions", type=int, required=True, help="number of transitions N")
-    p.add_argument("--workers", type=int, default=1, help="worker processes W (default 1)")
-    p.add_argument("--out", required=True, help="dataset directory DIR")
+    p.add_argument(
+        "--transitions", type=int, required=True, metavar="N", help="number of transitions N"
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, metavar="W", help="worker processes W (default 1)"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory")
     p.add_argument("--seed", type=int, default=0, help="collection seed (default 0)")
     p.add_argument("--horizon", type=int, default=250, help="episode length (default 250)")
     p.add_argument(
