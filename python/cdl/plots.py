@@ -261,7 +261,9 @@ def kstep_curves(
     if not conditions:
         raise ValueError("curves is empty: nothing to plot")
     fig = Figure(figsize=(3.0 * len(conditions) + 0.5, 3.2))
-    axes = [fig.add_subplot(1, len(conditions), i + 1) for i in range(len(conditions))]
+    axes = [fig.add_subplot(1, len(conditions), 1)]
+    for i in range(1, len(conditions)):  # one y scale, so that ID and OOD compare at a glance
+        axes.append(fig.add_subplot(1, len(conditions), i + 1, sharey=axes[0]))
     for ax, cond in zip(axes, conditions, strict=True):
         for mi, (method, values) in enumerate(curves[cond].items()):
             arr = np.atleast_2d(np.asarray(values, dtype=np.float64))
