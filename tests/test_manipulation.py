@@ -375,6 +375,7 @@ def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
     same = data["episode"][1:] == data["episode"][:-1]
     np.testing.assert_array_equal(data["next_obs"][:-1][same], data["obs"][1:][same])
     assert (np.abs(data["action"]) <= 1).all()
+    np.testing.assert_array_equal(data["next_obs"][:, 8:11], data["obs"][:, 8:11])  # unm
     loaded = TransitionDataset.load(out)  # the training pipeline's reader
     assert loaded.spec == variables() and len(loaded) == 50 and loaded.env == "manipulation"
     np.testing.assert_array_equal(loaded.next_obs, data["next_obs"])
