@@ -134,6 +134,15 @@ def max_features_forward(
     ``x [N, K]``, ``w [J, K, F]``, ``b [J, S, F]``, ``slot_start [S + 1]``, ``mask [N, J, S]``.
     """
 
+def max_features_top2(
+    x: npt.NDArray[np.float32],
+    w: npt.NDArray[np.float32],
+    b: npt.NDArray[np.float32],
+    slot_start: npt.NDArray[np.int64],
+    mask: npt.NDArray[np.bool_],
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.float32]]:
+    """``max_features_forward`` plus the second largest feature ``[J, N, F]``."""
+
 def max_features_backward(
     x: npt.NDArray[np.float32],
     w: npt.NDArray[np.float32],

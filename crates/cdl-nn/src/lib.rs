@@ -53,6 +53,9 @@ pub struct PerInputLinear<'a> {
     pub features: usize,
 }
 
+/// `(top, arg, second)` of [`PerInputLinear::forward_top2`], each `[J, N, F]`.
+pub type Top2 = (Vec<f32>, Vec<i32>, Vec<f32>);
+
 /// Gradients of a [`PerInputLinear`] forward pass.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Gradients {
@@ -98,13 +101,97 @@ impl Sparse {
     }
 }
 
-/// `o = max(o, vals)` element-wise, recording `slot` where `vals` wins (ties keep `o`).
-#[inline]
-fn update_max(o: &mut [f32], a: &mut [i32], vals: impl Iterator<Item = f32>, slot: i32) {
-    for ((o, a), v) in o.iter_mut().zip(a.iter_mut()).zip(vals) {
+/// `o = max(o, feat)` element-wise, recording `slot` where `feat` wins (ties keep `o`).
+#[inline(always)]
+fn update_max(o: &mut [f32], a: &mut [i32], feat: &[f32], slot: i32) {
+    for ((o, a), &v) in o.iter_mut().zip(a.iter_mut()).zip(feat) {
         let gt = v > *o;
         *o = if gt { v } else { *o };
         *a = if gt { slot } else { *a };
+    }
+}
+
+/// [`update_max`] that also keeps the second largest value in `second`.
+#[inline(always)]
+fn update_top2(o: &mut [f32], a: &mut [i32], second: &mut [f32], feat: &[f32], slot: i32) {
+    for (((o, a), sec), &v) in o.iter_mut().zip(a.iter_mut()).zip(second).zip(feat) {
+        let gt = v > *o;
+        let loser = if gt { *o } else { v };
+        *sec = if loser > *sec { loser } else { *sec };
+        *o = if gt { v } else { *o };
+        *a = if gt { slot } else { *a };
+    }
+}
+
+/// One forward pass's shared inputs; [`Pool::run`] pools the features of one output.
+struct Pool<'a> {
+    layer: &'a PerInputLinear<'a>,
+    sparse: &'a Sparse,
+    mask: &'a [bool],
+    n: usize,
+}
+
+impl Pool<'_> {
+    /// Pool output `jj` for every sample into `out_j`, `arg_j` (and `second_j`), each `[N, F]`.
+    fn run(&self, jj: usize, out_j: &mut [f32], arg_j: &mut [i32], second_j: Option<&mut [f32]>) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { self.run_avx2(jj, out_j, arg_j, second_j) };
+        }
+        self.run_portable(jj, out_j, arg_j, second_j)
+    }
+
+    /// The same loop compiled for AVX2 + FMA (8 lanes instead of SSE2's 4).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2(
+        &self,
+        jj: usize,
+        out_j: &mut [f32],
+        arg_j: &mut [i32],
+        second_j: Option<&mut [f32]>,
+    ) {
+        self.run_portable(jj, out_j, arg_j, second_j)
+    }
+
+    #[inline(always)]
+    fn run_portable(
+        &self,
+        jj: usize,
+        out_j: &mut [f32],
+        arg_j: &mut [i32],
+        mut second_j: Option<&mut [f32]>,
+    ) {
+        let l = self.layer;
+        let (k, s, j, f) = (l.width(), l.slots(), l.outputs, l.features);
+        let mut feat = vec![0.0f32; f];
+        for sample in 0..self.n {
+            let o = &mut out_j[sample * f..(sample + 1) * f];
+            let a = &mut arg_j[sample * f..(sample + 1) * f];
+            let m = &self.mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
+            o.fill(f32::NEG_INFINITY);
+            // Validated by the caller: every row allows a slot. NaN features never win.
+            a.fill(m.iter().position(|&on| on).unwrap_or(0) as i32);
+            let mut second = second_j.as_deref_mut().map(|sec| {
+                let sec = &mut sec[sample * f..(sample + 1) * f];
+                sec.fill(f32::NEG_INFINITY);
+                sec
+            });
+            for slot in (0..s).filter(|&slot| m[slot]) {
+                feat.copy_from_slice(&l.b[(jj * s + slot) * f..][..f]);
+                for &(col, v) in self.sparse.get(sample, slot, s) {
+                    let row = &l.w[(jj * k + col as usize) * f..][..f];
+                    for (acc, &w) in feat.iter_mut().zip(row) {
+                        *acc += v * w;
+                    }
+                }
+                match second.as_deref_mut() {
+                    Some(sec) => update_top2(o, a, sec, &feat, slot as i32),
+                    None => update_max(o, a, &feat, slot as i32),
+                }
+            }
+        }
     }
 }
 
@@ -188,42 +275,63 @@ impl PerInputLinear<'_> {
         if n * j * f == 0 {
             return Ok((out, arg));
         }
+        let pool = Pool {
+            layer: self,
+            sparse: &sparse,
+            mask,
+            n,
+        };
         // One thread per output variable: its weights stay in cache across the samples.
         out.par_chunks_mut(n * f)
             .zip(arg.par_chunks_mut(n * f))
             .enumerate()
-            .for_each(|(jj, (out_j, arg_j))| {
-                let mut feat = vec![0.0f32; f];
-                for sample in 0..n {
-                    let o = &mut out_j[sample * f..(sample + 1) * f];
-                    let a = &mut arg_j[sample * f..(sample + 1) * f];
-                    let m = &mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
-                    o.fill(f32::NEG_INFINITY);
-                    // Validated above: every row allows a slot. NaN features never win.
-                    a.fill(m.iter().position(|&on| on).unwrap_or(0) as i32);
-                    for slot in (0..s).filter(|&slot| m[slot]) {
-                        let bias = &self.b[(jj * s + slot) * f..][..f];
-                        let row = |col: u32| &self.w[(jj * k + col as usize) * f..][..f];
-                        match sparse.get(sample, slot, s) {
-                            [] => update_max(o, a, bias.iter().copied(), slot as i32),
-                            &[(col, v)] => {
-                                let vals = bias.iter().zip(row(col)).map(|(&b, &w)| b + v * w);
-                                update_max(o, a, vals, slot as i32)
-                            }
-                            entries => {
-                                feat.copy_from_slice(bias);
-                                for &(col, v) in entries {
-                                    for (acc, &w) in feat.iter_mut().zip(row(col)) {
-                                        *acc += v * w;
-                                    }
-                                }
-                                update_max(o, a, feat.iter().copied(), slot as i32)
-                            }
-                        }
-                    }
-                }
-            });
+            .for_each(|(jj, (out_j, arg_j))| pool.run(jj, out_j, arg_j, None));
         Ok((out, arg))
+    }
+
+    /// Like [`forward`](Self::forward), plus the second largest feature `[J, N, F]`: the max
+    /// over all allowed slots but the arg-max one. From these, the pooled feature with any
+    /// single slot dropped is `if arg == s { second } else { top }` (CMI needs all of them).
+    /// Every (sample, output) needs at least two allowed slots.
+    pub fn forward_top2(&self, x: &[f32], n: usize, mask: &[bool]) -> Result<Top2, NnError> {
+        self.validate()?;
+        let (k, s, j, f) = (self.width(), self.slots(), self.outputs, self.features);
+        check("x", format!("[N={n}, K={k}]"), n * k, x.len())?;
+        check(
+            "mask",
+            format!("[N={n}, J={j}, S={s}]"),
+            n * j * s,
+            mask.len(),
+        )?;
+        for (i, row) in mask.chunks_exact(s.max(1)).enumerate() {
+            if row.iter().filter(|&&m| m).count() < 2 {
+                return Err(NnError::NoActiveInput {
+                    sample: i / j,
+                    output: i % j,
+                });
+            }
+        }
+        let sparse = Sparse::new(x, n, self.slot_start);
+        let mut out = vec![0.0f32; n * j * f];
+        let mut arg = vec![0i32; n * j * f];
+        let mut second = vec![0.0f32; n * j * f];
+        if n * j * f == 0 {
+            return Ok((out, arg, second));
+        }
+        let pool = Pool {
+            layer: self,
+            sparse: &sparse,
+            mask,
+            n,
+        };
+        out.par_chunks_mut(n * f)
+            .zip(arg.par_chunks_mut(n * f))
+            .zip(second.par_chunks_mut(n * f))
+            .enumerate()
+            .for_each(|(jj, ((out_j, arg_j), second_j))| {
+                pool.run(jj, out_j, arg_j, Some(second_j))
+            });
+        Ok((out, arg, second))
     }
 
     /// Gradients of `sum(grad * forward(x, mask).0)` given the forward arg-max `arg`.

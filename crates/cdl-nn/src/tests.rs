@@ -215,3 +215,38 @@ fn bad_inputs_are_reported() {
         Err(NnError::Slots { .. })
     ));
 }
+
+#[test]
+fn top2_gives_the_max_without_the_argmax_slot() {
+    let mut c = case(7, 9, 3, 5, &[3, 1, 1, 4, 2]);
+    for row in c.mask.chunks_mut(5) {
+        row[1] = true; // at least two slots per row
+    }
+    let l = layer(&c);
+    let (top, arg, second) = l.forward_top2(&c.x, c.n, &c.mask).unwrap();
+    let (plain, plain_arg) = l.forward(&c.x, c.n, &c.mask).unwrap();
+    assert_eq!((&top, &arg), (&plain, &plain_arg));
+    // Dropping the arg-max slot from the mask gives `second`.
+    for (i, (&a, &sec)) in arg.iter().zip(&second).enumerate() {
+        let (j, n, t) = (i / (c.n * c.f), (i / c.f) % c.n, i % c.f);
+        let mut dropped = Case {
+            mask: c.mask.clone(),
+            ..case(7, 9, 3, 5, &[3, 1, 1, 4, 2])
+        };
+        dropped.mask[(n * c.j + j) * 5 + a as usize] = false;
+        let expect = naive(&dropped)[i];
+        assert!(
+            (sec - expect).abs() < 1e-5,
+            "entry {i} ({j}, {n}, {t}): {sec} vs {expect}"
+        );
+    }
+    c.mask[0..5].copy_from_slice(&[false, true, false, false, false]);
+    let err = layer(&c).forward_top2(&c.x, c.n, &c.mask).unwrap_err();
+    assert_eq!(
+        err,
+        NnError::NoActiveInput {
+            sample: 0,
+            output: 0
+        }
+    );
+}

@@ -72,6 +72,48 @@ fn max_features_forward<'py>(
     ))
 }
 
+type Top2<'py> = (
+    Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray3<i32>>,
+    Bound<'py, PyArray3<f32>>,
+);
+
+/// Like `max_features_forward`, plus the second largest feature `[J, N, F]` (the max without
+/// the arg-max slot), from which every "all inputs but one" pooled feature follows.
+#[pyfunction]
+fn max_features_top2<'py>(
+    py: Python<'py>,
+    x: PyReadonlyArray2<'py, f32>,
+    w: PyReadonlyArray3<'py, f32>,
+    b: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    mask: PyReadonlyArray3<'py, bool>,
+) -> PyResult<Top2<'py>> {
+    let starts = slot_starts(&slot_start)?;
+    let (n, (j, _, f)) = (x.shape()[0], w.as_array().dim());
+    let layer = PerInputLinear {
+        w: slice("w", &w)?,
+        b: slice("b", &b)?,
+        slot_start: &starts,
+        outputs: j,
+        features: f,
+    };
+    let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
+    let (top, arg, second) = py
+        .detach(|| layer.forward_top2(xs, n, ms))
+        .map_err(CoreError::from)?;
+    let shape = (j, n, f);
+    let values = |v: Vec<f32>| {
+        Array3::from_shape_vec(shape, v)
+            .expect("J * N * F values")
+            .into_pyarray(py)
+    };
+    let arg = Array3::from_shape_vec(shape, arg)
+        .expect("J * N * F indices")
+        .into_pyarray(py);
+    Ok((values(top), arg, values(second)))
+}
+
 type Backward<'py> = (
     Bound<'py, PyArray3<f32>>,
     Bound<'py, PyArray3<f32>>,
@@ -127,6 +169,7 @@ fn max_features_backward<'py>(
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
+    m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_backward, m)?)?;
     Ok(())
 }

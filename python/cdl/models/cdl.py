@@ -219,23 +219,8 @@ class CDL(DynamicsModel):
     def cmi_batch(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing)."""
         self.check_batch(obs, action, next_obs)
-        groups = self.encoder.encode(obs, action)
         slots, n = self.encoder.num_slots, obs.shape[0]
-        if self.features.linear:
-            # Variant 0 uses every input, variant v drops slot v - 1: [S, J, (S + 1) * N].
-            keep = torch.ones(slots + 1, slots, dtype=torch.bool, device=obs.device)
-            keep[1:] = ~torch.eye(slots, dtype=torch.bool, device=obs.device)
-            masks = keep.T[:, None, :, None].expand(slots, len(self.spec), slots + 1, n)
-            repeated = [g.repeat(1, 1, slots + 1) for g in groups]
-            pooled = self.features.pool(repeated, masks.reshape(slots, len(self.spec), -1))
-        else:
-            # The max over all inputs but s is the top feature unless slot s holds it.
-            feats = self.features(groups)  # [S, J, f, N]
-            top, arg = feats.topk(2, dim=0)
-            slot_ids = torch.arange(slots, device=obs.device).view(slots, 1, 1, 1)
-            dropped = torch.where(arg[0:1] == slot_ids, top[1:2], top[0:1])  # [S, J, f, N]
-            rest = dropped.permute(1, 2, 0, 3).reshape(*top.shape[1:3], -1)
-            pooled = torch.cat([top[0], rest], dim=2)
+        pooled = self.features.pool_each_dropped(self.encoder.encode(obs, action))
         out = self._out(pooled)
         target = self._values(next_obs).repeat(1, slots + 1)
         current = self._values(obs).repeat(1, slots + 1)

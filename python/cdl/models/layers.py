@@ -26,6 +26,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -164,29 +165,68 @@ class PerInputFeatures(nn.Module):
             return masked_max(self(groups), mask)
         n = x0.shape[-1]
         s = sum(g.shape[0] for g in groups)
-        j, f = self.num_outputs, self.feature_dim
-        x = torch.cat([g.reshape(-1, n) for g in groups], dim=0).T  # [N, K]
-        w = torch.cat(
-            [
-                wg.reshape(wg.shape[0], j, f, -1).permute(1, 0, 3, 2).reshape(j, -1, f)
-                for wg in self.first_w
-            ],
-            dim=1,
-        )  # [J, K, F]
-        b = torch.cat([bg.reshape(bg.shape[0], j, f).transpose(0, 1) for bg in self.first_b], 1)
+        j = self.num_outputs
+        x, w, b, slot_start = self._kernel_inputs(groups)
         if mask is None:
             mask_n = torch.ones(n, j, s, dtype=torch.bool)
         elif mask.ndim == 2:
             mask_n = mask.T.unsqueeze(0).expand(n, j, s).contiguous()
         else:
             mask_n = mask.permute(2, 1, 0).contiguous()
-        widths = [g.shape[1] for g in groups for _ in range(g.shape[0])]
-        slot_start = torch.tensor([0, *itertools.accumulate(widths)], dtype=torch.int64)
         input_grad = torch.tensor(
             [g.requires_grad for g in groups for _ in range(g.shape[0])], dtype=torch.bool
         )
         out = _FusedMaxFeatures.apply(x, w, b, mask_n, slot_start, input_grad)
         return out.transpose(1, 2)  # [J, F, N]
+
+    def pool_each_dropped(self, groups: Sequence[Tensor]) -> Tensor:
+        """Pooled features with nothing dropped and with each input dropped in turn.
+
+        Returns ``[J, feature_dim, (S + 1) * N]``: block 0 (the first ``N`` columns) uses every
+        input, block ``1 + s`` every input but slot ``s``. The max over all inputs but ``s`` is
+        the largest feature unless slot ``s`` holds it, then the second largest, so one top-2
+        pass gives all ``S + 1`` variants. No gradient flows (this serves CMI estimation).
+        """
+        with torch.no_grad():
+            if self.linear and groups[0].device.type == "cpu" and groups[0].dtype == torch.float32:
+                from cdl import _core
+
+                x, w, b, slot_start = self._kernel_inputs(groups)
+                mask = np.ones((x.shape[0], self.num_outputs, b.shape[1]), dtype=np.bool_)
+                top_n, arg_n, second_n = _core.max_features_top2(
+                    x.numpy(), w.numpy(), b.numpy(), slot_start.numpy(), mask
+                )
+                # [J, N, F] -> [1, J, F, N]
+                top, second = (torch.from_numpy(t).transpose(1, 2)[None] for t in (top_n, second_n))
+                arg = torch.from_numpy(arg_n).transpose(1, 2)[None]
+            else:
+                values, index = self(groups).topk(2, dim=0)  # [2, J, F, N]
+                top, second, arg = values[0:1], values[1:2], index[0:1]
+            slots = sum(g.shape[0] for g in groups)
+            slot_ids = torch.arange(slots, device=top.device).view(slots, 1, 1, 1)
+            dropped = torch.where(arg == slot_ids, second, top)  # [S, J, F, N]
+            rest = dropped.permute(1, 2, 0, 3).reshape(*top.shape[1:3], -1)
+            return torch.cat([top[0], rest], dim=2)
+
+    def _kernel_inputs(self, groups: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Inputs ``x [N, K]``, weights ``w [J, K, F]``, ``b [J, S, F]`` and slot columns of
+        the fused kernel (differentiable rearrangements of the stacked parameters)."""
+        n = groups[0].shape[-1]
+        j, f = self.num_outputs, self.feature_dim
+        x = torch.cat([g.reshape(-1, n) for g in groups], dim=0).T.contiguous()
+        w = torch.cat(
+            [
+                wg.reshape(wg.shape[0], j, f, -1).permute(1, 0, 3, 2).reshape(j, -1, f)
+                for wg in self.first_w
+            ],
+            dim=1,
+        ).contiguous()
+        b = torch.cat(
+            [bg.reshape(bg.shape[0], j, f).transpose(0, 1) for bg in self.first_b], 1
+        ).contiguous()
+        widths = [g.shape[1] for g in groups for _ in range(g.shape[0])]
+        slot_start = torch.tensor([0, *itertools.accumulate(widths)], dtype=torch.int64)
+        return x, w, b, slot_start
 
     def forward(self, groups: Sequence[Tensor]) -> Tensor:
         parts = [

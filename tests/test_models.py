@@ -1,0 +1,275 @@
+"""CDL model, shared layers and the fused feature kernel (no training beyond a few updates)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cdl.models import CDL, METHODS, CDLConfig, DynamicsModel
+from cdl.models.layers import InputEncoder, PerInputFeatures, VariableHeads, masked_max
+from cdl.spec import ActionSpec, Variable, VariableSpec
+
+
+def mixed_spec(action: str = "discrete") -> VariableSpec:
+    state = [
+        Variable("c0", "categorical", 3),
+        Variable("x0", "continuous"),
+        Variable("c1", "categorical", 3),
+        Variable("c2", "categorical", 4),
+        Variable("x1", "continuous"),
+    ]
+    return VariableSpec(state, ActionSpec(action, 6 if action == "discrete" else 2))
+
+
+def random_batch(spec: VariableSpec, n: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
+    cols = []
+    for v in spec.state:
+        if v.is_categorical:
+            cols.append(torch.randint(v.num_classes, (n,), generator=gen).float())
+        else:
+            cols.append(0.01 * torch.randn(n, generator=gen))
+    obs = torch.stack(cols, dim=1)
+    if spec.action.is_discrete:
+        action = torch.randint(spec.action.n, (n,), generator=gen)
+    else:
+        action = torch.rand(n, spec.action.n, generator=gen) * 2 - 1
+    return obs, action
+
+
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+@pytest.mark.parametrize("mask_kind", ["none", "shared", "per_sample"])
+def test_fused_pool_matches_tensor_formulation(action: str, mask_kind: str) -> None:
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(1)
+    spec = mixed_spec(action)
+    enc = InputEncoder(spec)
+    feats = PerInputFeatures(enc, len(spec), 8)
+    obs, act = random_batch(spec, 17, gen)
+    groups = enc.encode(obs, act)
+    for g in groups[:-1]:
+        g.requires_grad_(True)
+    s, j, n = enc.num_slots, len(spec), obs.shape[0]
+    mask = {
+        "none": None,
+        "shared": torch.rand(s, j, generator=gen) > 0.4,
+        "per_sample": torch.rand(s, j, n, generator=gen) > 0.4,
+    }[mask_kind]
+    if mask is not None:
+        mask[0] = True  # every output keeps an input
+    fused = feats.pool(groups, mask)
+    reference = masked_max(feats(groups), mask)
+    torch.testing.assert_close(fused, reference, rtol=0, atol=1e-6)
+    weight = torch.randn(fused.shape, generator=gen)
+    inputs = [*feats.parameters(), *groups[:-1]]
+    g_fused = torch.autograd.grad((fused * weight).sum(), inputs)
+    g_ref = torch.autograd.grad((reference * weight).sum(), inputs)
+    for a, b in zip(g_fused, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_pool_rejects_an_output_without_inputs() -> None:
+    spec = mixed_spec()
+    enc = InputEncoder(spec)
+    feats = PerInputFeatures(enc, len(spec), 4)
+    obs, act = random_batch(spec, 3, torch.Generator().manual_seed(0))
+    mask = torch.ones(enc.num_slots, len(spec), dtype=torch.bool)
+    mask[:, 2] = False
+    with pytest.raises(ValueError, match="output 2"):
+        feats.pool(enc.encode(obs, act), mask)
+
+
+def test_heads_normalise_and_clip_std() -> None:
+    spec = mixed_spec()
+    heads = VariableHeads(spec, std_range=(0.001, 0.01))
+    out = 5 * torch.randn(len(spec), heads.out_dim, 7)
+    # Categorical: the probabilities over all classes sum to one; padded classes get none.
+    for j, v in enumerate(spec.state):
+        if not v.is_categorical:
+            continue
+        total = torch.zeros(7)
+        for c in range(v.num_classes):
+            target = torch.zeros(len(spec), 7)
+            target[j] = c
+            total += heads.log_prob(out, target)[j].exp()
+        torch.testing.assert_close(total, torch.ones(7))
+    # Continuous: the density at the mean is 1 / (sqrt(2 pi) std) with std in the range.
+    mean = heads.mode(out)
+    lp = heads.log_prob(out, mean)
+    for j, v in enumerate(spec.state):
+        if v.is_categorical:
+            continue
+        std = torch.exp(-lp[j] - 0.5 * np.log(2 * np.pi))
+        assert torch.all(std >= 0.001 * (1 - 1e-4)) and torch.all(std <= 0.01 * (1 + 1e-4))
+
+
+@pytest.mark.parametrize("extractor_hidden", [(), (8,)])
+def test_cmi_batch_equals_explicit_masking(extractor_hidden: tuple[int, ...]) -> None:
+    """Fused kernel (linear extractors) and top-2 (MLP extractors) vs one pass per mask."""
+    torch.manual_seed(0)
+    spec = mixed_spec()
+    d = len(spec)
+    config = CDLConfig(feature_dim=16, predictor_hidden=(16,), extractor_hidden=extractor_hidden)
+    model = CDL(spec, config)
+    assert model.features.linear == (extractor_hidden == ())
+    obs, act = random_batch(spec, 20, torch.Generator().manual_seed(2))
+    nxt, _ = random_batch(spec, 20, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        cmi = model.cmi_batch(obs, act, nxt)
+        feats = model.features(model.encoder.encode(obs, act))
+        target, current = nxt.T.contiguous(), obs.T.contiguous()
+        lp_full = model.heads.log_prob(model.predictor(masked_max(feats)), target, current)
+        expected = torch.zeros(d, d + 1)
+        for i in range(d + 1):  # graph column i = slot slot_of_input[i]
+            mask = torch.ones(d + 1, d, dtype=torch.bool)
+            mask[model.encoder._slot_of_input[i]] = False
+            out = model.predictor(masked_max(feats, mask))
+            expected[:, i] = (lp_full - model.heads.log_prob(out, target, current)).mean(dim=1)
+    torch.testing.assert_close(cmi, expected, rtol=1e-4, atol=1e-5)
+    before = model.cmi()
+    model.on_eval(obs, act, nxt, step=10)
+    np.testing.assert_allclose(model.cmi(), 0.999 * before + 0.001 * cmi.numpy(), rtol=1e-5)
+
+
+def test_causal_model_ignores_non_parents() -> None:
+    torch.manual_seed(0)
+    spec = mixed_spec()
+    d = len(spec)
+    model = CDL(spec, CDLConfig(feature_dim=8, predictor_hidden=(8,), threshold=0.5))
+    graph = np.eye(d, d + 1, dtype=bool)
+    graph[2, 0] = True  # c0 -> c1'
+    graph[:, d] = True  # the action affects everything
+    model.cmi_ema.copy_(torch.from_numpy(graph.astype(np.float32)))
+    np.testing.assert_array_equal(model.causal_graph(), graph)
+    gen = torch.Generator().manual_seed(4)
+    obs, act = random_batch(spec, 9, gen)
+    nxt, _ = random_batch(spec, 9, gen)
+    base = model.log_prob(obs, act, nxt)
+    changed = obs.clone()
+    changed[:, 3] = (changed[:, 3] + 1) % 4  # c2 is a parent of c2' only
+    after = model.log_prob(changed, act, nxt)
+    others = [j for j in range(d) if j != 3]
+    torch.testing.assert_close(after[:, others], base[:, others])
+    assert not torch.allclose(after[:, 3], base[:, 3])
+    changed = obs.clone()
+    changed[:, 0] = (changed[:, 0] + 1) % 3  # c0 is a parent of c0' and c1'
+    after = model.log_prob(changed, act, nxt)
+    assert not torch.allclose(after[:, 2], base[:, 2])
+    torch.testing.assert_close(after[:, [1, 3, 4]], base[:, [1, 3, 4]])
+
+
+def test_loss_is_deterministic_and_trains() -> None:
+    spec = mixed_spec()
+
+    def run() -> list[float]:
+        torch.manual_seed(0)
+        model = CDL(spec, CDLConfig(feature_dim=16, predictor_hidden=(16,)))
+        opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+        gen = torch.Generator().manual_seed(5)
+        obs = torch.stack([random_batch(spec, 32, gen)[0] for _ in range(3)], dim=1)
+        actions = torch.randint(6, (32, 2), generator=gen)
+        losses = []
+        for step in range(30):
+            loss, info = model.loss(obs, actions, step)
+            assert set(info) >= {"nll_full", "nll_drop"}
+            assert ("nll_causal" in info) == (step % 10 == 0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        return losses
+
+    first, second = run(), run()
+    assert first == second
+    assert np.mean(first[-5:]) < np.mean(first[:5])
+
+
+def test_predict_rollout_and_abstraction() -> None:
+    torch.manual_seed(0)
+    spec = mixed_spec()
+    d = len(spec)
+    model = CDL(spec, CDLConfig(feature_dim=8, predictor_hidden=(8,), threshold=0.5))
+    graph = np.eye(d, d + 1, dtype=bool)
+    graph[0, d] = True  # a -> c0
+    graph[2, 0] = True  # c0 -> c1
+    graph[2, 3] = True  # c2 -> c1: c2 action-relevant; x0, x1 irrelevant
+    model.cmi_ema.copy_(torch.from_numpy(graph.astype(np.float32)))
+    gen = torch.Generator().manual_seed(6)
+    obs, _ = random_batch(spec, 5, gen)
+    actions = torch.randint(6, (5, 4), generator=gen)
+    with torch.no_grad():
+        states = model.rollout(obs, actions)
+        assert states.shape == (5, 4, d)
+        step = obs
+        for t in range(4):
+            step = model.predict(step, actions[:, t])
+            torch.testing.assert_close(states[:, t], step)
+        abstract = model.abstract_model()
+        np.testing.assert_array_equal(abstract.kept, [0, 2, 3])
+        kept = torch.from_numpy(abstract.kept)
+        torch.testing.assert_close(
+            abstract.rollout(obs[:, kept], actions), states[:, :, kept], rtol=0, atol=0
+        )
+        nxt, _ = random_batch(spec, 5, gen)
+        torch.testing.assert_close(
+            abstract.log_prob(obs[:, kept], actions[:, 0], nxt[:, kept]),
+            model.log_prob(obs, actions[:, 0], nxt)[:, kept],
+        )
+    assert abstract.graph.shape == (3, 4)
+
+
+def test_save_load_round_trip(tmp_path) -> None:
+    torch.manual_seed(0)
+    spec = mixed_spec("continuous")
+    model = CDL(spec, CDLConfig(feature_dim=8, predictor_hidden=(8, 4), threshold=0.03))
+    obs, act = random_batch(spec, 8, torch.Generator().manual_seed(1))
+    model.on_eval(obs, act, random_batch(spec, 8, torch.Generator().manual_seed(2))[0], step=10)
+    model.save(tmp_path / "m")
+    loaded = DynamicsModel.load(tmp_path / "m.safetensors")
+    assert isinstance(loaded, CDL) and loaded.config == model.config
+    np.testing.assert_array_equal(loaded.cmi(), model.cmi())
+    obs, act = random_batch(spec, 4, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(loaded.predict(obs, act), model.predict(obs, act))
+    with pytest.raises(ValueError, match="does not exist"):
+        CDL.load(tmp_path / "missing")
+    other = CDL(mixed_spec(), CDLConfig(feature_dim=8, predictor_hidden=(8, 4)))
+    other.save(tmp_path / "other")
+    (tmp_path / "m.safetensors").replace(tmp_path / "other.safetensors")
+    with pytest.raises(ValueError, match="does not fit"):
+        CDL.load(tmp_path / "other")
+
+
+def test_config_validation_and_bad_inputs() -> None:
+    spec = mixed_spec()
+    for field, value in [
+        ("feature_dim", 0),
+        ("predictor_hidden", (8, 0)),
+        ("std_range", (0.01, 0.001)),
+        ("ema_discount", 1.0),
+        ("causal_every", 0),
+        ("threshold", -1.0),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            CDL(spec, CDLConfig(**{field: value}))
+    with pytest.raises(ValueError, match="unknown CDLConfig field"):
+        CDLConfig.from_dict({"feature_dims": 3})
+    with pytest.raises(TypeError, match="VariableSpec"):
+        CDL("spec", CDLConfig())  # type: ignore[arg-type]
+    model = CDL(spec, CDLConfig(feature_dim=4, predictor_hidden=()))
+    obs, act = random_batch(spec, 3, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"obs must have shape \[B, 5\]"):
+        model.predict(obs[:, :4], act)
+    with pytest.raises(ValueError, match="discrete action"):
+        model.predict(obs, act[:2])
+    with pytest.raises(ValueError, match="H >= 1"):
+        model.loss(obs[:, None], act[:, None], 0)
+    assert METHODS["cdl"] is CDL
+
+
+def test_paper_defaults_per_env() -> None:
+    assert CDLConfig.for_env("chemical", "chain").threshold == 0.05
+    assert CDLConfig.for_env("chemical", "full").threshold == 0.01
+    physical = CDLConfig.for_env("physical")
+    assert (physical.feature_dim, physical.predictor_hidden) == (128, (128, 128))
+    manipulation = CDLConfig.for_env("manipulation")
+    assert (manipulation.feature_dim, manipulation.threshold) == (128, 0.002)
