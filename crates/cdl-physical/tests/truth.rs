@@ -170,3 +170,24 @@ fn auto_samples_when_enumeration_is_infeasible() {
     assert_eq!(truth.transitions, cdl_physical::truth::DEFAULT_SAMPLES);
     assert!(truth.graph.iter().all(|&e| e));
 }
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let board = Board::new(4, 4, 3, 1, None).unwrap();
+    let run = |threads: usize, method: TruthMethod| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| ground_truth(&board, method, true))
+    };
+    for method in [
+        TruthMethod::Exact,
+        TruthMethod::Sample {
+            samples: 5000,
+            seed: 2,
+        },
+    ] {
+        assert_eq!(run(1, method), run(2, method));
+    }
+}

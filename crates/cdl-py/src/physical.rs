@@ -150,6 +150,13 @@ impl PhysicalCore {
             .map(|m| slice("mask", m.as_slice()))
             .transpose()?;
         let obs = slice_mut("obs", obs.as_slice_mut())?;
+        let (b, d) = (self.env.num_envs(), self.env.board().num_variables());
+        if obs.len() != b * d {
+            return Err(PyValueError::new_err(format!(
+                "obs must have shape ({b}, {d}), got {} values",
+                obs.len()
+            )));
+        }
         let env = &mut self.env;
         py.detach(|| -> Result<(), CoreError> {
             env.reset(seeds, mask)?;

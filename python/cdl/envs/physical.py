@@ -19,7 +19,7 @@ Episodes last ``episode_length`` (100) steps; the last one is ``truncated`` and 
 always False. The goal is the positions of the controllable objects after ``goal_steps`` (30)
 uniformly random actions from the reset state; the dense reward is
 
-    r = (width + height - 2) - mean_k |x_k - gx_k| + |y_k - gy_k|,
+    r = (width + height - 2) - mean_k (|x_k - gx_k| + |y_k - gy_k|),
 
 and ``info["success"]`` is True when every controllable object is on its goal cell. (The
 authors' release lets a pushed object move although the pusher's move then fails, and tests
