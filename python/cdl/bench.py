@@ -99,7 +99,23 @@ def _bench_env(args: argparse.Namespace) -> None:
     ENV_BENCHES[args.rest[0]](args)
 
 
-TARGETS: dict[str, Target] = {"graph": _bench_graph, "env": _bench_env}
+def _bench_train(args: argparse.Namespace) -> None:
+    import os
+
+    from cdl.train import RELEASE_UPDATES_PER_S, bench_updates
+
+    load = os.getloadavg()[0]
+    print(f"CDL training updates/s on chemical collider10 (--steps updates; load {load:.2f})")
+    print(f"{'setting':<46} {'batch':>5} {'H':>2} {'upd/s':>8} {'samples/s':>10} {'vs 3.1':>8}")
+    for row in bench_updates(args.steps or 200):
+        print(
+            f"{row['setting']:<46} {row['batch']:>5} {row['horizon']:>2} "
+            f"{row['updates_per_s']:>8.1f} {row['samples_per_s']:>10.0f} {row['vs_release']:>7.1f}x"
+        )
+    print(f"release baseline: {RELEASE_UPDATES_PER_S} updates/s (batch 64, [64, 64] extractors)")
+
+
+TARGETS: dict[str, Target] = {"graph": _bench_graph, "env": _bench_env, "train": _bench_train}
 
 
 def _bench_methods(args: argparse.Namespace) -> None:

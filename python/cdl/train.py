@@ -606,3 +606,75 @@ def main(args: Any) -> int:
             f"{config.out}/tb"
         )
     return 0
+
+
+# ---------------------------------------------------------------------------------- benchmark
+RELEASE_UPDATES_PER_S = 3.1
+"""The authors' release on chemical collider10, this kind of 2-core machine (batch 64, [64, 64]
+extractors, H = 2, one env step and the periodic CMI evaluation per update)."""
+
+
+def _updates_per_second(
+    model: DynamicsModel,
+    opt: torch.optim.Optimizer,
+    train_s: SegmentSampler,
+    held_s: SegmentSampler,
+    batch: int,
+    count: int,
+) -> float:
+    def update(step: int) -> None:
+        obs, actions = train_s.sample(batch)
+        loss, _ = model.loss(obs, actions, step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 10 == 0:
+            model.on_eval(*held_s.sample_transitions(32), step)
+
+    for step in range(5):
+        update(step)
+    start = time.perf_counter()
+    for step in range(count):
+        update(step)
+    return count / (time.perf_counter() - start)
+
+
+def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, Any]]:
+    """Training updates per second of CDL on chemical collider (``cdl bench train``).
+
+    Each timed update is one segment batch, one Adam step and, every 10th update, the CMI
+    evaluation on 32 held-out transitions, as in training. Returns one row per setting.
+    """
+    torch.set_num_threads(1)
+    env = make_env("chemical", 16, 0, num_objects=num_objects, graph="collider")
+    data = collect(env, 5000, seed=0)
+    train_data, heldout = data.split(0.1)
+    settings = [
+        ("paper: linear extractors, d_f 64, q [64, 32]", {}, 32, 3),
+        ("paper sizes, release batch 64, H 2", {}, 64, 2),
+        ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2),
+    ]
+    rows = []
+    for name, overrides, batch, horizon in settings:
+        torch.manual_seed(0)
+        config = dataclasses.replace(
+            METHODS["cdl"].Config.for_env("chemical", "collider"), **overrides
+        )
+        model = METHODS["cdl"](env.variables, config)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+        train_s = SegmentSampler(train_data, horizon, seed=1)
+        held_s = SegmentSampler(heldout, 1, seed=2)
+
+        count = updates if not overrides else max(20, updates // 10)
+        per_s = _updates_per_second(model, opt, train_s, held_s, batch, count)
+        rows.append(
+            {
+                "setting": name,
+                "batch": batch,
+                "horizon": horizon,
+                "updates_per_s": per_s,
+                "samples_per_s": per_s * batch,
+                "vs_release": per_s / RELEASE_UPDATES_PER_S,
+            }
+        )
+    return rows
