@@ -48,6 +48,8 @@ pub struct Cpt {
     w2p: Vec<f32>,
     /// Whether the CPU has AVX (checked once; the AVX kernel gives the same bits as SSE).
     avx: bool,
+    /// Whether the CPU has AVX2 (for the vectorised softmax; same bits as the scalar one).
+    avx2: bool,
 }
 
 /// Width of the blocks the MLP kernels work in (one AVX register, two SSE registers).
@@ -137,6 +139,10 @@ impl Cpt {
             avx: std::arch::is_x86_feature_detected!("avx"),
             #[cfg(not(target_arch = "x86_64"))]
             avx: false,
+            #[cfg(target_arch = "x86_64")]
+            avx2: std::arch::is_x86_feature_detected!("avx2"),
+            #[cfg(not(target_arch = "x86_64"))]
+            avx2: false,
         })
     }
 
@@ -235,10 +241,24 @@ impl Cpt {
     ) -> u8 {
         self.logits(j, parents, colors, scratch, logits);
         let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        #[cfg(target_arch = "x86_64")]
+        let vectorised = self.avx2 && logits.len() <= LANES;
+        #[cfg(not(target_arch = "x86_64"))]
+        let vectorised = false;
+        if vectorised {
+            // SAFETY: `avx2` is set only where the CPU supports AVX2.
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                avx::exp_shifted(logits, max)
+            };
+        } else {
+            for l in logits.iter_mut() {
+                *l = exp_nonpositive(*l - max);
+            }
+        }
         let mut total = 0.0;
-        for l in logits.iter_mut() {
-            *l = exp_nonpositive(*l - max);
-            total += *l;
+        for &l in logits.iter() {
+            total += l;
         }
         let target = u * total;
         let mut cum = 0.0;
@@ -264,6 +284,22 @@ impl Cpt {
     }
 }
 
+// The constants of `exp_nonpositive`, shared with its AVX2 twin.
+const EXP_MIN: f32 = -87.0;
+/// Round to nearest by the 1.5 * 2^23 trick (valid for |t| < 2^22).
+const SHIFT: f32 = 12_582_912.0;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const INV: [f32; 7] = [
+    1.0,
+    1.0,
+    0.5,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+];
+
 /// `e^x` for `x <= 0` with a relative error below `3e-7` (a few float32 ulps): `2^n * e^y` with
 /// `n` the nearest integer to `x log2(e)`, `y = x - n ln(2)` (Cody-Waite, two-part `ln 2`) and a
 /// degree-6 Taylor polynomial for `e^y`, `|y| <= ln(2) / 2`. Branch-free and without libm calls,
@@ -271,18 +307,15 @@ impl Cpt {
 #[inline]
 fn exp_nonpositive(x: f32) -> f32 {
     // Below -87 the result would be subnormal; such a class has no mass at float32 precision.
-    let x = x.max(-87.0);
-    // Round to nearest by the 1.5 * 2^23 trick (valid for |t| < 2^22).
-    const SHIFT: f32 = 12_582_912.0;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.max(EXP_MIN);
     let shifted = x * std::f32::consts::LOG2_E + SHIFT;
     let n = shifted - SHIFT;
     let y = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0
-        + y * (1.0
-            + y * (0.5
-                + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0))))));
+    // Horner: 1 + y (1 + y (1/2 + y (1/6 + ...))).
+    let mut p = INV[6];
+    for &a in INV[..6].iter().rev() {
+        p = a + y * p;
+    }
     // The low mantissa bits of `shifted` hold `n` (offset by those of SHIFT): `2^n` is built
     // from them without a float-to-int conversion.
     let two_n = f32::from_bits(shifted.to_bits().wrapping_sub(SHIFT.to_bits() - 127) << 23);
@@ -403,7 +436,48 @@ mod avx {
         _mm256_loadu_ps, _mm256_max_ps, _mm256_mul_ps, _mm256_setzero_ps,
     };
 
-    use super::{LANES, Mlp};
+    use std::arch::x86_64::{
+        _mm256_add_epi32, _mm256_castps_si256, _mm256_castsi256_ps, _mm256_set1_epi32,
+        _mm256_set1_ps, _mm256_slli_epi32, _mm256_storeu_ps, _mm256_sub_ps,
+    };
+
+    use super::{EXP_MIN, INV, LANES, LN2_HI, LN2_LO, Mlp, SHIFT};
+
+    /// `values[i] = exp_nonpositive(values[i] - max)` for up to [`LANES`] values at once, with
+    /// exactly the operations of the scalar function (so the same bits).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn exp_shifted(values: &mut [f32], max: f32) {
+        let mut buf = [max; LANES];
+        buf[..values.len()].copy_from_slice(values);
+        // SAFETY: `buf` holds LANES floats.
+        unsafe {
+            let x = _mm256_sub_ps(_mm256_loadu_ps(buf.as_ptr()), _mm256_set1_ps(max));
+            let x = _mm256_max_ps(x, _mm256_set1_ps(EXP_MIN));
+            let shifted = _mm256_add_ps(
+                _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
+                _mm256_set1_ps(SHIFT),
+            );
+            let n = _mm256_sub_ps(shifted, _mm256_set1_ps(SHIFT));
+            let y = _mm256_sub_ps(
+                _mm256_sub_ps(x, _mm256_mul_ps(n, _mm256_set1_ps(LN2_HI))),
+                _mm256_mul_ps(n, _mm256_set1_ps(LN2_LO)),
+            );
+            let mut p = _mm256_set1_ps(INV[6]);
+            for &a in INV[..6].iter().rev() {
+                p = _mm256_add_ps(_mm256_set1_ps(a), _mm256_mul_ps(y, p));
+            }
+            let offset = _mm256_set1_epi32(127 - SHIFT.to_bits() as i32);
+            let two_n = _mm256_castsi256_ps(_mm256_slli_epi32(
+                _mm256_add_epi32(_mm256_castps_si256(shifted), offset),
+                23,
+            ));
+            _mm256_storeu_ps(buf.as_mut_ptr(), _mm256_mul_ps(two_n, p));
+        }
+        values.copy_from_slice(&buf[..values.len()]);
+    }
 
     /// # Safety
     /// The CPU must support AVX.
@@ -599,6 +673,25 @@ mod tests {
                     "{exact} vs {}",
                     fixed[k]
                 );
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_exp_matches_scalar_bitwise() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut rng = Pcg64::new(3, 1);
+        for len in 1..=LANES {
+            for _ in 0..2000 {
+                let logits: Vec<f32> = (0..len).map(|_| rng.random_range(-120.0..40.0)).collect();
+                let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut vector = logits.clone();
+                unsafe { avx::exp_shifted(&mut vector, max) };
+                let scalar: Vec<f32> = logits.iter().map(|&l| exp_nonpositive(l - max)).collect();
+                assert_eq!(vector, scalar);
             }
         }
     }
