@@ -31,8 +31,10 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
+import numba
 import numpy as np
 import numpy.typing as npt
+import robosuite.macros
 from robosuite.controllers import load_composite_controller_config, load_part_controller_config
 from robosuite.environments.manipulation.manipulation_env import (
     ManipulationEnv as _RobosuiteManipulationEnv,
@@ -101,6 +103,71 @@ def _absolute_gripper_command(action: npt.NDArray[np.floating]) -> npt.NDArray[n
     return np.array([command, -command])
 
 
+@numba.njit(cache=True)
+def _osc_kernel(
+    jacp: np.ndarray,
+    jacr: np.ndarray,
+    mass_full: np.ndarray,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    site_xpos: np.ndarray,
+    site_xmat: np.ndarray,
+    qfrc_bias: np.ndarray,
+    site: int,
+    qpos_index: np.ndarray,
+    qvel_index: np.ndarray,
+    origin_pos: np.ndarray,
+    origin_ori: np.ndarray,
+    goal_pos: np.ndarray,
+    goal_ori: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    initial_joint: np.ndarray,
+) -> np.ndarray:
+    """The arm torques of robosuite's OSC controller (``OSC.run_controller`` with fixed
+    impedance, no interpolator, decoupled position / orientation, a base fixed to the world),
+    operation for operation, on mujoco's full Jacobians and mass matrix of the current state.
+
+    It calls robosuite's own numba-compiled ``orientation_error``, ``opspace_matrices`` and
+    ``nullspace_torques`` and keeps robosuite's array layouts (C-ordered Jacobians, ``J.T`` as a
+    transposed view), so that BLAS takes the same paths and the result is bit-identical.
+    """
+    n = qvel_index.shape[0]
+    j_pos = np.empty((3, n))
+    j_ori = np.empty((3, n))
+    j_full = np.empty((6, n))
+    for r in range(3):
+        for c in range(n):
+            j_pos[r, c] = jacp[r, qvel_index[c]]
+            j_ori[r, c] = jacr[r, qvel_index[c]]
+            j_full[r, c] = j_pos[r, c]
+            j_full[r + 3, c] = j_ori[r, c]
+    pos_vel = np.dot(jacp, qvel)
+    ori_vel = np.dot(jacr, qvel)
+    mass = np.empty((n, n))
+    q = np.empty(n)
+    qd = np.empty(n)
+    bias = np.empty(n)
+    for r in range(n):
+        q[r] = qpos[qpos_index[r]]
+        qd[r] = qvel[qvel_index[r]]
+        bias[r] = qfrc_bias[qvel_index[r]]
+        for c in range(n):
+            mass[r, c] = mass_full[qvel_index[r], qvel_index[c]]
+    ref_pos = site_xpos[site].copy()
+    ref_ori = site_xmat[site].copy().reshape((3, 3))
+    desired_pos = origin_pos + np.dot(origin_ori, goal_pos)
+    ori_error = orientation_error(np.dot(origin_ori, goal_ori), ref_ori)
+    # The controller's base site is fixed to the world: its velocity is exactly zero.
+    force = (desired_pos - ref_pos) * kp[0:3] + (-(pos_vel - 0.0)) * kd[0:3]
+    torque = ori_error * kp[3:6] + (-(ori_vel - 0.0)) * kd[3:6]
+    _, lambda_pos, lambda_ori, nullspace = opspace_matrices(mass, j_full, j_pos, j_ori)
+    wrench = np.concatenate((np.dot(lambda_pos, force), np.dot(lambda_ori, torque)))
+    torques = np.dot(j_full.T, wrench) + bias
+    torques += nullspace_torques(mass, nullspace, initial_joint, q, qd)
+    return torques
+
+
 class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
     """One robosuite simulation of the causal table-top scene (not a gymnasium env; see
     :class:`cdl.envs.manipulation.ManipulationEnv`).
@@ -111,10 +178,9 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         control_freq: policy steps per second (the paper: 10 Hz).
         min_separation: smallest distance between the reset centres of two cubes (metres).
         seed: seed of the scene's random stream (robot noise, placements, random walks).
-        fast: run the 49 physics sub-steps after the first of every control step through
-            :meth:`_fast_step` (the same OSC arithmetic as robosuite, without its Python
-            layers; the trajectories are identical, a test checks it). False uses
-            robosuite's own ``step``.
+        fast: step through :meth:`_fast_step` (robosuite's OSC arithmetic compiled in one
+            numba kernel for the sub-steps that are not policy steps; the trajectories are
+            bit-identical, a test checks it). False uses robosuite's own ``step``.
     """
 
     def __init__(
@@ -127,7 +193,9 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         fast: bool = True,
     ) -> None:
         self.min_separation = float(min_separation)
-        self.fast = bool(fast)
+        # The kernel calls robosuite's control utilities, which are numba functions unless
+        # robosuite's macros turn numba off; then robosuite's own step is used.
+        self.fast = bool(fast) and bool(robosuite.macros.ENABLE_NUMBA)
         super().__init__(
             robots=robot,
             controller_configs=osc_position_config(robot),
@@ -182,9 +250,8 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         self._eef_site = robot.eef_site_id["right"]
         self._gripper_qpos = np.array(robot._ref_gripper_joint_pos_indexes["right"])
         self._gripper_qvel = np.array(robot._ref_gripper_joint_vel_indexes["right"])
-        self._arm_qpos = np.array(robot._ref_joint_pos_indexes)
-        self._arm_qvel = np.array(robot._ref_joint_vel_indexes)
-        self._arm_qvel_list = list(robot._ref_joint_vel_indexes)
+        self._arm_qpos = np.array(robot._ref_joint_pos_indexes, dtype=np.int64)
+        self._arm_qvel = np.array(robot._ref_joint_vel_indexes, dtype=np.int64)
         joint = model.joint_name2id(self.mov.joints[0])
         self._mov_qpos = int(model.jnt_qposadr[joint])
         self._mov_qvel = int(model.jnt_dofadr[joint])
@@ -289,8 +356,7 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         command and compute the torques (the robot's history buffers, which only robosuite's
         observables read, are skipped). At every later sub-step robosuite recomputes only the
         arm's OSC torques (the gripper command is constant within a control step):
-        :meth:`_osc_torques` repeats that arithmetic, calling robosuite's own
-        ``opspace_matrices`` / ``nullspace_torques`` / ``orientation_error``.
+        :func:`_osc_kernel` repeats that arithmetic in one compiled call.
         """
         model, data = self._mj_model, self._mj_data
         robot = self.robots[0]
@@ -316,35 +382,28 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
 
     def _osc_torques(self, arm: Any) -> npt.NDArray[np.float64]:
         model, data = self._mj_model, self._mj_data
-        site, idx = self._eef_site, self._arm_qvel
-        jacp, jacr = self._jacp, self._jacr
-        mujoco.mj_jacSite(model, data, jacp, None, site)
-        mujoco.mj_jacSite(model, data, None, jacr, site)
-        # Same memory layouts as robosuite's controller (C-ordered Jacobians, the mass matrix
-        # block indexed the same way), so that BLAS and numba take the same paths bit for bit.
-        j_pos = np.ascontiguousarray(jacp[:, idx])
-        j_ori = np.ascontiguousarray(jacr[:, idx])
-        j_full = np.vstack([j_pos, j_ori])
-        ref_pos = np.array(data.site_xpos[site])
-        ref_ori = np.array(data.site_xmat[site].reshape([3, 3]))
-        pos_vel = np.dot(jacp, data.qvel)
-        ori_vel = np.dot(jacr, data.qvel)
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._eef_site)
         mujoco.mj_fullM(model, self._mass, data.qM)
-        mass = self._mass[self._arm_qvel_list, :][:, self._arm_qvel_list]
-        # The controller's base site is fixed to the world: its velocity is exactly zero.
-        desired_pos = arm.origin_pos + np.dot(arm.origin_ori, arm.goal_pos)
-        ori_error = orientation_error(np.dot(arm.origin_ori, arm.goal_ori), ref_ori)
-        force = np.multiply(desired_pos - ref_pos, arm.kp[0:3]) + np.multiply(
-            -(pos_vel - 0.0), arm.kd[0:3]
+        return _osc_kernel(
+            self._jacp,
+            self._jacr,
+            self._mass,
+            data.qpos,
+            data.qvel,
+            data.site_xpos,
+            data.site_xmat,
+            data.qfrc_bias,
+            self._eef_site,
+            self._arm_qpos,
+            self._arm_qvel,
+            arm.origin_pos,
+            arm.origin_ori,
+            arm.goal_pos,
+            arm.goal_ori,
+            arm.kp,
+            arm.kd,
+            arm.initial_joint,
         )
-        torque = np.multiply(ori_error, arm.kp[3:6]) + np.multiply(-(ori_vel - 0.0), arm.kd[3:6])
-        _, lambda_pos, lambda_ori, nullspace = opspace_matrices(mass, j_full, j_pos, j_ori)
-        wrench = np.concatenate([np.dot(lambda_pos, force), np.dot(lambda_ori, torque)])
-        torques = np.dot(j_full.T, wrench) + data.qfrc_bias[idx]
-        q = np.array(data.qpos[self._arm_qpos])
-        qd = np.array(data.qvel[idx])
-        torques += nullspace_torques(mass, nullspace, arm.initial_joint, q, qd)
-        return torques
 
     def _sample_cube_positions(self) -> npt.NDArray[np.float64]:
         while True:
