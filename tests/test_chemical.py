@@ -6,6 +6,10 @@ correct implementation passes with overwhelming probability for any seed.
 
 from __future__ import annotations
 
+import os
+import select
+import signal
+
 import gymnasium
 import numpy as np
 import pytest
@@ -490,3 +494,37 @@ def test_copy_false_returns_the_env_buffers() -> None:
     c, *_ = fresh.step(np.zeros(2, np.int64))
     d, *_ = fresh.step(np.zeros(2, np.int64))
     assert c is not d
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_batched_step_after_fork() -> None:
+    """rayon's global pool has no threads in a forked child: envs must not wait on it there (they
+    step on the calling thread, with the same results)."""
+    kwargs = {"num_objects": 6, "num_colors": 4, "graph": "full", "seed": 2}
+    env = ChemicalEnv(num_envs=300, **kwargs)
+    _trajectory(env, 3, 0)  # the global pool is up
+    env.reset(seed=5)
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: step the inherited env and a new one, send both trajectories
+        try:
+            fresh = ChemicalEnv(num_envs=300, **kwargs)
+            fresh.reset(seed=5)
+            out = np.stack([_trajectory(env, 20, 1), _trajectory(fresh, 20, 1)])
+            with os.fdopen(write, "wb") as f:
+                f.write(out.tobytes())
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
+    if not ready:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung stepping a batched env")
+    with os.fdopen(read, "rb") as f:
+        data = f.read()
+    os.waitpid(pid, 0)
+    expected = _trajectory(env, 20, 1)
+    child = np.frombuffer(data, dtype=expected.dtype).reshape(2, *expected.shape)
+    np.testing.assert_array_equal(child[0], expected)
+    np.testing.assert_array_equal(child[1], expected)

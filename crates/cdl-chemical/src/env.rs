@@ -10,6 +10,7 @@ use rand::{Rng, RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64Mcg;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::ChemicalError;
 use crate::cpt::Cpt;
@@ -17,6 +18,31 @@ use crate::dag::Dag;
 
 /// Envs per chunk (the unit of parallel work).
 pub const CHUNK: usize = 64;
+
+/// Set in the child of a `fork()`: rayon's global pool has no threads there (they were not
+/// copied), so waiting on it would hang. Envs then step on the calling thread instead (same
+/// results, since every env has its own random stream).
+static FORKED: AtomicBool = AtomicBool::new(false);
+
+#[cfg(unix)]
+extern "C" fn mark_forked() {
+    FORKED.store(true, Ordering::Relaxed);
+}
+
+/// Registers the fork guard (idempotent). Called by [`ChemicalEnv::new`]; call it early (e.g. at
+/// module import) to also cover forks that happen before the first env is built.
+pub fn install_fork_guard() {
+    #[cfg(unix)]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+            unsafe {
+                libc::pthread_atfork(None, None, Some(mark_forked));
+            }
+        });
+    }
+}
 
 /// Scalar settings of the environment.
 #[derive(Debug, Clone, PartialEq)]
@@ -275,6 +301,8 @@ pub struct ChemicalEnv {
     num_envs: usize,
     chunks: Vec<Chunk>,
     pool: Option<rayon::ThreadPool>,
+    /// The process that built `pool` (a private pool has no threads in a forked child either).
+    pid: u32,
 }
 
 impl ChemicalEnv {
@@ -288,6 +316,7 @@ impl ChemicalEnv {
         num_threads: Option<usize>,
     ) -> Result<Self, ChemicalError> {
         cfg.validate()?;
+        install_fork_guard();
         if num_envs == 0 {
             return Err(ChemicalError::Argument(
                 "num_envs must be >= 1, got 0".into(),
@@ -336,6 +365,7 @@ impl ChemicalEnv {
             num_envs,
             chunks,
             pool,
+            pid: std::process::id(),
         };
         env.reset(None, None)?;
         Ok(env)
@@ -387,6 +417,16 @@ impl ChemicalEnv {
         Ok(())
     }
 
+    /// Whether the chunks can run on a thread pool: more than one chunk, and a pool that has
+    /// threads in this process.
+    fn parallel(&self) -> bool {
+        self.chunks.len() > 1
+            && match self.pool {
+                Some(_) => std::process::id() == self.pid,
+                None => !FORKED.load(Ordering::Relaxed),
+            }
+    }
+
     fn run<F: FnOnce() + Send>(pool: Option<&rayon::ThreadPool>, f: F) {
         match pool {
             Some(p) => p.install(f),
@@ -421,7 +461,7 @@ impl ChemicalEnv {
                 chunk.reset_env(e, model, cfg);
             }
         };
-        if self.chunks.len() == 1 {
+        if !self.parallel() {
             self.chunks.iter_mut().enumerate().for_each(work);
         } else {
             let chunks = &mut self.chunks;
@@ -470,8 +510,18 @@ impl ChemicalEnv {
             });
         }
         let (model, cfg) = (&self.model, &self.cfg);
-        if self.chunks.len() == 1 {
-            self.chunks[0].step(model, cfg, actions, obs, reward, terminated, truncated);
+        if !self.parallel() {
+            for (((((chunk, a), o), r), te), tr) in self
+                .chunks
+                .iter_mut()
+                .zip(actions.chunks(CHUNK))
+                .zip(obs.chunks_mut(CHUNK * d))
+                .zip(reward.chunks_mut(CHUNK))
+                .zip(terminated.chunks_mut(CHUNK))
+                .zip(truncated.chunks_mut(CHUNK))
+            {
+                chunk.step(model, cfg, a, o, r, te, tr);
+            }
             return Ok(());
         }
         let chunks = &mut self.chunks;

@@ -20,7 +20,7 @@ mod env;
 
 pub use cpt::{Cpt, INIT_BIAS, INIT_GAIN};
 pub use dag::{Dag, NAMES};
-pub use env::{CHUNK, ChemicalEnv, Config, Model};
+pub use env::{CHUNK, ChemicalEnv, Config, Model, install_fork_guard};
 
 use thiserror::Error;
 

@@ -393,6 +393,8 @@ impl ChemicalCore {
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // At import, so that envs built in a forked child also avoid the (threadless) global pool.
+    cdl_chemical::install_fork_guard();
     m.add_class::<ChemicalCore>()?;
     Ok(())
 }
