@@ -187,7 +187,9 @@ def test_rules_match_the_reference_on_random_states():
     actions = rng.integers(0, 5 * n, size=b)
     env.set_state(obs)
     env.clear_move_counts()
-    next_obs, *_ = env.step(actions)
+    next_obs, reward, *_ = env.step(actions)
+    distance = np.abs(next_obs - env.goal).sum(axis=1) / n
+    np.testing.assert_array_equal(reward, (w + h - 2) - distance)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     for s, a, got in zip(states, actions, next_obs, strict=True):
         cells, outcome = ref_step(s, list(range(n)), int(a), [], n, w, h)

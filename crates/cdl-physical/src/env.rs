@@ -10,6 +10,8 @@
 //! final observation with `truncated = true`; the next `step` ignores that env's action, resets it
 //! and returns the first observation of the new episode with reward 0 and no termination flags.
 
+use std::sync::Arc;
+
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
 use rayon::prelude::*;
@@ -176,9 +178,20 @@ fn reset_env(
     board.mean_distance(cells, goal) == 0.0
 }
 
-/// Writes one env's observation; returns its reward and success (one pass over the objects).
+/// The reward of every total L1 distance `0 ..= num_objects * (width + height - 2)` to the goal:
+/// `max_distance - total / num_objects`, computed once so that a step needs no division.
+fn reward_table(board: &Board) -> Vec<f64> {
+    let n = board.num_objects();
+    let most = n * (board.width() + board.height() - 2);
+    (0..=most)
+        .map(|total| board.max_distance() - total as f64 / n as f64)
+        .collect()
+}
+
+/// Writes one env's observation; returns its reward (from [`reward_table`]) and success, in one
+/// pass over the objects.
 #[inline(always)]
-fn observe_env(board: &Board, cells: &[u16], goal: &[u16], obs: &mut [f32]) -> (f64, bool) {
+fn observe_env(rewards: &[f64], cells: &[u16], goal: &[u16], obs: &mut [f32]) -> (f64, bool) {
     let mut total = 0u32;
     for (k, (&c, xy)) in cells.iter().zip(obs.chunks_exact_mut(2)).enumerate() {
         let (x, y) = (cell_x(c), cell_y(c));
@@ -188,8 +201,7 @@ fn observe_env(board: &Board, cells: &[u16], goal: &[u16], obs: &mut [f32]) -> (
             total += (x.abs_diff(cell_x(g)) + y.abs_diff(cell_y(g))) as u32;
         }
     }
-    let distance = total as f64 / goal.len() as f64;
-    (board.max_distance() - distance, total == 0)
+    (rewards[total as usize], total == 0)
 }
 
 impl Block<'_> {
@@ -215,6 +227,8 @@ pub struct PhysicalEnv {
     num_envs: usize,
     episode: Episode,
     pool: Option<rayon::ThreadPool>,
+    /// [`reward_table`] of the board.
+    rewards: Arc<[f64]>,
     cells: Vec<u16>,
     goals: Vec<u16>,
     steps: Vec<u32>,
@@ -298,6 +312,7 @@ impl PhysicalEnv {
                 goal_steps,
             },
             pool,
+            rewards: reward_table(&board).into(),
             cells: vec![0; num_envs * m],
             goals: vec![0; num_envs * n],
             steps: vec![0; num_envs],
@@ -458,6 +473,8 @@ impl PhysicalEnv {
         let (board, episode) = (self.board.clone(), self.episode);
         let m = board.total_objects();
         let n = board.num_objects();
+        let rewards = Arc::clone(&self.rewards);
+        let rewards = &rewards[..];
         let work = |(block, actions, out): (Block<'_>, &[i64], StepOutput<'_>)| {
             let envs = block
                 .cells
@@ -485,7 +502,7 @@ impl PhysicalEnv {
                     *success = reset_env(&board, episode, cells, goal, rng);
                     *steps = 0;
                     *needs_reset = false;
-                    observe_env(&board, cells, goal, obs);
+                    observe_env(rewards, cells, goal, obs);
                     *reward = 0.0;
                     *truncated = false;
                     continue;
@@ -498,7 +515,7 @@ impl PhysicalEnv {
                     Some(random),
                 ));
                 *steps += 1;
-                (*reward, *success) = observe_env(&board, cells, goal, obs);
+                (*reward, *success) = observe_env(rewards, cells, goal, obs);
                 *truncated = *steps >= episode.max_steps;
                 *needs_reset = *truncated;
             }
