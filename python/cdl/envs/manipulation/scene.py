@@ -123,14 +123,20 @@ def _osc_kernel(
     kp: np.ndarray,
     kd: np.ndarray,
     initial_joint: np.ndarray,
-) -> np.ndarray:
+    ctrl: np.ndarray,
+    actuators: np.ndarray,
+    ctrl_low: np.ndarray,
+    ctrl_high: np.ndarray,
+) -> None:
     """The arm torques of robosuite's OSC controller (``OSC.run_controller`` with fixed
     impedance, no interpolator, decoupled position / orientation, a base fixed to the world),
     operation for operation, on mujoco's full Jacobians and mass matrix of the current state.
 
     It calls robosuite's own numba-compiled ``orientation_error``, ``opspace_matrices`` and
     ``nullspace_torques`` and keeps robosuite's array layouts (C-ordered Jacobians, ``J.T`` as a
-    transposed view), so that BLAS takes the same paths and the result is bit-identical.
+    transposed view), so that BLAS takes the same paths and the result is bit-identical. The
+    torques are clipped to the actuators' control range and written to ``ctrl``, as robosuite's
+    ``FixedBaseRobot.control`` does.
     """
     n = qvel_index.shape[0]
     j_pos = np.empty((3, n))
@@ -165,7 +171,8 @@ def _osc_kernel(
     wrench = np.concatenate((np.dot(lambda_pos, force), np.dot(lambda_ori, torque)))
     torques = np.dot(j_full.T, wrench) + bias
     torques += nullspace_torques(mass, nullspace, initial_joint, q, qd)
-    return torques
+    for k in range(actuators.shape[0]):
+        ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
 
 
 class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
@@ -259,7 +266,7 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         bodies = [model.body_name2id(o.root_body) for o in (self.unm, self.rand, *self.markers)]
         self._mocap = np.array([model._model.body_mocapid[b] for b in bodies])
         self._mj_model, self._mj_data = model._model, self.sim.data._data
-        self._arm_actuators = np.array(robot._ref_actuators_indexes_dict["right"])
+        self._arm_actuators = np.array(robot._ref_actuators_indexes_dict["right"], dtype=np.int64)
         self._arm_ctrl_range = model.actuator_ctrlrange[self._arm_actuators].T.copy()
         self._gripper_actuators = np.array(robot._ref_actuators_indexes_dict["right_gripper"])
         self._gripper_ctrl_range = model.actuator_ctrlrange[self._gripper_actuators].T.copy()
@@ -376,15 +383,16 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
         mujoco.mj_step2(model, data)
         for _ in range(self._substeps - 1):
             mujoco.mj_step1(model, data)
-            data.ctrl[self._arm_actuators] = np.clip(self._osc_torques(arm), low, high)
+            self._osc_control(arm)
             mujoco.mj_step2(model, data)
         self.cur_time += self.control_timestep
 
-    def _osc_torques(self, arm: Any) -> npt.NDArray[np.float64]:
+    def _osc_control(self, arm: Any) -> None:
+        """Write the arm's OSC torques for the current state into ``data.ctrl``."""
         model, data = self._mj_model, self._mj_data
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._eef_site)
         mujoco.mj_fullM(model, self._mass, data.qM)
-        return _osc_kernel(
+        _osc_kernel(
             self._jacp,
             self._jacr,
             self._mass,
@@ -403,6 +411,10 @@ class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
             arm.kp,
             arm.kd,
             arm.initial_joint,
+            data.ctrl,
+            self._arm_actuators,
+            self._arm_ctrl_range[0],
+            self._arm_ctrl_range[1],
         )
 
     def _sample_cube_positions(self) -> npt.NDArray[np.float64]:
