@@ -26,7 +26,7 @@ index, so that the hot path does no per-element work in Python.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import gymnasium
@@ -43,6 +43,7 @@ __all__ = [
     "RustVectorEnv",
     "SingleEnv",
     "action_space",
+    "make_single_env",
     "observation_space",
 ]
 
@@ -355,3 +356,12 @@ class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
             bool(truncated[0]),
             _single_info(info),
         )
+
+
+def make_single_env(vector_cls: Callable[..., RustVectorEnv], **kwargs: Any) -> SingleEnv:
+    """``gymnasium.make`` entry point: one env of ``vector_cls`` as a gymnasium ``Env`` (keyword
+    arguments as for ``vector_cls``, without ``num_envs``; ``render_mode`` must be None)."""
+    render_mode = kwargs.pop("render_mode", None)
+    if "num_envs" in kwargs:
+        raise TypeError("gymnasium.make builds one env; use gymnasium.make_vec for num_envs")
+    return SingleEnv(vector_cls(num_envs=1, **kwargs), render_mode=render_mode)

@@ -39,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
-from cdl.envs._vector import RustVectorEnv, SingleEnv
+from cdl.envs._vector import RustVectorEnv, SingleEnv, make_single_env
 from cdl.spec import ActionSpec, Variable, VariableSpec
 
 __all__ = ["GRAPH_NAMES", "ChemicalEnv", "benchmark", "chemical_variables", "make_single"]
@@ -296,10 +296,7 @@ class ChemicalEnv(RustVectorEnv):
 def make_single(**kwargs: Any) -> SingleEnv:
     """Entry point of ``gymnasium.make("cdl/Chemical-v0", ...)``: one env as a gymnasium
     ``Env`` (keyword arguments as for :class:`ChemicalEnv`, without ``num_envs``)."""
-    render_mode = kwargs.pop("render_mode", None)
-    if "num_envs" in kwargs:
-        raise TypeError("gymnasium.make builds one env; use gymnasium.make_vec for num_envs")
-    return SingleEnv(ChemicalEnv(num_envs=1, **kwargs), render_mode=render_mode)
+    return make_single_env(ChemicalEnv, **kwargs)
 
 
 RELEASE_STEPS_PER_SECOND = {"full": 911.0, "chain": 860.0, "collider": 2592.0}
