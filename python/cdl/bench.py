@@ -106,11 +106,15 @@ def _bench_train(args: argparse.Namespace) -> None:
 
     load = os.getloadavg()[0]
     print(f"CDL training updates/s on chemical collider10 (--steps updates; load {load:.2f})")
-    print(f"{'setting':<46} {'batch':>5} {'H':>2} {'upd/s':>8} {'samples/s':>10} {'vs 3.1':>8}")
+    print(
+        f"{'setting':<46} {'batch':>5} {'H':>2} {'upd/s':>8} {'samples/s':>10} {'vs 3.1':>8} "
+        f"{'upd/CPU-s':>10}"
+    )
     for row in bench_updates(args.steps or 200):
         print(
             f"{row['setting']:<46} {row['batch']:>5} {row['horizon']:>2} "
-            f"{row['updates_per_s']:>8.1f} {row['samples_per_s']:>10.0f} {row['vs_release']:>7.1f}x"
+            f"{row['updates_per_s']:>8.1f} {row['samples_per_s']:>10.0f} "
+            f"{row['vs_release']:>7.1f}x {row['updates_per_cpu_s']:>10.1f}"
         )
     print(f"release baseline: {RELEASE_UPDATES_PER_S} updates/s (batch 64, [64, 64] extractors)")
 

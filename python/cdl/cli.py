@@ -191,14 +191,21 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, help="stop after this much training time")
     p.add_argument("--num-transitions", type=int, help="default: chemical 100K, physical 2M")
     p.add_argument("--data", metavar="DIR", help="train on this dataset instead of collecting")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
-    p.add_argument("--horizon", type=int, default=3, help="prediction steps H of the loss")
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="short-run settings: batch 128, lr 3e-3 with cosine decay, CMI EMA 0.95 every 5 "
+        "updates on 128 held-out transitions (explicit flags override them)",
+    )
+    p.add_argument("--batch-size", type=int, help="default 32 (the paper's)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 3e-4)")
+    p.add_argument("--lr-schedule", choices=["constant", "cosine"], help="default constant")
+    p.add_argument("--horizon", type=int, help="prediction steps H of the loss (default 3)")
     p.add_argument("--threshold", type=float, help="CMI edge threshold (default: the paper's)")
     p.add_argument("--ema-discount", type=float, help="CMI moving-average discount (0.999)")
-    p.add_argument("--eval-every", type=int, default=10, help="CMI evaluation period (updates)")
-    p.add_argument("--eval-batch", type=int, default=32, help="held-out CMI batch size")
-    p.add_argument("--checkpoint-minutes", type=float, default=5.0)
+    p.add_argument("--eval-every", type=int, help="CMI evaluation period (default 10 updates)")
+    p.add_argument("--eval-batch", type=int, help="held-out CMI batch size (default 32)")
+    p.add_argument("--checkpoint-minutes", type=float, help="default 5")
     p.add_argument("--threads", type=int, default=1, help="torch threads (Rust kernels: all)")
     p.add_argument(
         "--model-arg", action="append", metavar="KEY=VALUE", help="model config field (JSON)"

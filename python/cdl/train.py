@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import shutil
@@ -60,6 +61,18 @@ from cdl.models.base import check_config_fields
 __all__ = ["TrainConfig", "TrainResult", "load_run", "train", "train_dynamics"]
 
 Callback = Callable[[int, DynamicsModel, dict[str, float]], None]
+
+FAST_SETTINGS: dict[str, Any] = {
+    "batch_size": 128,
+    "lr": 3e-3,
+    "eval_every": 5,
+    "eval_batch": 128,
+    "lr_schedule": "cosine",
+    "model": {"ema_discount": 0.95},
+}
+"""``cdl train --fast``: for short runs on small instances. Larger batches and learning rate
+than the paper's (32, 3e-4) with a cosine decay, and a CMI moving average over ~20 evaluations
+of 128 held-out transitions instead of the paper's ~1000 of 32 (which suits 500K updates)."""
 
 
 @dataclasses.dataclass
@@ -94,6 +107,9 @@ class TrainConfig:
     """Prediction steps H of the multi-step loss."""
     batch_size: int = 32
     lr: float = 3e-4
+    lr_schedule: str = "constant"
+    """``"constant"`` (the paper's) or ``"cosine"``: decay to 0 at ``steps``, which settles the
+    weights (and so the CMI estimates) at the end of short runs."""
     steps: int = 500_000
     """Number of updates."""
     max_minutes: float | None = None
@@ -123,6 +139,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_transitions is not None and self.num_transitions < 2:
             raise ValueError(f"num_transitions must be >= 2, got {self.num_transitions}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(
+                f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}"
+            )
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0 < self.heldout_fraction < 1:
@@ -391,6 +411,9 @@ def train(
     metrics: dict[str, float] = {}
     model.train()
     while step < config.steps:
+        if config.lr_schedule == "cosine":
+            for group in optimizer.param_groups:
+                group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         obs, actions = samplers["train"].sample(config.batch_size)
         loss, info = model.loss(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
@@ -532,10 +555,29 @@ def config_from_args(args: Any) -> tuple[TrainConfig, bool]:
             config.max_minutes = args.max_minutes
         config.progress = not args.no_progress
         return config, True
-    model = _key_values(args.model_arg, "--model-arg")
+    model = dict(FAST_SETTINGS["model"]) if args.fast else {}
+    model.update(_key_values(args.model_arg, "--model-arg"))
     for flag, key in (("threshold", "threshold"), ("ema_discount", "ema_discount")):
         if getattr(args, flag) is not None:
             model[key] = getattr(args, flag)
+    fields: dict[str, Any] = {k: v for k, v in FAST_SETTINGS.items() if k != "model"}
+    if not args.fast:
+        fields = {}
+    for key in (
+        "steps",
+        "num_transitions",
+        "data",
+        "horizon",
+        "batch_size",
+        "lr",
+        "lr_schedule",
+        "eval_every",
+        "eval_batch",
+        "checkpoint_minutes",
+        "max_minutes",
+    ):
+        if getattr(args, key) is not None:
+            fields[key] = getattr(args, key)
     config = TrainConfig(
         env=args.env,
         graph=args.graph,
@@ -545,20 +587,10 @@ def config_from_args(args: Any) -> tuple[TrainConfig, bool]:
         method=args.method,
         model=model,
         seed=args.seed,
-        num_transitions=args.num_transitions,
-        data=args.data,
-        horizon=args.horizon,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        eval_every=args.eval_every,
-        eval_batch=args.eval_batch,
-        checkpoint_minutes=args.checkpoint_minutes,
         num_threads=args.threads,
-        max_minutes=args.max_minutes,
         progress=not args.no_progress,
+        **fields,
     )
-    if args.steps is not None:
-        config.steps = args.steps
     label = f"{args.env}-{args.graph}{args.num_objects}" if args.env == "chemical" else args.env
     config.out = args.out or str(Path("runs") / f"{label}-{args.method}-seed{args.seed}")
     if (Path(config.out) / "train_config.json").exists():
@@ -621,7 +653,9 @@ def _updates_per_second(
     held_s: SegmentSampler,
     batch: int,
     count: int,
-) -> float:
+) -> tuple[float, float]:
+    """Updates per wall-clock second and per CPU-second (all threads of the process)."""
+
     def update(step: int) -> None:
         obs, actions = train_s.sample(batch)
         loss, _ = model.loss(obs, actions, step)
@@ -633,10 +667,10 @@ def _updates_per_second(
 
     for step in range(5):
         update(step)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for step in range(count):
         update(step)
-    return count / (time.perf_counter() - start)
+    return count / (time.perf_counter() - start), count / (time.process_time() - cpu)
 
 
 def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, Any]]:
@@ -666,7 +700,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         held_s = SegmentSampler(heldout, 1, seed=2)
 
         count = updates if not overrides else max(20, updates // 10)
-        per_s = _updates_per_second(model, opt, train_s, held_s, batch, count)
+        per_s, per_cpu_s = _updates_per_second(model, opt, train_s, held_s, batch, count)
         rows.append(
             {
                 "setting": name,
@@ -675,6 +709,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
                 "updates_per_s": per_s,
                 "samples_per_s": per_s * batch,
                 "vs_release": per_s / RELEASE_UPDATES_PER_S,
+                "updates_per_cpu_s": per_cpu_s,
             }
         )
     return rows

@@ -1,0 +1,205 @@
+"""Data collection, the training loop, checkpoints / resume and ``cdl train``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cdl.cli import main as cli_main
+from cdl.data import SegmentSampler, TransitionDataset, collect, make_env
+from cdl.models import CDL, DynamicsModel
+from cdl.train import FAST_SETTINGS, TrainConfig, load_run, train, train_dynamics
+
+
+# ---------------------------------------------------------------------------------- data
+def test_collect_records_true_successors_grouped_by_episode(tmp_path: Path) -> None:
+    env = make_env("chemical", num_envs=8, seed=3, num_objects=3, episode_length=6)
+    data = collect(env, 500, seed=3, out_dir=tmp_path, chunk_size=64, env_name="chemical")
+    assert len(data) == 500
+    # Rows of one episode are consecutive and chained: next_obs[t] == obs[t + 1].
+    same = data.episode[1:] == data.episode[:-1]
+    np.testing.assert_array_equal(data.next_obs[:-1][same], data.obs[1:][same])
+    starts = np.r_[0, np.flatnonzero(~same) + 1]
+    assert len(np.unique(data.episode[starts])) == len(starts)
+    lengths = np.diff(np.r_[starts, len(data)])
+    assert lengths.max() == 6 and np.count_nonzero(lengths < 6) <= 8  # only the last per env
+    # Colours are class indices, actions in range.
+    assert set(np.unique(data.obs[:, 0])) <= {0.0, 1.0, 2.0, 3.0, 4.0}
+    assert data.action.min() >= 0 and data.action.max() < 15
+    # The chunks on disk hold the same data; no temporary files are left behind.
+    loaded = TransitionDataset.load(tmp_path)
+    for key in ("obs", "action", "next_obs", "episode"):
+        np.testing.assert_array_equal(getattr(loaded, key), getattr(data, key))
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names[-1] == "spec.json" and len(names) == 9 and not any("tmp" in n for n in names)
+    assert loaded.spec == env.variables and loaded.env == "chemical"
+
+
+def test_random_policy_is_uniform() -> None:
+    env = make_env("chemical", num_envs=16, seed=0, num_objects=2, num_colors=3)
+    data = collect(env, 6000, seed=1)
+    counts = np.bincount(data.action, minlength=6)
+    expected = len(data) / 6
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 20.5  # chi-square, 5 degrees of freedom, p = 0.001
+
+
+def test_split_by_episode_and_segments() -> None:
+    env = make_env("chemical", num_envs=4, seed=0, num_objects=2, episode_length=5)
+    data = collect(env, 2000, seed=0)
+    train_data, heldout = data.split(0.1, seed=0)
+    assert not set(train_data.episode) & set(heldout.episode)
+    assert len(train_data) + len(heldout) == len(data)
+    assert abs(heldout.num_episodes - 0.1 * data.num_episodes) <= 1
+    sampler = SegmentSampler(train_data, horizon=3, seed=0)
+    obs, actions = sampler.sample(256)
+    assert obs.shape == (256, 4, 6) and actions.shape == (256, 3)
+    # Each segment is a chain of true transitions of one episode.
+    index = {row.tobytes(): i for i, row in enumerate(train_data.obs)}
+    for b in range(0, 256, 17):
+        row = index[obs[b, 0].numpy().tobytes()]
+        for k in range(3):
+            assert train_data.episode[row + k] == train_data.episode[row]
+            np.testing.assert_array_equal(obs[b, k + 1].numpy(), train_data.next_obs[row + k])
+            assert actions[b, k] == train_data.action[row + k]
+    state = sampler.state
+    first = sampler.sample(8)
+    sampler.state = state
+    torch.testing.assert_close(sampler.sample(8), first)
+    with pytest.raises(ValueError, match="consecutive steps"):
+        SegmentSampler(train_data, horizon=6)
+    with pytest.raises(ValueError, match="heldout_fraction"):
+        data.split(1.5)
+
+
+# ---------------------------------------------------------------------------------- training
+def test_collider4_graph_is_recovered_exactly(tmp_path: Path) -> None:
+    """The CI training run: chemical collider with 4 objects, fixed seed, about a minute."""
+    config = TrainConfig(
+        num_objects=4,
+        graph="collider",
+        num_transitions=20_000,
+        steps=1500,
+        seed=0,
+        out=str(tmp_path / "run"),
+        progress=False,
+        **FAST_SETTINGS,  # type: ignore[arg-type]
+    )
+    model = train_dynamics(config)
+    truth = make_env("chemical", 1, 0, num_objects=4, graph="collider").ground_truth_graph()
+    np.testing.assert_array_equal(model.causal_graph(), truth)
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["metrics"]["f1"] == 1.0 and result["metrics"]["accuracy"] == 1.0
+    assert result["partition"] == result["true_partition"]
+    assert (tmp_path / "run" / "graph.png").stat().st_size > 0
+    assert any((tmp_path / "run" / "tb").iterdir())
+
+
+def small_config(out: Path, steps: int, **kwargs: object) -> TrainConfig:
+    base = {
+        "num_objects": 2,
+        "num_transitions": 1000,
+        "steps": steps,
+        "batch_size": 16,
+        "eval_every": 3,
+        "eval_batch": 16,
+        "log_every": 5,
+        "out": str(out),
+        "progress": False,
+        "model": {"feature_dim": 8, "predictor_hidden": [8], "causal_every": 4},
+    }
+    base.update(kwargs)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path: Path) -> None:
+    reference = train(small_config(tmp_path / "a", 40, checkpoint_every=10)).model
+
+    def stop(step: int, model: DynamicsModel, info: dict[str, float]) -> None:
+        if step == 27:
+            raise Interrupt
+
+    config = small_config(tmp_path / "b", 40, checkpoint_every=10)
+    with pytest.raises(Interrupt):
+        train(config, callback=stop)
+    assert (tmp_path / "b" / "checkpoint").read_text() == "step-000000020"
+    resumed = train(config, resume=True).model
+    for (name, a), (_, b) in zip(
+        reference.state_dict().items(), resumed.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    result_a = json.loads((tmp_path / "a" / "result.json").read_text())
+    result_b = json.loads((tmp_path / "b" / "result.json").read_text())
+    assert result_a["scores"] == result_b["scores"] and result_b["steps"] == 40
+    # One checkpoint directory is kept; the run can be loaded from it.
+    assert [p.name for p in (tmp_path / "b" / "checkpoints").iterdir()] == ["step-000000040"]
+    loaded = load_run(tmp_path / "b")
+    assert isinstance(loaded, CDL)
+    np.testing.assert_array_equal(loaded.cmi(), resumed.cmi())
+
+
+def test_resume_checks(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="not a training run"):
+        train(small_config(tmp_path / "none", 5), resume=True)
+    train(small_config(tmp_path / "run", 5))
+    with pytest.raises(ValueError, match=r"differs from the stored run .* \['seed'\]"):
+        train(small_config(tmp_path / "run", 10, seed=1), resume=True)
+    # A dataset of another env is refused.
+    with pytest.raises(ValueError, match="do not match the env"):
+        train(small_config(tmp_path / "other", 5, num_objects=3, data=str(tmp_path / "run/data")))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("method", "nope"),
+        ("env", "moon"),
+        ("batch_size", 0),
+        ("lr", 0.0),
+        ("heldout_fraction", 1.0),
+        ("horizon", 0),
+        ("num_transitions", 1),
+    ],
+)
+def test_invalid_config_values(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: value}).validate()  # type: ignore[arg-type]
+
+
+def test_invalid_model_fields() -> None:
+    with pytest.raises(ValueError, match="unknown CDLConfig field"):
+        TrainConfig(model={"feature_dims": 3}).validate()
+    with pytest.raises(ValueError, match="feature_dim"):
+        TrainConfig(model={"feature_dim": 0}).validate()
+
+
+def test_cli_train_prints_graph_partition_and_f1(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "cli"
+    argv = [
+        "train",
+        "--num-objects", "2",
+        "--num-transitions", "600",
+        "--steps", "12",
+        "--batch-size", "8",
+        "--eval-every", "4",
+        "--model-arg", "feature_dim=8",
+        "--model-arg", "predictor_hidden=[8]",
+        "--out", str(out),
+        "--no-progress",
+    ]  # fmt: skip
+    assert cli_main(argv) == 0
+    text = capsys.readouterr().out
+    assert "learned causal graph" in text and "controllable:" in text and "F1" in text
+    assert "abstraction: phi(s) = (" in text
+    with pytest.raises(SystemExit, match="--resume"):
+        cli_main(argv)
+    assert cli_main(["train", "--resume", str(out), "--steps", "16", "--no-progress"]) == 0
+    assert json.loads((out / "result.json").read_text())["steps"] == 16
