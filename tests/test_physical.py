@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import itertools
+import os
+import select
+import signal
 
 import gymnasium
 import numpy as np
@@ -307,6 +310,45 @@ def test_reset_seed_repeats_and_policy_does_not_perturb_dynamics():
         env.scripted_actions()
         second.append(env.step(np.zeros(5, dtype=np.int64))[0].copy())
     np.testing.assert_array_equal(np.stack(first), np.stack(second))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_batched_step_and_ground_truth_after_fork():
+    """rayon's pools have no threads in a forked child: the env and the enumeration must not wait
+    on them there (they run on the calling thread, with the same results)."""
+    env = PhysicalEnv(num_envs=600, num_random_objects=1, seed=2)
+    private = PhysicalEnv(num_envs=600, num_random_objects=1, seed=2, num_threads=2)
+    scripted_run(env, 3)  # the global pool is up
+    scripted_run(private, 3)
+    env.reset(seed=5)
+    private.reset(seed=5)
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: step both inherited envs, enumerate a small board, send the results
+        try:
+            runs = [np.stack([o for _, o, _ in scripted_run(e, 20)]) for e in (env, private)]
+            graph = ground_truth(3, 3, 2, 1, method="exact", cache=False).graph
+            with os.fdopen(write, "wb") as f:
+                f.write(np.stack(runs).tobytes() + graph.tobytes())
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
+    if not ready:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung stepping a batched env")
+    with os.fdopen(read, "rb") as f:
+        data = f.read()
+    os.waitpid(pid, 0)
+    expected = np.stack([o for _, o, _ in scripted_run(env, 20)])
+    runs_bytes = 2 * expected.nbytes
+    child = np.frombuffer(data[:runs_bytes], dtype=expected.dtype).reshape(2, *expected.shape)
+    np.testing.assert_array_equal(child[0], expected)
+    np.testing.assert_array_equal(child[1], expected)
+    graph = np.frombuffer(data[runs_bytes:], dtype=bool).reshape(6, 7)
+    truth = ground_truth(3, 3, 2, 1, method="exact", cache=False)
+    np.testing.assert_array_equal(graph, truth.graph)
 
 
 # --- policies ---------------------------------------------------------------------------------

@@ -4,7 +4,7 @@
 //! one for the collection policies, both derived from the env's seed (env `i` of a batch built
 //! with `seed` gets `seed + i`, as in gymnasium). Envs are stepped in parallel blocks with rayon;
 //! since no env reads another's stream, results are independent of the thread count and of how a
-//! batch is split.
+//! batch is split. In a forked child the blocks run on the calling thread (see `cdl-parallel`).
 //!
 //! Episodes follow gymnasium's NEXT_STEP autoreset: the step that ends an episode returns the
 //! final observation with `truncated = true`; the next `step` ignores that env's action, resets it
@@ -12,9 +12,9 @@
 
 use std::sync::Arc;
 
+use cdl_parallel::Pool;
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
-use rayon::prelude::*;
 
 use crate::PhysicalError;
 use crate::policy::{self, Policy, Script};
@@ -226,7 +226,7 @@ pub struct PhysicalEnv {
     board: Board,
     num_envs: usize,
     episode: Episode,
-    pool: Option<rayon::ThreadPool>,
+    pool: Pool,
     /// [`reward_table`] of the board.
     rewards: Arc<[f64]>,
     cells: Vec<u16>,
@@ -285,24 +285,16 @@ impl PhysicalEnv {
                 format!("must be >= 1, got {max_episode_steps}"),
             );
         }
-        let pool = match num_threads {
-            None => None,
-            Some(0) => {
-                return config(
-                    "num_threads",
-                    "must be >= 1 (or None for the global pool), got 0".into(),
-                );
-            }
-            Some(threads) => Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .map_err(|e| PhysicalError::ThreadPool {
-                        threads,
-                        message: e.to_string(),
-                    })?,
-            ),
-        };
+        if num_threads == Some(0) {
+            return config(
+                "num_threads",
+                "must be >= 1 (or None for the global pool), got 0".into(),
+            );
+        }
+        let pool = Pool::new(num_threads).map_err(|e| PhysicalError::ThreadPool {
+            threads: num_threads.unwrap_or(0),
+            message: e.to_string(),
+        })?;
         let (m, n) = (board.total_objects(), board.num_objects());
         let seeds: Vec<u64> = (0..num_envs as u64).map(|i| seed.wrapping_add(i)).collect();
         let mut env = PhysicalEnv {
@@ -361,7 +353,7 @@ impl PhysicalEnv {
     }
 
     /// The thread pool and the per-env arrays split into blocks.
-    fn blocks(&mut self) -> (Option<&rayon::ThreadPool>, Vec<Block<'_>>) {
+    fn blocks(&mut self) -> (&Pool, Vec<Block<'_>>) {
         let (m, n) = (self.board.total_objects(), self.board.num_objects());
         let blocks = self
             .cells
@@ -388,21 +380,7 @@ impl PhysicalEnv {
                 },
             )
             .collect();
-        (self.pool.as_ref(), blocks)
-    }
-
-    /// Runs `work` on every item: inline for one item, else in parallel (in the private pool if
-    /// there is one).
-    fn run_blocks<T: Send, F: Fn(T) + Sync + Send>(
-        pool: Option<&rayon::ThreadPool>,
-        items: Vec<T>,
-        work: F,
-    ) {
-        match pool {
-            _ if items.len() == 1 => items.into_iter().for_each(work),
-            Some(pool) => pool.install(|| items.into_par_iter().for_each(work)),
-            None => items.into_par_iter().for_each(work),
-        }
+        (&self.pool, blocks)
     }
 
     /// Resets the envs selected by `mask` (all if None), re-seeding env `i`'s dynamics and policy
@@ -439,7 +417,7 @@ impl PhysicalEnv {
             .enumerate()
             .map(|(k, b)| (k * BLOCK, b))
             .collect();
-        Self::run_blocks(pool, items, work);
+        pool.for_each(items, work);
         Ok(())
     }
 
@@ -543,7 +521,7 @@ impl PhysicalEnv {
             .zip(outputs)
             .map(|(b, (a, o))| (b, a, o))
             .collect();
-        Self::run_blocks(pool, items, work);
+        pool.for_each(items, work);
         Ok(())
     }
 
@@ -683,7 +661,7 @@ impl PhysicalEnv {
                 } as i64;
             }
         };
-        Self::run_blocks(self.pool.as_ref(), items, work);
+        self.pool.for_each(items, work);
         Ok(())
     }
 }

@@ -30,6 +30,7 @@ pub mod policy;
 pub mod rules;
 pub mod truth;
 
+pub use cdl_parallel::install_fork_guard;
 pub use env::{MoveCounts, PhysicalEnv, StepOutput};
 pub use policy::Policy;
 pub use rules::{Board, Outcome};

@@ -30,8 +30,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
+use cdl_parallel::Pool;
 use rand::RngExt;
-use rayon::prelude::*;
 
 use crate::env::{random_placement, stream_rng};
 use crate::rules::{Board, MAX_OBJECTS, NUM_DIRECTIONS, cell_x, cell_y, diff_mask, occupant, pack};
@@ -309,14 +309,14 @@ fn enumerate(board: &Board, prune: bool) -> Vec<u64> {
             })
             .collect()
     };
-    prefixes.par_iter().for_each(|prefix| {
+    Pool::global().for_each(prefixes, |prefix| {
         let mut walker = Walker {
             board,
             columns: &columns,
             local: vec![0; d + 1],
             cells: [0; MAX_OBJECTS],
         };
-        walker.cells[..prefix.len()].copy_from_slice(prefix);
+        walker.cells[..prefix.len()].copy_from_slice(&prefix);
         walker.place(prefix.len());
         columns.publish(&walker.local);
     });
@@ -331,64 +331,63 @@ fn sample(board: &Board, samples: u64, seed: u64, prune: bool) -> Vec<u64> {
     );
     let columns = Columns::new(d, prune);
     let num_actions = board.num_actions();
-    (0..samples.div_ceil(SAMPLE_CHUNK))
-        .into_par_iter()
-        .for_each(|chunk| {
-            let mut rng = stream_rng(seed.wrapping_add(chunk), 2);
-            let mut local = vec![0u64; d + 1];
-            let (mut cells, mut directions) = ([0u16; MAX_OBJECTS], [0u8; MAX_OBJECTS]);
-            let (mut next, mut other) = ([0u16; MAX_OBJECTS], [0u16; MAX_OBJECTS]);
-            let mut free = Vec::with_capacity(256);
-            let count = SAMPLE_CHUNK.min(samples - chunk * SAMPLE_CHUNK);
-            for _ in 0..count {
-                let skip = columns.saturated(&local);
-                if columns.done.load(Ordering::Relaxed) {
-                    break;
-                }
-                let cells = &mut cells[..m];
-                random_placement(board, &mut rng, cells);
-                for dir in directions[..r].iter_mut() {
-                    *dir = rng.random_range(0..NUM_DIRECTIONS as u8);
-                }
-                let directions = &directions[..r];
-                let a = rng.random_range(0..num_actions);
-                let next = &mut next[..m];
-                next.copy_from_slice(cells);
-                board.transition(next, a, directions);
-                let other = &mut other[..m];
-                if num_actions > 1 {
-                    let b = (a + rng.random_range(1..num_actions)) % num_actions;
-                    if skip >> d & 1 == 0 {
-                        other.copy_from_slice(cells);
-                        board.transition(other, b, directions);
-                        local[d] |= diff_mask(next, other);
-                    }
-                }
-                for i in 0..d {
-                    free.clear();
-                    let own = if i % 2 == 0 {
-                        cell_x(cells[i / 2])
-                    } else {
-                        cell_y(cells[i / 2])
-                    };
-                    free.extend(
-                        (0..board.num_classes(i) as u8)
-                            .filter_map(|v| (v != own).then(|| free_cell(cells, i, v)).flatten()),
-                    );
-                    if free.is_empty() {
-                        continue;
-                    }
-                    let alternative = free[rng.random_range(0..free.len())];
-                    if skip >> i & 1 == 0 {
-                        other.copy_from_slice(cells);
-                        other[i / 2] = alternative;
-                        board.transition(other, a, directions);
-                        local[i] |= diff_mask(next, other);
-                    }
+    let chunks: Vec<u64> = (0..samples.div_ceil(SAMPLE_CHUNK)).collect();
+    Pool::global().for_each(chunks, |chunk| {
+        let mut rng = stream_rng(seed.wrapping_add(chunk), 2);
+        let mut local = vec![0u64; d + 1];
+        let (mut cells, mut directions) = ([0u16; MAX_OBJECTS], [0u8; MAX_OBJECTS]);
+        let (mut next, mut other) = ([0u16; MAX_OBJECTS], [0u16; MAX_OBJECTS]);
+        let mut free = Vec::with_capacity(256);
+        let count = SAMPLE_CHUNK.min(samples - chunk * SAMPLE_CHUNK);
+        for _ in 0..count {
+            let skip = columns.saturated(&local);
+            if columns.done.load(Ordering::Relaxed) {
+                break;
+            }
+            let cells = &mut cells[..m];
+            random_placement(board, &mut rng, cells);
+            for dir in directions[..r].iter_mut() {
+                *dir = rng.random_range(0..NUM_DIRECTIONS as u8);
+            }
+            let directions = &directions[..r];
+            let a = rng.random_range(0..num_actions);
+            let next = &mut next[..m];
+            next.copy_from_slice(cells);
+            board.transition(next, a, directions);
+            let other = &mut other[..m];
+            if num_actions > 1 {
+                let b = (a + rng.random_range(1..num_actions)) % num_actions;
+                if skip >> d & 1 == 0 {
+                    other.copy_from_slice(cells);
+                    board.transition(other, b, directions);
+                    local[d] |= diff_mask(next, other);
                 }
             }
-            columns.publish(&local);
-        });
+            for i in 0..d {
+                free.clear();
+                let own = if i % 2 == 0 {
+                    cell_x(cells[i / 2])
+                } else {
+                    cell_y(cells[i / 2])
+                };
+                free.extend(
+                    (0..board.num_classes(i) as u8)
+                        .filter_map(|v| (v != own).then(|| free_cell(cells, i, v)).flatten()),
+                );
+                if free.is_empty() {
+                    continue;
+                }
+                let alternative = free[rng.random_range(0..free.len())];
+                if skip >> i & 1 == 0 {
+                    other.copy_from_slice(cells);
+                    other[i / 2] = alternative;
+                    board.transition(other, a, directions);
+                    local[i] |= diff_mask(next, other);
+                }
+            }
+        }
+        columns.publish(&local);
+    });
     columns.finish()
 }
 

@@ -343,6 +343,8 @@ fn physical_ground_truth<'py>(
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // At import, so that envs stepped in a forked child avoid the (threadless) rayon pool.
+    cdl_physical::install_fork_guard();
     m.add_class::<PhysicalCore>()?;
     m.add_function(wrap_pyfunction!(physical_ground_truth, m)?)?;
     let names = Outcome::ALL.iter().map(|o| o.name());
