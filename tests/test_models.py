@@ -273,3 +273,19 @@ def test_paper_defaults_per_env() -> None:
     assert (physical.feature_dim, physical.predictor_hidden) == (128, (128, 128))
     manipulation = CDLConfig.for_env("manipulation")
     assert (manipulation.feature_dim, manipulation.threshold) == (128, 0.002)
+
+
+def test_straight_through_gumbel_samples_the_softmax() -> None:
+    from cdl.models.layers import straight_through_gumbel
+
+    torch.manual_seed(0)
+    logits = torch.tensor([0.5, -1.0, 2.0, 0.0]).repeat(20_000, 1).requires_grad_(True)
+    sample = straight_through_gumbel(logits, dim=1)
+    assert set(torch.unique(sample.detach()).tolist()) == {0.0, 1.0}
+    torch.testing.assert_close(sample.detach().sum(dim=1), torch.ones(20_000))
+    counts = sample.detach().sum(dim=0).numpy()
+    expected = 20_000 * torch.softmax(logits[0].detach(), dim=0).numpy()
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 16.3  # chi-square, 3 degrees of freedom, p = 0.001
+    (sample * torch.arange(4.0)).sum().backward()
+    assert logits.grad is not None and torch.all(logits.grad.abs().sum(dim=1) > 0)

@@ -166,6 +166,18 @@ impl Pool<'_> {
         let l = self.layer;
         let (k, s, j, f) = (l.width(), l.slots(), l.outputs, l.features);
         let mut feat = vec![0.0f32; f];
+        // The feature of a one-hot input is `b + 1 * w[col]`: precomputed per column, bitwise
+        // equal to the general path, it makes the common case a single row read.
+        let mut table = vec![0.0f32; k * f];
+        for slot in 0..s {
+            let bias = &l.b[(jj * s + slot) * f..][..f];
+            for col in l.slot_start[slot]..l.slot_start[slot + 1] {
+                let row = &l.w[(jj * k + col) * f..][..f];
+                for ((t, &b), &w) in table[col * f..(col + 1) * f].iter_mut().zip(bias).zip(row) {
+                    *t = b + w;
+                }
+            }
+        }
         for sample in 0..self.n {
             let o = &mut out_j[sample * f..(sample + 1) * f];
             let a = &mut arg_j[sample * f..(sample + 1) * f];
@@ -179,16 +191,22 @@ impl Pool<'_> {
                 sec
             });
             for slot in (0..s).filter(|&slot| m[slot]) {
-                feat.copy_from_slice(&l.b[(jj * s + slot) * f..][..f]);
-                for &(col, v) in self.sparse.get(sample, slot, s) {
-                    let row = &l.w[(jj * k + col as usize) * f..][..f];
-                    for (acc, &w) in feat.iter_mut().zip(row) {
-                        *acc += v * w;
+                let values: &[f32] = match self.sparse.get(sample, slot, s) {
+                    &[(col, 1.0)] => &table[col as usize * f..][..f],
+                    entries => {
+                        feat.copy_from_slice(&l.b[(jj * s + slot) * f..][..f]);
+                        for &(col, v) in entries {
+                            let row = &l.w[(jj * k + col as usize) * f..][..f];
+                            for (acc, &w) in feat.iter_mut().zip(row) {
+                                *acc += v * w;
+                            }
+                        }
+                        &feat
                     }
-                }
+                };
                 match second.as_deref_mut() {
-                    Some(sec) => update_top2(o, a, sec, &feat, slot as i32),
-                    None => update_max(o, a, &feat, slot as i32),
+                    Some(sec) => update_top2(o, a, sec, values, slot as i32),
+                    None => update_max(o, a, values, slot as i32),
                 }
             }
         }

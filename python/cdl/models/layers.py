@@ -39,6 +39,7 @@ __all__ = [
     "PerVariableMLP",
     "VariableHeads",
     "masked_max",
+    "straight_through_gumbel",
 ]
 
 
@@ -327,6 +328,16 @@ class PerVariableMLP(nn.Module):
         return x
 
 
+def straight_through_gumbel(logits: Tensor, dim: int = -1) -> Tensor:
+    """A one-hot sample of ``softmax(logits)`` (Gumbel-max) whose gradient is the gradient of
+    the Gumbel-softmax relaxation (temperature 1). Unlike ``hard - soft.detach() + soft`` the
+    forward values are exactly 0 and 1, so the fused kernel's one-hot fast path applies."""
+    gumbels = -torch.empty_like(logits).exponential_().log()
+    soft = torch.softmax(logits + gumbels, dim=dim)
+    hard = F.one_hot(soft.argmax(dim=dim), logits.shape[dim]).movedim(-1, dim).to(soft.dtype)
+    return hard + (soft - soft.detach())
+
+
 class VariableHeads(nn.Module):
     """Output distributions of the predicted variables from raw outputs ``[J, out_dim, N]``.
 
@@ -417,7 +428,7 @@ class VariableHeads(nn.Module):
             idx = encoder.state_index(n)
             if g.categorical:
                 logits = out[idx, : g.width]
-                groups.append(F.gumbel_softmax(logits, tau=1.0, hard=True, dim=1))
+                groups.append(straight_through_gumbel(logits, dim=1))
             else:
                 assert mean is not None
                 groups.append(mean[idx].unsqueeze(1))
