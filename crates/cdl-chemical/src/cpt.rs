@@ -437,8 +437,9 @@ mod avx {
     };
 
     use std::arch::x86_64::{
-        _mm256_add_epi32, _mm256_castps_si256, _mm256_castsi256_ps, _mm256_set1_epi32,
-        _mm256_set1_ps, _mm256_slli_epi32, _mm256_storeu_ps, _mm256_sub_ps,
+        _mm256_add_epi32, _mm256_castps_si256, _mm256_castsi256_ps, _mm256_cmpgt_epi32,
+        _mm256_maskload_ps, _mm256_maskstore_ps, _mm256_set1_epi32, _mm256_set1_ps,
+        _mm256_setr_epi32, _mm256_slli_epi32, _mm256_sub_ps,
     };
 
     use super::{EXP_MIN, INV, LANES, LN2_HI, LN2_LO, Mlp, SHIFT};
@@ -450,11 +451,16 @@ mod avx {
     /// The CPU must support AVX2.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn exp_shifted(values: &mut [f32], max: f32) {
-        let mut buf = [max; LANES];
-        buf[..values.len()].copy_from_slice(values);
-        // SAFETY: `buf` holds LANES floats.
+        assert!(values.len() <= LANES);
+        // SAFETY: the masked load and store touch only the first `values.len()` lanes, which
+        // `values` holds; the other lanes are computed on zeros and dropped.
         unsafe {
-            let x = _mm256_sub_ps(_mm256_loadu_ps(buf.as_ptr()), _mm256_set1_ps(max));
+            let mask = _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(values.len() as i32),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            );
+            let loaded = _mm256_maskload_ps(values.as_ptr(), mask);
+            let x = _mm256_sub_ps(loaded, _mm256_set1_ps(max));
             let x = _mm256_max_ps(x, _mm256_set1_ps(EXP_MIN));
             let shifted = _mm256_add_ps(
                 _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
@@ -474,9 +480,8 @@ mod avx {
                 _mm256_add_epi32(_mm256_castps_si256(shifted), offset),
                 23,
             ));
-            _mm256_storeu_ps(buf.as_mut_ptr(), _mm256_mul_ps(two_n, p));
+            _mm256_maskstore_ps(values.as_mut_ptr(), mask, _mm256_mul_ps(two_n, p));
         }
-        values.copy_from_slice(&buf[..values.len()]);
     }
 
     /// # Safety
