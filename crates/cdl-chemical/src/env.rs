@@ -167,6 +167,13 @@ impl Model {
 
     /// Reset: roots uniform, the others from their MLPs in topological order; the goal from
     /// `goal_interventions` random interventions on a copy.
+    ///
+    /// The goal is only observed after the last intervention, so it is drawn in one topological
+    /// pass: an object keeps its reset color if no intervention touched it, takes the color of
+    /// the last intervention that set it, and is otherwise sampled once from its MLP given its
+    /// parents' final colors. This is the distribution of applying the interventions one by one
+    /// (when `j` was last resampled, a parent touched later would have touched `j` later too,
+    /// so `j` read its parents' final colors), without the resamples that later ones overwrite.
     fn reset_colors<R: Rng>(
         &self,
         cfg: &Config,
@@ -187,16 +194,44 @@ impl Model {
             };
         }
         goals.copy_from_slice(colors);
+        let Scratch {
+            lanes,
+            logits,
+            marks,
+        } = s;
+        marks.fill(UNTOUCHED);
         let num_actions = self.n() * c;
         for _ in 0..cfg.goal_interventions {
             let a = rng.random_range(0..num_actions);
-            self.intervene(goals, a / c, (a % c) as u8, rng, s);
+            marks[a / c] = SET + (a % c) as u16;
+            for &m in self.dag.descendants(a / c) {
+                marks[m] = RESAMPLE;
+            }
+        }
+        for &j in self.dag.order() {
+            match marks[j] {
+                UNTOUCHED => {}
+                RESAMPLE => {
+                    let u = rng.random::<f32>();
+                    goals[j] = self
+                        .cpt
+                        .sample(j, self.dag.parents(j), goals, lanes, logits, u);
+                }
+                set => goals[j] = (set - SET) as u8,
+            }
         }
     }
 }
 
+/// Marks of the goal pass (`SET + c`: set to color `c` by the last intervention touching it).
+const UNTOUCHED: u16 = 0;
+const RESAMPLE: u16 = 1;
+const SET: u16 = 2;
+
 #[derive(Debug, Clone)]
 struct Scratch {
+    /// Per object: how the goal pass treats it.
+    marks: Vec<u16>,
     lanes: Vec<f32>,
     logits: Vec<f32>,
 }
@@ -353,6 +388,7 @@ impl ChemicalEnv {
                         .map(|e| Pcg64Mcg::seed_from_u64(seed.wrapping_add((start + e) as u64)))
                         .collect(),
                     scratch: Scratch {
+                        marks: vec![UNTOUCHED; n],
                         lanes: vec![0.0; lanes],
                         logits: vec![0.0; c],
                     },
@@ -702,6 +738,67 @@ mod tests {
                 &b[300 * d + 100..300 * d + 170],
                 &p[70 * d..70 * d + 70],
                 "reward at step {t}"
+            );
+        }
+    }
+
+    #[test]
+    fn goal_pass_matches_sequential_interventions() {
+        // Joint distribution of (reset colors, goal) from the one-pass goal vs from applying the
+        // interventions one by one: a two-sample chi-square test over all cells.
+        for (graph, n, interventions) in [("full", 3, 10), ("0->1->3,0->2,2->3", 4, 2)] {
+            let c = 2;
+            let model =
+                Model::new(Dag::named(graph, n, 0).unwrap(), Cpt::random(n, c, 11)).unwrap();
+            let cfg = Config {
+                goal_interventions: interventions,
+                ..Config::default()
+            };
+            let mut s = Scratch {
+                marks: vec![0; n],
+                lanes: vec![0.0; model.cpt.scratch_len()],
+                logits: vec![0.0; c],
+            };
+            let cells = 1 << (2 * n);
+            let (mut fast, mut slow) = (vec![0.0f64; cells], vec![0.0f64; cells]);
+            let cell = |colors: &[u8], goals: &[u8]| {
+                colors
+                    .iter()
+                    .chain(goals)
+                    .fold(0, |acc, &x| 2 * acc + x as usize)
+            };
+            let mut rng = Pcg64Mcg::seed_from_u64(5);
+            let (mut colors, mut goals) = (vec![0u8; n], vec![0u8; n]);
+            let samples = 200_000;
+            for _ in 0..samples {
+                model.reset_colors(&cfg, &mut colors, &mut goals, &mut rng, &mut s);
+                fast[cell(&colors, &goals)] += 1.0;
+                let no_goal = Config {
+                    goal_interventions: 0,
+                    ..cfg.clone()
+                };
+                model.reset_colors(&no_goal, &mut colors, &mut goals, &mut rng, &mut s);
+                for _ in 0..interventions {
+                    let a = rng.random_range(0..n * c);
+                    model.intervene(&mut goals, a / c, (a % c) as u8, &mut rng, &mut s);
+                }
+                slow[cell(&colors, &goals)] += 1.0;
+            }
+            let used: Vec<(f64, f64)> = fast
+                .iter()
+                .zip(&slow)
+                .filter(|(a, b)| **a + **b > 0.0)
+                .map(|(a, b)| (*a, *b))
+                .collect();
+            let chi2: f64 = used.iter().map(|(a, b)| (a - b).powi(2) / (a + b)).sum();
+            let df = (used.len() - 1) as f64;
+            // Far beyond the 1e-6 quantile (about df + 5.5 sqrt(2 df) + 10).
+            let bound = df + 6.0 * (2.0 * df).sqrt() + 20.0;
+            assert!(chi2 < bound, "{graph}: chi2 {chi2:.1} over {df} dof");
+            assert!(
+                used.len() > cells / 4,
+                "{graph}: only {} cells seen",
+                used.len()
             );
         }
     }
