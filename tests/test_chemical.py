@@ -361,6 +361,9 @@ def test_bad_graphs_raise_value_error(graph: object, message: str) -> None:
         ({"seed": -1}, ValueError, "seed must be >= 0"),
         ({"num_threads": 0}, ValueError, "num_threads must be >= 1"),
         ({"num_envs": 2.5}, TypeError, "num_envs must be an int"),
+        ({"num_objects": 300}, ValueError, "CPT weights"),
+        ({"seed": 2**64}, ValueError, "seed must be <="),
+        ({"episode_length": 2**33}, ValueError, "episode_length must be <="),
     ],
 )
 def test_bad_constructor_arguments(kwargs: dict, error: type, message: str) -> None:
@@ -399,6 +402,12 @@ def test_bad_actions_and_states_name_the_env() -> None:
         env.ood_position_std = -2.0
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"colour": 1})
+    with pytest.raises(ValueError, match="seed of env 1 must be in"):
+        env.reset(seed=[0, -1, 2])
+    with pytest.raises(ValueError, match="one per env"):
+        env.reset(seed=[0, 1])
+    with pytest.raises(ValueError, match="reset_mask"):
+        env.reset(options={"reset_mask": [True, False, True]})
 
 
 # --- determinism and parameters -------------------------------------------------------------

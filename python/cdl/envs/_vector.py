@@ -259,17 +259,20 @@ class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
         if seed is None:
             return None
         if isinstance(seed, (int, np.integer)):
-            if seed < 0:
-                raise ValueError(f"seed must be >= 0, got {seed}")
+            if not 0 <= seed <= 2**64 - self.num_envs:
+                raise ValueError(f"seed must be in [0, 2**64 - num_envs], got {seed}")
             return np.arange(int(seed), int(seed) + self.num_envs, dtype=np.uint64)
-        seeds = np.asarray(seed)
-        if not np.issubdtype(seeds.dtype, np.integer) or seeds.shape != (self.num_envs,):
+        values = list(seed) if isinstance(seed, (Sequence, np.ndarray)) else None
+        if values is None or len(values) != self.num_envs:
             raise ValueError(
                 f"seed must be an int or {self.num_envs} ints (one per env), got {seed!r}"
             )
-        if (seeds < 0).any():
-            raise ValueError(f"seeds must be >= 0, got {seeds.min()} for env {seeds.argmin()}")
-        return seeds.astype(np.uint64)
+        for i, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"seed of env {i} must be an int, got {v!r}")
+            if not 0 <= v < 2**64:
+                raise ValueError(f"seed of env {i} must be in [0, 2**64), got {v}")
+        return np.array([int(v) for v in values], dtype=np.uint64)
 
     def _convert_actions(self, actions: npt.ArrayLike) -> npt.NDArray[Any]:
         arr = np.asarray(actions)

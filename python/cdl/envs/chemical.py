@@ -60,12 +60,18 @@ def chemical_variables(num_objects: int, num_colors: int) -> VariableSpec:
     return VariableSpec(state, ActionSpec("discrete", num_objects * num_colors))
 
 
-def _int_arg(name: str, value: Any, low: int) -> int:
+def _int_arg(name: str, value: Any, low: int, high: int = 2**32 - 1) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if value < low:
         raise ValueError(f"{name} must be >= {low}, got {value}")
+    if value > high:
+        raise ValueError(f"{name} must be <= {high}, got {value}")
     return int(value)
+
+
+MAX_PARAMETERS = 2**28
+"""Cap on the CPT weights ``4 N^3 C`` (1 GiB of float32): larger sizes are rejected up front."""
 
 
 def _std_arg(name: str, value: Any) -> float:
@@ -135,7 +141,13 @@ class ChemicalEnv(RustVectorEnv):
             num_envs = _int_arg("num_envs", num_envs, 1)
             num_objects = _int_arg("num_objects", num_objects, 1)
             num_colors = _int_arg("num_colors", num_colors, 2)
-            seed = _int_arg("seed", seed, 0)
+            if 4 * num_objects**3 * num_colors > MAX_PARAMETERS:
+                raise ValueError(
+                    f"num_objects={num_objects} with num_colors={num_colors} needs "
+                    f"4 N^3 C = {4 * num_objects**3 * num_colors:,} CPT weights, more than "
+                    f"{MAX_PARAMETERS:,}"
+                )
+            seed = _int_arg("seed", seed, 0, 2**64 - 1)
             text, adjacency = self._graph_arg(graph, num_objects)
             _core_env = _core.ChemicalCore(
                 num_envs,
@@ -212,7 +224,7 @@ class ChemicalEnv(RustVectorEnv):
             arrays["b2"],
             arrays["dag"],
             _int_arg("num_envs", num_envs, 1),
-            _int_arg("seed", seed, 0),
+            _int_arg("seed", seed, 0, 2**64 - 1),
             _std_arg("position_std", position_std),
             _optional_std("ood_position_std", ood_position_std),
             _int_arg("episode_length", episode_length, 1),
