@@ -407,7 +407,7 @@ def test_bad_actions_and_states_name_the_env() -> None:
     with pytest.raises(ValueError, match="one per env"):
         env.reset(seed=[0, 1])
     with pytest.raises(ValueError, match="reset_mask"):
-        env.reset(options={"reset_mask": [True, False, True]})
+        env.reset(options={"reset_mask": [True, False]})
 
 
 # --- determinism and parameters -------------------------------------------------------------
