@@ -10,7 +10,8 @@ use rand::{Rng, RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64Mcg;
 use rayon::prelude::*;
-use std::sync::atomic::{AtomicBool, Ordering};
+
+use cdl_parallel::{forked, install_fork_guard};
 
 use crate::ChemicalError;
 use crate::cpt::Cpt;
@@ -18,31 +19,6 @@ use crate::dag::Dag;
 
 /// Envs per chunk (the unit of parallel work).
 pub const CHUNK: usize = 64;
-
-/// Set in the child of a `fork()`: rayon's global pool has no threads there (they were not
-/// copied), so waiting on it would hang. Envs then step on the calling thread instead (same
-/// results, since every env has its own random stream).
-static FORKED: AtomicBool = AtomicBool::new(false);
-
-#[cfg(unix)]
-extern "C" fn mark_forked() {
-    FORKED.store(true, Ordering::Relaxed);
-}
-
-/// Registers the fork guard (idempotent). Called by [`ChemicalEnv::new`]; call it early (e.g. at
-/// module import) to also cover forks that happen before the first env is built.
-pub fn install_fork_guard() {
-    #[cfg(unix)]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        ONCE.call_once(|| {
-            // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-            unsafe {
-                libc::pthread_atfork(None, None, Some(mark_forked));
-            }
-        });
-    }
-}
 
 /// Scalar settings of the environment.
 #[derive(Debug, Clone, PartialEq)]
@@ -454,12 +430,14 @@ impl ChemicalEnv {
     }
 
     /// Whether the chunks can run on a thread pool: more than one chunk, and a pool that has
-    /// threads in this process.
+    /// threads in this process (rayon's threads are not copied by `fork()`: in a forked child,
+    /// e.g. a `multiprocessing` worker, the envs step on the calling thread, with the same
+    /// results, instead of waiting forever).
     fn parallel(&self) -> bool {
         self.chunks.len() > 1
             && match self.pool {
                 Some(_) => std::process::id() == self.pid,
-                None => !FORKED.load(Ordering::Relaxed),
+                None => !forked(),
             }
     }
 

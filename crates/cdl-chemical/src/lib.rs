@@ -18,9 +18,10 @@ mod cpt;
 mod dag;
 mod env;
 
+pub use cdl_parallel::install_fork_guard;
 pub use cpt::{Cpt, INIT_BIAS, INIT_GAIN};
 pub use dag::{Dag, NAMES};
-pub use env::{CHUNK, ChemicalEnv, Config, Model, install_fork_guard};
+pub use env::{CHUNK, ChemicalEnv, Config, Model};
 
 use thiserror::Error;
 
