@@ -13,8 +13,9 @@
    All run the same uniformly random actions; resets are not timed.
 2. Collection throughput of :func:`~cdl.envs.manipulation.collect` with 1 worker (in this
    process) and 2 worker processes: end to end (spawning, robosuite import, numba compilation
-   and file writes included) and steady state (once every worker has delivered its first
-   episode).
+   and file writes included), steady state (once every worker has delivered its first
+   episode), and per CPU second of the collecting processes (flat when nothing serialises the
+   workers, however loaded the machine is).
 """
 
 from __future__ import annotations
@@ -91,14 +92,15 @@ def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
 
 def collection_rates(
     transitions: int, workers: tuple[int, ...] = (1, 2)
-) -> dict[int, tuple[float, float]]:
-    """``(end to end, steady state)`` transitions/s of :func:`collect` (a fresh directory
-    each) per worker count."""
+) -> dict[int, tuple[float, float, float]]:
+    """``(end to end, steady state, per CPU second)`` transitions/s of :func:`collect` (a fresh
+    directory each) per worker count."""
     rates = {}
     for w in workers:
         with tempfile.TemporaryDirectory() as tmp:
-            result = collect(tmp, transitions, w, episodes_per_chunk=1, progress=False)
-            rates[w] = (result.transitions_per_second, result.steady_transitions_per_second)
+            r = collect(tmp, transitions, w, episodes_per_chunk=1, progress=False)
+            per_cpu = r.collected_rows / r.cpu_seconds
+            rates[w] = (r.transitions_per_second, r.steady_transitions_per_second, per_cpu)
     return rates
 
 
@@ -115,11 +117,15 @@ def run(args: argparse.Namespace) -> None:
     overhead = 1.0 - rates["ManipulationEnv"] / base
     print(f"ManipulationEnv overhead vs plain Lift: {100 * overhead:+.1f}%")
     print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250)")
-    print(f"{'workers':>8} {'end to end/s':>13} {'ratio':>6} {'steady/s':>9} {'ratio':>6}")
+    print(
+        f"{'workers':>8} {'end to end/s':>13} {'ratio':>6} {'steady/s':>9} {'ratio':>6} "
+        f"{'per CPU s':>10} {'ratio':>6}"
+    )
     col = collection_rates(transitions)
-    for w, (total, steady) in col.items():
+    for w, (total, steady, per_cpu) in col.items():
         print(
             f"{w:>8} {total:>13.1f} {total / col[1][0]:>5.2f}x "
-            f"{steady:>9.1f} {steady / col[1][1]:>5.2f}x"
+            f"{steady:>9.1f} {steady / col[1][1]:>5.2f}x "
+            f"{per_cpu:>10.1f} {per_cpu / col[1][2]:>5.2f}x"
         )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

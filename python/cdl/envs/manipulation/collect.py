@@ -71,6 +71,10 @@ class CollectResult:
     steady_transitions_per_second: float
     """Rate once every worker has delivered its first episode (start-up excluded; 0 when no
     episode ended after that)."""
+    cpu_seconds: float
+    """CPU time spent collecting (this process for ``workers == 1``, else the workers; scene
+    start-up excluded): ``collected_rows / cpu_seconds`` stays flat with more workers when
+    nothing serialises them, whatever else the machine runs."""
 
     @property
     def transitions_per_second(self) -> float:
@@ -143,7 +147,10 @@ def _existing_rows(path: Path) -> int:
 def _make_scene(settings: CollectSettings) -> Any:
     from cdl.envs.manipulation.scene import TableTopScene
 
-    return TableTopScene(robot=settings.robot, horizon=settings.horizon)
+    scene = TableTopScene(robot=settings.robot, horizon=settings.horizon)
+    scene.reset()
+    scene.step_atomic(np.zeros(4))  # loads the numba kernels; every episode resets the scene
+    return scene
 
 
 def _worker(
@@ -152,6 +159,7 @@ def _worker(
     pid = os.getpid()
     try:
         scene = _make_scene(settings)
+        cpu_start = time.process_time()
         while True:
             index = tasks.get()
             if index is None:
@@ -162,7 +170,7 @@ def _worker(
             )
             _write_chunk(chunk_path(Path(out), index), arrays)
             results.put(("chunk", index))
-        results.put(("exit", os.getpid()))
+        results.put(("exit", time.process_time() - cpu_start))
     except BaseException:
         results.put(("error", traceback.format_exc()))
 
@@ -242,14 +250,16 @@ def collect(
     try:
         if serial:
             scene = _make_scene(settings)
+            cpu_start = time.process_time()
             for k in missing:
                 rows = _chunk_rows(settings, transitions, k)
                 _write_chunk(
                     chunk_path(path, k), collect_chunk(scene, settings, k, rows, meter.update)
                 )
             scene.close()
+            cpu = time.process_time() - cpu_start
         else:
-            _collect_parallel(path, settings, transitions, missing, workers, meter)
+            cpu = _collect_parallel(path, settings, transitions, missing, workers, meter)
     finally:
         meter.close()
     return CollectResult(
@@ -260,6 +270,7 @@ def collect(
         collected_rows=transitions - done_rows,
         seconds=time.perf_counter() - start,
         steady_transitions_per_second=meter.steady_rate(),
+        cpu_seconds=cpu,
     )
 
 
@@ -270,7 +281,8 @@ def _collect_parallel(
     missing: list[int],
     workers: int,
     meter: _Meter,
-) -> None:
+) -> float:
+    """Run the workers; return their total CPU time."""
     ctx = mp.get_context("spawn")
     tasks: Any = ctx.Queue()
     results: Any = ctx.Queue()
@@ -288,6 +300,7 @@ def _collect_parallel(
     for p in procs:
         p.start()
     running = workers
+    cpu = 0.0
     try:
         while running:
             try:
@@ -303,6 +316,7 @@ def _collect_parallel(
                 meter.update(value[1], source=value[0])
             elif kind == "exit":
                 running -= 1
+                cpu += value
             elif kind == "error":
                 raise RuntimeError(f"a collection worker failed:\n{value}")
     finally:
@@ -310,6 +324,7 @@ def _collect_parallel(
             if p.is_alive():
                 p.terminate()
             p.join()
+    return cpu
 
 
 class _Meter:
