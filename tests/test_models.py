@@ -289,3 +289,16 @@ def test_straight_through_gumbel_samples_the_softmax() -> None:
     assert chi2 < 16.3  # chi-square, 3 degrees of freedom, p = 0.001
     (sample * torch.arange(4.0)).sum().backward()
     assert logits.grad is not None and torch.all(logits.grad.abs().sum(dim=1) > 0)
+
+
+def test_mlp_extractors_train_through_the_tensor_path() -> None:
+    torch.manual_seed(0)
+    spec = mixed_spec()
+    model = CDL(spec, CDLConfig(feature_dim=8, predictor_hidden=(8,), extractor_hidden=(8,)))
+    gen = torch.Generator().manual_seed(8)
+    obs = torch.stack([random_batch(spec, 16, gen)[0] for _ in range(3)], dim=1)
+    actions = torch.randint(6, (16, 2), generator=gen)
+    loss, info = model.loss(obs, actions, step=0)
+    assert "nll_causal" in info and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None for p in model.features.hidden_w)

@@ -193,12 +193,16 @@ class CDL(DynamicsModel):
         masks = torch.cat(variant_masks, dim=2)  # [S, J, V * B]
 
         current = self._values(obs[:, 0]).repeat(1, num_variants)
-        groups = [g.repeat(1, 1, num_variants) for g in self.encoder.encode_state(obs[:, 0])]
         nll = torch.zeros(num_variants, device=obs.device)
         total = torch.zeros((), device=obs.device)
         for t in range(horizon):
             action = self.encoder.encode_action(actions[:, t], obs.dtype)
-            pooled = self.features.pool([*groups, action.repeat(1, 1, num_variants)], masks)
+            if t == 0:  # all variants start from the same states: one feature pass
+                groups = self.encoder.encode_state(obs[:, 0])
+                pooled = self.features.pool([*groups, action], masks, repeats=num_variants)
+            else:
+                action = action.repeat(1, 1, num_variants)
+                pooled = self.features.pool([*groups, action], masks)
             out = self._out(pooled)
             target = self._values(obs[:, t + 1]).repeat(1, num_variants)
             lp = self.heads.log_prob(out, target, current)  # [J, V * B]

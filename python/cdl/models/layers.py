@@ -153,17 +153,25 @@ class PerInputFeatures(nn.Module):
         """True for linear extractors (the paper's ``[]``), which the fused kernel computes."""
         return len(self.hidden_w) == 0
 
-    def pool(self, groups: Sequence[Tensor], mask: Tensor | None = None) -> Tensor:
+    def pool(
+        self, groups: Sequence[Tensor], mask: Tensor | None = None, repeats: int = 1
+    ) -> Tensor:
         """``masked_max(self(groups), mask)`` -> ``[J, feature_dim, N]``, without materialising
         the ``[S, J, f, N]`` features when the extractors are linear and on the CPU.
 
         ``mask`` (True = use the input, slot order) is ``None``, ``[S, J]`` or ``[S, J, N]``.
-        The fused kernel computes each feature from the non-zero inputs on the fly and keeps
-        only the running max; it returns the same values as the tensor formulation.
+        With ``repeats > 1`` the batch of ``groups`` is used ``repeats`` times side by side
+        (``N = repeats x`` its size, e.g. several masks of one batch); extractors with hidden
+        layers then compute the features once. The fused kernel computes each feature from the
+        non-zero inputs on the fly and keeps only the running max; it returns the same values
+        as the tensor formulation.
         """
         x0 = groups[0]
         if not self.linear or x0.device.type != "cpu" or x0.dtype != torch.float32:
-            return masked_max(self(groups), mask)
+            return masked_max(self(groups).repeat(1, 1, 1, repeats), mask)
+        if repeats > 1:
+            groups = [g.repeat(1, 1, repeats) for g in groups]
+            x0 = groups[0]
         n = x0.shape[-1]
         s = sum(g.shape[0] for g in groups)
         j = self.num_outputs
