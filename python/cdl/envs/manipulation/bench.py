@@ -16,11 +16,14 @@
    and file writes included), steady state (once every worker has delivered its first
    episode), and per CPU second of the collecting processes (flat when nothing serialises the
    workers, however loaded the machine is).
+3. A control for 2: the total steps/s of 1 and of 2 *independent* processes each stepping its
+   own scene, i.e. how much parallelism the machine gives right now.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import tempfile
 import time
@@ -104,6 +107,29 @@ def collection_rates(
     return rates
 
 
+def _independent_steps(steps: int, results: object) -> None:
+    scene = TableTopScene(seed=0)
+    scene.reset()
+    scene.step_atomic(np.zeros(4))
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(steps, 4))
+    results.put(_rate(scene.step_atomic, actions))  # type: ignore[attr-defined]
+
+
+def independent_rates(steps: int, processes: tuple[int, ...] = (1, 2)) -> dict[int, float]:
+    """Total steps/s of ``k`` spawned processes stepping their own scenes at the same time."""
+    ctx = mp.get_context("spawn")
+    totals = {}
+    for k in processes:
+        results = ctx.Queue()
+        procs = [ctx.Process(target=_independent_steps, args=(steps, results)) for _ in range(k)]
+        for p in procs:
+            p.start()
+        totals[k] = sum(results.get() for _ in procs)
+        for p in procs:
+            p.join()
+    return totals
+
+
 def run(args: argparse.Namespace) -> None:
     steps = int(getattr(args, "steps", None) or 300)
     transitions = int(getattr(args, "transitions", None) or 2000)
@@ -128,4 +154,9 @@ def run(args: argparse.Namespace) -> None:
             f"{steady:>9.1f} {steady / col[1][1]:>5.2f}x "
             f"{per_cpu:>10.1f} {per_cpu / col[1][2]:>5.2f}x"
         )
+    ind = independent_rates(2 * steps)
+    print(
+        "control, independent processes stepping their own scene: "
+        + ", ".join(f"{k}: {r:.1f} steps/s ({r / ind[1]:.2f}x)" for k, r in ind.items())
+    )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
