@@ -17,7 +17,8 @@ Run directory ``DIR`` (``config.out``)::
 
     DIR/train_config.json      the TrainConfig
     DIR/env_params.npz         the env's exported parameters (chemical CPTs), to rebuild it
-    DIR/data/                  the transition dataset (cdl.data format)
+    DIR/data/                  the transition dataset (cdl.data format; collected into
+                               data.partial/ and renamed when complete)
     DIR/checkpoints/step-N/    model.safetensors + model.json, state.pt (optimizer, RNG states,
                                sampler states, step, wall time)
     DIR/checkpoint             name of the newest complete checkpoint (written last, atomically)
@@ -350,15 +351,22 @@ def train(
             if params is not None:
                 np.savez(run_dir / "env_params.npz", **params)
         count = config.num_transitions or DEFAULT_TRANSITIONS[config.env]
+        # Collect into a side directory, renamed once complete: a crash never leaves a partial
+        # dataset where a later run would load it.
+        partial = data_dir.with_name(data_dir.name + ".partial") if data_dir else None
+        if partial is not None:
+            shutil.rmtree(partial, ignore_errors=True)
         dataset = collect(
             env,
             count,
             policy=DEFAULT_POLICY[config.env],
             seed=config.seed,
-            out_dir=data_dir,
+            out_dir=partial,
             env_name=config.env,
             env_kwargs=config.env_arguments(),
         )
+        if partial is not None and data_dir is not None:
+            os.replace(partial, data_dir)
     if dataset.spec != env.variables:
         raise ValueError(
             f"the dataset's variables ({len(dataset.spec)}) do not match the env "
