@@ -324,11 +324,9 @@ def train(
             "checkpoint_minutes",
             "checkpoint_every",
         )
-        diff = [
-            f.name
-            for f in dataclasses.fields(TrainConfig)
-            if f.name not in ignore and getattr(stored, f.name) != getattr(config, f.name)
-        ]
+        # Compare as JSON (tuples and lists alike), as the stored config was written.
+        mine, theirs = (json.loads(json.dumps(c.to_dict())) for c in (config, stored))
+        diff = [k for k in mine if k not in ignore and mine[k] != theirs[k]]
         if diff:
             raise ValueError(f"config differs from the stored run {run_dir} in {diff}")
 
