@@ -421,3 +421,28 @@ def test_cli_collect_and_gymnasium_registration(tmp_path, capsys) -> None:
     assert env.unwrapped.variables == variables()
     assert cdl.envs.ManipulationEnv is ManipulationEnv
     env.close()
+
+
+def test_cdl_trains_on_a_collected_manipulation_dataset(tmp_path) -> None:
+    from cdl.train import TrainConfig, train_dynamics
+
+    collect(tmp_path / "data", 120, workers=1, episodes_per_chunk=2, horizon=20, progress=False)
+    config = TrainConfig(
+        env="manipulation",
+        data=str(tmp_path / "data"),
+        steps=5,
+        batch_size=8,
+        eval_every=2,
+        eval_batch=8,
+        out=str(tmp_path / "run"),
+        progress=False,
+        model={"feature_dim": 8, "predictor_hidden": [8]},
+    )
+    model = train_dynamics(config)
+    assert model.spec == variables()
+    assert model.causal_graph().shape == (23, 24)
+    result = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result["ground_truth"] == ground_truth_graph().tolist()
+    assert set(result["metrics"]) >= {"accuracy", "precision", "recall", "f1"}
+    with pytest.raises(ValueError, match="cdl collect manipulation"):
+        TrainConfig(env="manipulation").validate()

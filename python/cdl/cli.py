@@ -179,7 +179,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "Defaults are the paper's settings (App. C.2).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--env", choices=["chemical", "physical"], default="chemical")
+    p.add_argument(
+        "--env",
+        choices=["chemical", "physical", "manipulation"],
+        default="chemical",
+        help="environment; manipulation trains on a dataset from `cdl collect` (--data DIR)",
+    )
     p.add_argument("--graph", default="collider", help="chemical DAG: collider, chain, full, ...")
     p.add_argument("--num-objects", type=int, default=10, help="chemical objects N")
     p.add_argument("--num-colors", type=int, default=5, help="chemical colors C")

@@ -134,6 +134,11 @@ class TrainConfig:
             raise ValueError(f"method must be one of {sorted(METHODS)}, got {self.method!r}")
         if self.env not in DEFAULT_TRANSITIONS:
             raise ValueError(f"env must be one of {sorted(DEFAULT_TRANSITIONS)}, got {self.env!r}")
+        if self.env == "manipulation" and not self.data:
+            raise ValueError(
+                "env='manipulation' trains on a collected dataset: run `cdl collect manipulation "
+                "--transitions N --workers W --out DIR` first and pass data=DIR (--data DIR)"
+            )
         positive = ("horizon", "batch_size", "steps", "eval_every", "eval_batch", "log_every")
         for name in (*positive, "collect_envs", "num_threads"):
             if int(getattr(self, name)) < 1:

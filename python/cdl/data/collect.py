@@ -29,14 +29,22 @@ __all__ = ["DEFAULT_POLICY", "DEFAULT_TRANSITIONS", "collect", "make_env"]
 
 Policy = Callable[[npt.NDArray[np.float32], np.random.Generator], npt.NDArray[Any]]
 
-DEFAULT_TRANSITIONS: dict[str, int] = {"chemical": 100_000, "physical": 2_000_000}
+DEFAULT_TRANSITIONS: dict[str, int] = {
+    "chemical": 100_000,
+    "physical": 2_000_000,
+    "manipulation": 28_800_000,
+}
 """The paper's dataset sizes (App. C.2, Table 3)."""
 
-DEFAULT_POLICY: dict[str, str] = {"chemical": "random", "physical": "scripted"}
+DEFAULT_POLICY: dict[str, str] = {
+    "chemical": "random",
+    "physical": "scripted",
+    "manipulation": "uniform",
+}
 
 
 def make_env(name: str, num_envs: int = 1, seed: int = 0, **kwargs: Any) -> Any:
-    """A batched environment by name (``"chemical"`` or ``"physical"``)."""
+    """A batched environment by name (``"chemical"``, ``"physical"`` or ``"manipulation"``)."""
     if name == "chemical":
         from cdl.envs import ChemicalEnv
 
@@ -48,7 +56,11 @@ def make_env(name: str, num_envs: int = 1, seed: int = 0, **kwargs: Any) -> Any:
         if physical is None:
             raise ValueError("the physical environment is not available in this build of cdl")
         return physical(num_envs=num_envs, seed=seed, **kwargs)
-    raise ValueError(f"unknown env {name!r}; choose 'chemical' or 'physical'")
+    if name == "manipulation":
+        from cdl.envs.manipulation import ManipulationEnv
+
+        return ManipulationEnv(num_envs, seed=seed, **kwargs)
+    raise ValueError(f"unknown env {name!r}; choose 'chemical', 'physical' or 'manipulation'")
 
 
 def _policy_fn(env: Any, policy: str | Policy) -> Policy:
