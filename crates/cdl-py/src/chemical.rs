@@ -15,18 +15,8 @@ use numpy::{
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use crate::buffers::{contiguous, contiguous_mut};
 use crate::errors::CoreError;
-
-fn contiguous<'a, T>(name: &str, slice: Result<&'a [T], numpy::AsSliceError>) -> PyResult<&'a [T]> {
-    slice.map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
-}
-
-fn contiguous_mut<'a, T>(
-    name: &str,
-    slice: Result<&'a mut [T], numpy::AsSliceError>,
-) -> PyResult<&'a mut [T]> {
-    slice.map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
-}
 
 /// The data of a C-contiguous, writeable (if `write`) array as a byte range, for the overlap
 /// check of [`ChemicalCore::step`].

@@ -5,6 +5,7 @@
 
 use pyo3::prelude::*;
 
+mod buffers;
 mod chemical;
 mod errors;
 mod graph;

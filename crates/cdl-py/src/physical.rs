@@ -17,21 +17,11 @@ use numpy::{
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use crate::buffers::{contiguous, contiguous_mut};
 use crate::errors::CoreError;
 
 /// Envs per call below which a step runs without releasing the GIL (cheaper than detaching).
 const INLINE_ENVS: usize = 256;
-
-fn slice<'a, T>(name: &str, s: Result<&'a [T], numpy::AsSliceError>) -> PyResult<&'a [T]> {
-    s.map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
-}
-
-fn slice_mut<'a, T>(
-    name: &str,
-    s: Result<&'a mut [T], numpy::AsSliceError>,
-) -> PyResult<&'a mut [T]> {
-    s.map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
-}
 
 fn graph_array<'py>(py: Python<'py>, d: usize, graph: Vec<bool>) -> Bound<'py, PyArray2<bool>> {
     Array2::from_shape_vec((d, d + 1), graph)
@@ -143,13 +133,13 @@ impl PhysicalCore {
     ) -> PyResult<()> {
         let seeds = seeds
             .as_ref()
-            .map(|s| slice("seeds", s.as_slice()))
+            .map(|s| contiguous("seeds", s.as_slice()))
             .transpose()?;
         let mask = mask
             .as_ref()
-            .map(|m| slice("mask", m.as_slice()))
+            .map(|m| contiguous("mask", m.as_slice()))
             .transpose()?;
-        let obs = slice_mut("obs", obs.as_slice_mut())?;
+        let obs = contiguous_mut("obs", obs.as_slice_mut())?;
         let (b, d) = (self.env.num_envs(), self.env.board().num_variables());
         if obs.len() != b * d {
             return Err(PyValueError::new_err(format!(
@@ -175,12 +165,12 @@ impl PhysicalCore {
         mut terminated: PyReadwriteArray1<'_, bool>,
         mut truncated: PyReadwriteArray1<'_, bool>,
     ) -> PyResult<()> {
-        let actions = slice("actions", actions.as_slice())?;
+        let actions = contiguous("actions", actions.as_slice())?;
         let out = StepOutput {
-            obs: slice_mut("obs", obs.as_slice_mut())?,
-            reward: slice_mut("reward", reward.as_slice_mut())?,
-            terminated: slice_mut("terminated", terminated.as_slice_mut())?,
-            truncated: slice_mut("truncated", truncated.as_slice_mut())?,
+            obs: contiguous_mut("obs", obs.as_slice_mut())?,
+            reward: contiguous_mut("reward", reward.as_slice_mut())?,
+            terminated: contiguous_mut("terminated", terminated.as_slice_mut())?,
+            truncated: contiguous_mut("truncated", truncated.as_slice_mut())?,
         };
         let env = &mut self.env;
         let result = if env.num_envs() <= INLINE_ENVS {
@@ -193,7 +183,7 @@ impl PhysicalCore {
 
     /// Puts env `i` into state `obs[i]` and starts a fresh episode there (goal unchanged).
     fn set_state(&mut self, obs: PyReadonlyArray2<'_, f32>) -> PyResult<()> {
-        let obs = slice("obs", obs.as_slice())?;
+        let obs = contiguous("obs", obs.as_slice())?;
         Ok(self.env.set_state(obs).map_err(CoreError::from)?)
     }
 
@@ -211,7 +201,7 @@ impl PhysicalCore {
 
     /// Writes whether each env's controllable objects are all on their goal cells into `out`.
     fn success(&self, mut out: PyReadwriteArray1<'_, bool>) -> PyResult<()> {
-        let out = slice_mut("success", out.as_slice_mut())?;
+        let out = contiguous_mut("success", out.as_slice_mut())?;
         if out.len() != self.env.num_envs() {
             return Err(PyValueError::new_err(format!(
                 "success must have shape ({},), got {} entries",
@@ -233,7 +223,7 @@ impl PhysicalCore {
 
     /// Replaces the goal cells `[B, 2N]`.
     fn set_goals(&mut self, goals: PyReadonlyArray2<'_, i64>) -> PyResult<()> {
-        let goals = slice("goal", goals.as_slice())?;
+        let goals = contiguous("goal", goals.as_slice())?;
         Ok(self.env.set_goals(goals).map_err(CoreError::from)?)
     }
 
@@ -273,7 +263,7 @@ impl PhysicalCore {
                 )));
             }
         };
-        let out = slice_mut("out", out.as_slice_mut())?;
+        let out = contiguous_mut("out", out.as_slice_mut())?;
         let env = &mut self.env;
         let result = if env.num_envs() <= INLINE_ENVS {
             env.policy_actions(policy, out)
