@@ -506,9 +506,11 @@ def test_copy_false_returns_the_env_buffers() -> None:
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
-def test_batched_step_after_fork() -> None:
+def test_batched_step_after_fork(fresh_process: bool) -> None:
     """rayon's global pool has no threads in a forked child: envs must not wait on it there (they
     step on the calling thread, with the same results)."""
+    if not fresh_process:
+        return
     kwargs = {"num_objects": 6, "num_colors": 4, "graph": "full", "seed": 2}
     env = ChemicalEnv(num_envs=300, **kwargs)
     _trajectory(env, 3, 0)  # the global pool is up

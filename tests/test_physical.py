@@ -313,9 +313,11 @@ def test_reset_seed_repeats_and_policy_does_not_perturb_dynamics():
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
-def test_batched_step_and_ground_truth_after_fork():
+def test_batched_step_and_ground_truth_after_fork(fresh_process: bool):
     """rayon's pools have no threads in a forked child: the env and the enumeration must not wait
     on them there (they run on the calling thread, with the same results)."""
+    if not fresh_process:
+        return
     env = PhysicalEnv(num_envs=600, num_random_objects=1, seed=2)
     private = PhysicalEnv(num_envs=600, num_random_objects=1, seed=2, num_threads=2)
     scripted_run(env, 3)  # the global pool is up
