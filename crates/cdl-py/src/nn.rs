@@ -34,6 +34,33 @@ fn slot_starts(slot_start: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize>> {
         .collect()
 }
 
+/// The layer of the weights `w [J, K, F]` and biases `b [J, S, F]` over the slot columns `starts`.
+fn per_input_linear<'a>(
+    w: &'a PyReadonlyArray3<'_, f32>,
+    b: &'a [f32],
+    starts: &'a [usize],
+) -> PyResult<PerInputLinear<'a>> {
+    let (outputs, _, features) = w.as_array().dim();
+    Ok(PerInputLinear {
+        w: slice("w", w)?,
+        b,
+        slot_start: starts,
+        outputs,
+        features,
+    })
+}
+
+/// A kernel output of `shape` as a numpy array (the kernels return exactly that many values).
+fn array3<T: numpy::Element>(
+    py: Python<'_>,
+    shape: (usize, usize, usize),
+    values: Vec<T>,
+) -> Bound<'_, PyArray3<T>> {
+    Array3::from_shape_vec(shape, values)
+        .expect("the kernel returns one value per element of its output shape")
+        .into_pyarray(py)
+}
+
 type Forward<'py> = (Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<i32>>);
 
 /// Pooled features `[J, N, F]` and arg-max slots `[J, N, F]` of the per-input linear extractors
@@ -49,27 +76,14 @@ fn max_features_forward<'py>(
     mask: PyReadonlyArray3<'py, bool>,
 ) -> PyResult<Forward<'py>> {
     let starts = slot_starts(&slot_start)?;
-    let (n, (j, _, f)) = (x.shape()[0], w.as_array().dim());
-    let layer = PerInputLinear {
-        w: slice("w", &w)?,
-        b: slice("b", &b)?,
-        slot_start: &starts,
-        outputs: j,
-        features: f,
-    };
+    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
+    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
     let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
     let (out, arg) = py
         .detach(|| layer.forward(xs, n, ms))
         .map_err(CoreError::from)?;
     let shape = (j, n, f);
-    Ok((
-        Array3::from_shape_vec(shape, out)
-            .expect("forward returns N * J * F values")
-            .into_pyarray(py),
-        Array3::from_shape_vec(shape, arg)
-            .expect("forward returns N * J * F indices")
-            .into_pyarray(py),
-    ))
+    Ok((array3(py, shape, out), array3(py, shape, arg)))
 }
 
 type Top2<'py> = (
@@ -90,28 +104,18 @@ fn max_features_top2<'py>(
     mask: PyReadonlyArray3<'py, bool>,
 ) -> PyResult<Top2<'py>> {
     let starts = slot_starts(&slot_start)?;
-    let (n, (j, _, f)) = (x.shape()[0], w.as_array().dim());
-    let layer = PerInputLinear {
-        w: slice("w", &w)?,
-        b: slice("b", &b)?,
-        slot_start: &starts,
-        outputs: j,
-        features: f,
-    };
+    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
+    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
     let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
     let (top, arg, second) = py
         .detach(|| layer.forward_top2(xs, n, ms))
         .map_err(CoreError::from)?;
     let shape = (j, n, f);
-    let values = |v: Vec<f32>| {
-        Array3::from_shape_vec(shape, v)
-            .expect("J * N * F values")
-            .into_pyarray(py)
-    };
-    let arg = Array3::from_shape_vec(shape, arg)
-        .expect("J * N * F indices")
-        .into_pyarray(py);
-    Ok((values(top), arg, values(second)))
+    Ok((
+        array3(py, shape, top),
+        array3(py, shape, arg),
+        array3(py, shape, second),
+    ))
 }
 
 type Backward<'py> = (
@@ -138,13 +142,7 @@ fn max_features_backward<'py>(
     let (j, _, f) = w.as_array().dim();
     let s = starts.len().saturating_sub(1);
     let zeros_b = vec![0.0f32; j * s * f];
-    let layer = PerInputLinear {
-        w: slice("w", &w)?,
-        b: &zeros_b,
-        slot_start: &starts,
-        outputs: j,
-        features: f,
-    };
+    let layer = per_input_linear(&w, &zeros_b, &starts)?;
     let (xs, args, grads, flags) = (
         slice("x", &x)?,
         slice("arg", &arg)?,
@@ -155,12 +153,8 @@ fn max_features_backward<'py>(
         .detach(|| layer.backward(xs, n, args, grads, flags))
         .map_err(CoreError::from)?;
     Ok((
-        Array3::from_shape_vec((j, k, f), g.w)
-            .expect("J * K * F weight gradients")
-            .into_pyarray(py),
-        Array3::from_shape_vec((j, s, f), g.b)
-            .expect("J * S * F bias gradients")
-            .into_pyarray(py),
+        array3(py, (j, k, f), g.w),
+        array3(py, (j, s, f), g.b),
         Array2::from_shape_vec((n, k), g.x)
             .expect("N * K input gradients")
             .into_pyarray(py),
