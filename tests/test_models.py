@@ -302,3 +302,77 @@ def test_mlp_extractors_train_through_the_tensor_path() -> None:
     assert "nll_causal" in info and torch.isfinite(loss)
     loss.backward()
     assert all(p.grad is not None for p in model.features.hidden_w)
+
+
+def chemical_like_spec(num_objects: int = 10, colors: int = 5) -> VariableSpec:
+    state = []
+    for k in range(num_objects):
+        state += [
+            Variable(f"obj{k}.color", "categorical", colors),
+            Variable(f"obj{k}.x", "continuous"),
+            Variable(f"obj{k}.y", "continuous"),
+        ]
+    return VariableSpec(state, ActionSpec("discrete", num_objects * colors))
+
+
+def test_every_input_holds_the_max_in_its_share_of_dimensions_at_init() -> None:
+    # The max over inputs only passes gradient to the arg-max input, so an input that never
+    # holds the max never learns. At init (after standardisation) each of the S inputs must hold
+    # it in about 1/S of the (output, feature, sample) cells, whatever its encoding: 5-class
+    # colours, 50-way one-hot actions, and positions with std 0.01 alike. (Fan-in-scaled
+    # one-hot weights and uniform biases gave the action 0%, each colour 0.3% and each
+    # position 5%.)
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(3)
+    spec = chemical_like_spec()
+    model = CDL(spec)
+    obs, act = random_batch(spec, 512, gen)
+    model.fit_normalization(obs.numpy(), obs.numpy())
+    feats = model.features(model.encoder.encode(obs, act))  # [S, J, F, N]
+    share = torch.bincount(feats.argmax(dim=0).flatten(), minlength=feats.shape[0]).float()
+    share = share / share.sum()
+    slots = model.encoder.num_slots
+    assert share.min() > 0.5 / slots, share
+    assert share.max() < 2.0 / slots, share
+
+
+def test_normalisation_makes_the_likelihood_scale_equivariant() -> None:
+    # Same weights, data x' = a * x + b on the continuous variables (std range scaled by a):
+    # every continuous log-likelihood shifts by exactly -log(a), categorical ones not at all.
+    gen = torch.Generator().manual_seed(5)
+    spec = mixed_spec()
+    obs, act = random_batch(spec, 64, gen)
+    nxt, _ = random_batch(spec, 64, gen)
+    cont = torch.tensor([not v.is_categorical for v in spec.state])
+    a, b = 250.0, -3.0
+    obs2, nxt2 = (torch.where(cont, a * t + b, t) for t in (obs, nxt))
+    lps = []
+    for (o, n), lo, hi in (((obs, nxt), 0.001, 0.01), ((obs2, nxt2), 0.001 * a, 0.01 * a)):
+        torch.manual_seed(0)
+        model = CDL(spec, CDLConfig(std_range=(lo, hi)))
+        model.fit_normalization(o.numpy(), n.numpy())
+        lps.append(model.log_prob(o, act, n))
+    shift = torch.where(cont, -np.log(a), 0.0).expand_as(lps[0])
+    torch.testing.assert_close(lps[1], lps[0] + shift, rtol=1e-4, atol=2e-3)
+    loc = model.encoder.input_loc[cont]
+    torch.testing.assert_close(loc, obs2[:, cont].mean(dim=0), rtol=1e-4, atol=1e-4)
+
+
+def test_fit_normalization_validates_shapes_and_is_saved(tmp_path) -> None:
+    spec = mixed_spec()
+    model = CDL(spec)
+    with pytest.raises(ValueError, match="obs and next_obs"):
+        model.fit_normalization(np.zeros((4, 3)), np.zeros((4, 3)))
+    gen = torch.Generator().manual_seed(2)
+    obs, _ = random_batch(spec, 32, gen)
+    model.fit_normalization(obs.numpy() * 7 + 1, obs.numpy())
+    model.save(tmp_path / "m")
+    loaded = DynamicsModel.load(tmp_path / "m")
+    torch.testing.assert_close(loaded.encoder.input_scale, model.encoder.input_scale)
+    torch.testing.assert_close(loaded.heads.target_loc, model.heads.target_loc)
+    # A constant continuous column gets scale 1 (no division by zero).
+    const = obs.numpy().copy()
+    const[:, 1] = 4.0
+    model.fit_normalization(const, const)
+    assert float(model.encoder.input_scale[1]) == 1.0
+    assert float(model.encoder.input_loc[1]) == pytest.approx(4.0)

@@ -78,23 +78,17 @@ def test_split_by_episode_and_segments() -> None:
 
 # ---------------------------------------------------------------------------------- training
 def test_collider4_graph_is_recovered_exactly(tmp_path: Path) -> None:
-    """The CI training run: chemical collider with 4 objects, fixed seed, about a minute.
-
-    Positions are drawn with the release's std 1 (and the Normal's std may reach 1): with the
-    paper's std 0.01 at the top of the paper's std range, removing an irrelevant input shifts a
-    position's predicted mean by a fraction of a (tiny) std, which costs a measurable CMI until
-    the model has learned for longer than a CI test can afford.
-    """
+    """The CI training run: the paper's chemical collider with 4 objects (positions with std
+    0.01, Normal std range [0.001, 0.01]), fixed seed, about a minute."""
     config = TrainConfig(
         num_objects=4,
         graph="collider",
-        env_kwargs={"position_std": 1.0},
         num_transitions=20_000,
         steps=1500,
         seed=0,
         out=str(tmp_path / "run"),
         progress=False,
-        **{**FAST_SETTINGS, "model": {**FAST_SETTINGS["model"], "std_range": (0.001, 1.0)}},
+        **FAST_SETTINGS,
     )
     model = train_dynamics(config)
     truth = make_env("chemical", 1, 0, num_objects=4, graph="collider").ground_truth_graph()

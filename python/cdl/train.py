@@ -383,7 +383,7 @@ def train(
 
     # 3. Model and optimizer.
     model = METHODS[config.method](env.variables, config.model_config())
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     start, wall_time = 0, 0.0
     if resume:
         assert run_dir is not None
@@ -400,9 +400,11 @@ def train(
         for key, sampler in samplers.items():
             sampler.state = state["samplers"][key]
         start, wall_time = int(state["step"]), float(state["wall_time"])
-    elif run_dir is not None:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_json(run_dir / "train_config.json", config.to_dict())
+    else:
+        model.fit_normalization(train_data.obs, train_data.next_obs)
+        if run_dir is not None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            _atomic_json(run_dir / "train_config.json", config.to_dict())
 
     writer = None
     if run_dir is not None:
@@ -706,7 +708,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
             METHODS["cdl"].Config.for_env("chemical", "collider"), **overrides
         )
         model = METHODS["cdl"](env.variables, config)
-        opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-4, fused=True)
         train_s = SegmentSampler(train_data, horizon, seed=1)
         held_s = SegmentSampler(heldout, 1, seed=2)
 

@@ -101,25 +101,59 @@ impl Sparse {
     }
 }
 
-/// `o = max(o, feat)` element-wise, recording `slot` where `feat` wins (ties keep `o`).
+/// Lanes of one register-resident chunk of features (an AVX2 register of f32).
+const LANES: usize = 8;
+
+/// Max (and with `TOP2` the second largest) over the `active` slots of features `c .. c + L`,
+/// kept in registers: `active` lists `(slot, offset of the slot's feature row in buf)`. Ties keep
+/// the earlier slot; NaN never wins, so `a` then keeps the first allowed slot.
 #[inline(always)]
-fn update_max(o: &mut [f32], a: &mut [i32], feat: &[f32], slot: i32) {
-    for ((o, a), &v) in o.iter_mut().zip(a.iter_mut()).zip(feat) {
-        let gt = v > *o;
-        *o = if gt { v } else { *o };
-        *a = if gt { slot } else { *a };
+fn pool_chunk<const L: usize, const TOP2: bool>(
+    buf: &[f32],
+    active: &[(i32, usize)],
+    c: usize,
+    o: &mut [f32],
+    a: &mut [i32],
+    second: &mut [f32],
+) {
+    let mut mo = [f32::NEG_INFINITY; L];
+    let mut ma = [active[0].0; L];
+    let mut ms = [f32::NEG_INFINITY; L];
+    for &(slot, off) in active {
+        let v: &[f32; L] = buf[off + c..off + c + L].try_into().unwrap();
+        for l in 0..L {
+            let gt = v[l] > mo[l];
+            if TOP2 {
+                let loser = if gt { mo[l] } else { v[l] };
+                ms[l] = if loser > ms[l] { loser } else { ms[l] };
+            }
+            mo[l] = if gt { v[l] } else { mo[l] };
+            ma[l] = if gt { slot } else { ma[l] };
+        }
+    }
+    o[c..c + L].copy_from_slice(&mo);
+    a[c..c + L].copy_from_slice(&ma);
+    if TOP2 {
+        second[c..c + L].copy_from_slice(&ms);
     }
 }
 
-/// [`update_max`] that also keeps the second largest value in `second`.
+/// [`pool_chunk`] over all `f` features: full chunks of [`LANES`], then the tail one by one.
 #[inline(always)]
-fn update_top2(o: &mut [f32], a: &mut [i32], second: &mut [f32], feat: &[f32], slot: i32) {
-    for (((o, a), sec), &v) in o.iter_mut().zip(a.iter_mut()).zip(second).zip(feat) {
-        let gt = v > *o;
-        let loser = if gt { *o } else { v };
-        *sec = if loser > *sec { loser } else { *sec };
-        *o = if gt { v } else { *o };
-        *a = if gt { slot } else { *a };
+fn pool_row<const TOP2: bool>(
+    buf: &[f32],
+    active: &[(i32, usize)],
+    f: usize,
+    o: &mut [f32],
+    a: &mut [i32],
+    second: &mut [f32],
+) {
+    let full = f / LANES * LANES;
+    for c in (0..full).step_by(LANES) {
+        pool_chunk::<LANES, TOP2>(buf, active, c, o, a, second);
+    }
+    for c in full..f {
+        pool_chunk::<1, TOP2>(buf, active, c, o, a, second);
     }
 }
 
@@ -161,39 +195,39 @@ impl Pool<'_> {
         jj: usize,
         out_j: &mut [f32],
         arg_j: &mut [i32],
-        mut second_j: Option<&mut [f32]>,
+        second_j: Option<&mut [f32]>,
     ) {
         let l = self.layer;
         let (k, s, j, f) = (l.width(), l.slots(), l.outputs, l.features);
-        let mut feat = vec![0.0f32; f];
-        // The feature of a one-hot input is `b + 1 * w[col]`: precomputed per column, bitwise
-        // equal to the general path, it makes the common case a single row read.
-        let mut table = vec![0.0f32; k * f];
+        // buf = [table: K x F | scratch: S x F]. The feature of a one-hot input is
+        // `b + 1 * w[col]`: precomputed per column in the table (bitwise equal to the general
+        // path), it makes the common case a row read. Other inputs' features are computed per
+        // sample into the slot's scratch row.
+        let mut buf = vec![0.0f32; (k + s) * f];
         for slot in 0..s {
             let bias = &l.b[(jj * s + slot) * f..][..f];
             for col in l.slot_start[slot]..l.slot_start[slot + 1] {
                 let row = &l.w[(jj * k + col) * f..][..f];
-                for ((t, &b), &w) in table[col * f..(col + 1) * f].iter_mut().zip(bias).zip(row) {
+                for ((t, &b), &w) in buf[col * f..(col + 1) * f].iter_mut().zip(bias).zip(row) {
                     *t = b + w;
                 }
             }
         }
+        let mut active: Vec<(i32, usize)> = Vec::with_capacity(s);
+        let mut no_second: Vec<f32> = Vec::new();
+        let second_j = match second_j {
+            Some(sec) => sec,
+            None => &mut no_second[..],
+        };
+        let top2 = !second_j.is_empty();
         for sample in 0..self.n {
-            let o = &mut out_j[sample * f..(sample + 1) * f];
-            let a = &mut arg_j[sample * f..(sample + 1) * f];
             let m = &self.mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
-            o.fill(f32::NEG_INFINITY);
-            // Validated by the caller: every row allows a slot. NaN features never win.
-            a.fill(m.iter().position(|&on| on).unwrap_or(0) as i32);
-            let mut second = second_j.as_deref_mut().map(|sec| {
-                let sec = &mut sec[sample * f..(sample + 1) * f];
-                sec.fill(f32::NEG_INFINITY);
-                sec
-            });
+            active.clear();
             for slot in (0..s).filter(|&slot| m[slot]) {
-                let values: &[f32] = match self.sparse.get(sample, slot, s) {
-                    &[(col, 1.0)] => &table[col as usize * f..][..f],
+                let offset = match self.sparse.get(sample, slot, s) {
+                    &[(col, 1.0)] => col as usize * f,
                     entries => {
+                        let feat = &mut buf[(k + slot) * f..(k + slot + 1) * f];
                         feat.copy_from_slice(&l.b[(jj * s + slot) * f..][..f]);
                         for &(col, v) in entries {
                             let row = &l.w[(jj * k + col as usize) * f..][..f];
@@ -201,13 +235,18 @@ impl Pool<'_> {
                                 *acc += v * w;
                             }
                         }
-                        &feat
+                        (k + slot) * f
                     }
                 };
-                match second.as_deref_mut() {
-                    Some(sec) => update_top2(o, a, sec, values, slot as i32),
-                    None => update_max(o, a, values, slot as i32),
-                }
+                active.push((slot as i32, offset));
+            }
+            // Validated by the caller: every row allows a slot.
+            let rows = sample * f..(sample + 1) * f;
+            let (o, a) = (&mut out_j[rows.clone()], &mut arg_j[rows.clone()]);
+            if top2 {
+                pool_row::<true>(&buf, &active, f, o, a, &mut second_j[rows]);
+            } else {
+                pool_row::<false>(&buf, &active, f, o, a, &mut []);
             }
         }
     }

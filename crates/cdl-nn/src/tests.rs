@@ -250,3 +250,46 @@ fn top2_gives_the_max_without_the_argmax_slot() {
         }
     );
 }
+
+#[test]
+fn register_chunks_and_tails_match_the_reference() {
+    // 8-lane chunks plus a tail of 5; the argmax of ties keeps the first allowed slot.
+    for f in [8, 21] {
+        let mut c = case(11, 13, 5, f, &[5, 5, 1, 1, 1, 12, 2]);
+        for row in c.mask.chunks_mut(7) {
+            row[3] = true;
+        }
+        let l = layer(&c);
+        let (out, arg) = l.forward(&c.x, c.n, &c.mask).unwrap();
+        let (top, top_arg, second) = l.forward_top2(&c.x, c.n, &c.mask).unwrap();
+        assert_eq!((&out, &arg), (&top, &top_arg));
+        let reference = naive(&c);
+        for (i, (&o, &r)) in out.iter().zip(&reference).enumerate() {
+            assert!((o - r).abs() < 1e-5, "f = {f}, entry {i}: {o} vs {r}");
+            let (j, n) = (i / (c.n * c.f), (i / c.f) % c.n);
+            let mut dropped = case(11, 13, 5, f, &[5, 5, 1, 1, 1, 12, 2]);
+            dropped.mask = c.mask.clone();
+            dropped.mask[(n * c.j + j) * 7 + arg[i] as usize] = false;
+            let expect = if dropped.mask[(n * c.j + j) * 7..][..7].iter().any(|&m| m) {
+                naive(&dropped)[i]
+            } else {
+                f32::NEG_INFINITY
+            };
+            assert!(
+                second[i] == expect || (second[i] - expect).abs() < 1e-5,
+                "f = {f}, entry {i}: second {} vs {expect}",
+                second[i]
+            );
+        }
+    }
+    // Equal features: the first allowed slot wins.
+    let mut c = case(12, 2, 1, 9, &[1, 1, 1]);
+    c.w.iter_mut().for_each(|w| *w = 0.0);
+    c.b.iter_mut().for_each(|b| *b = 0.5);
+    c.mask
+        .copy_from_slice(&[false, true, true, true, true, true]);
+    let (out, arg) = layer(&c).forward(&c.x, c.n, &c.mask).unwrap();
+    assert!(out.iter().all(|&o| o == 0.5));
+    assert_eq!(&arg[..9], &[1; 9]);
+    assert_eq!(&arg[9..], &[0; 9]);
+}

@@ -147,6 +147,48 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
             states.append(state)
         return torch.stack(states, dim=1)
 
+    # ------------------------------------------------------------------ normalisation
+    def fit_normalization(self, obs: npt.ArrayLike, next_obs: npt.ArrayLike) -> None:
+        """Standardise the continuous variables with statistics of training transitions.
+
+        ``obs`` and ``next_obs`` are ``[N, d]``. Continuous inputs enter the network as
+        ``(x - mean) / std`` of ``obs``, and the predicted Normal means are
+        ``mean + std * output`` with the mean and std of ``next_obs`` (of ``next_obs - obs``
+        for residual heads), so that the network works in units of each variable's spread:
+        a variable with std 0.01 is predicted as precisely, relative to its spread, as one
+        with std 1. The statistics are buffers (saved with the weights). A constant variable
+        gets scale 1. Categorical variables are untouched. :func:`cdl.train.train` calls this
+        once, before the first update.
+        """
+        x = np.asarray(obs, dtype=np.float64)
+        y = np.asarray(next_obs, dtype=np.float64)
+        d = len(self.spec)
+        if x.ndim != 2 or x.shape[1] != d or y.shape != x.shape or len(x) == 0:
+            raise ValueError(
+                f"obs and next_obs must both have shape [N, {d}] with N >= 1, "
+                f"got {x.shape} and {y.shape}"
+            )
+        encoder, heads = getattr(self, "encoder", None), getattr(self, "heads", None)
+        if encoder is None or heads is None:
+            return
+        continuous = np.array([not v.is_categorical for v in self.spec.state])
+
+        def loc_scale(values: npt.NDArray[np.float64]) -> tuple[Tensor, Tensor]:
+            loc = np.where(continuous, values.mean(axis=0), 0.0)
+            std = values.std(axis=0)
+            small = std <= 1e-8 * np.maximum(1.0, np.abs(loc))
+            scale = np.where(continuous & ~small, std, 1.0)
+            return (
+                torch.as_tensor(loc, dtype=torch.float32),
+                torch.as_tensor(scale, dtype=torch.float32),
+            )
+
+        encoder.set_normalization(*loc_scale(x))
+        targets = y - x if heads.residual else y
+        loc, scale = loc_scale(targets)
+        out = list(heads.outputs)
+        heads.set_normalization(loc[out], scale[out])
+
     # ------------------------------------------------------------------ causal graph
     def graph_scores(self) -> npt.NDArray[np.float64] | None:
         """``(d, d + 1)`` float edge scores, or ``None`` for methods without a graph."""

@@ -72,6 +72,16 @@ class InputEncoder(nn.Module):
         self.register_buffer("_input_of_slot", torch.tensor(order), persistent=False)
         for n, g in enumerate(self.groups[:-1]):
             self.register_buffer(f"_idx{n}", torch.tensor(g.inputs), persistent=False)
+        # Standardisation of continuous state inputs, ``(x - loc) / scale`` (identity for
+        # categorical variables); set from training data by :meth:`set_normalization`.
+        self.register_buffer("input_loc", torch.zeros(d))
+        self.register_buffer("input_scale", torch.ones(d))
+
+    def set_normalization(self, loc: Tensor, scale: Tensor) -> None:
+        """Standardise continuous inputs as ``(x - loc) / scale`` (``[d]`` each, per variable;
+        entries of categorical variables are ignored)."""
+        self.input_loc.copy_(loc)
+        self.input_scale.copy_(scale)
 
     @property
     def num_slots(self) -> int:
@@ -97,7 +107,9 @@ class InputEncoder(nn.Module):
             if g.categorical:
                 out.append(F.one_hot(x.long(), g.width).to(obs.dtype).permute(0, 2, 1))
             else:
-                out.append(x.unsqueeze(1))
+                idx = self.state_index(n)
+                loc, scale = self.input_loc[idx, None], self.input_scale[idx, None]
+                out.append(((x - loc) / scale).unsqueeze(1))
         return out
 
     def encode_action(self, action: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -139,8 +151,12 @@ class PerInputFeatures(nn.Module):
         self.first_b = nn.ParameterList()
         for g in encoder.groups:
             m = len(g.inputs)
-            self.first_w.append(_uniform((m, num_outputs * first, g.width), g.width))
-            self.first_b.append(_uniform((m, num_outputs * first, 1), g.width))
+            # A one-hot input selects one weight column: its fan-in is 1, whatever the number
+            # of classes. Zero biases, so that every input's features start equally spread and
+            # each input holds the max in about 1 / S of the dimensions (see the class doc).
+            fan_in = 1 if g.categorical else g.width
+            self.first_w.append(_uniform((m, num_outputs * first, g.width), fan_in))
+            self.first_b.append(nn.Parameter(torch.zeros(m, num_outputs * first, 1)))
         s = encoder.num_slots
         self.hidden_w = nn.ParameterList()
         self.hidden_b = nn.ParameterList()
@@ -381,11 +397,23 @@ class VariableHeads(nn.Module):
         self.register_buffer("_is_cat", is_cat[:, None], persistent=False)
         self.register_buffer("_logit_mask", logit_mask[:, :, None], persistent=False)
         self.register_buffer("_outputs", torch.tensor(self.outputs), persistent=False)
+        # The Normal mean is ``base + loc + scale * out`` (``base`` = the current value with
+        # ``residual``, else 0): ``loc`` / ``scale`` are the mean and std of the target (of the
+        # change, with ``residual``) in the training data, set by :meth:`set_normalization`, so
+        # the network works in units of the data's spread, whatever the variable's scale.
+        self.register_buffer("target_loc", torch.zeros(len(self.outputs), 1))
+        self.register_buffer("target_scale", torch.ones(len(self.outputs), 1))
         self.any_categorical = bool(is_cat.any())
         self.any_continuous = bool((~is_cat).any())
 
+    def set_normalization(self, loc: Tensor, scale: Tensor) -> None:
+        """Set the Normal means' offset and unit (``[J]`` each, one per output; entries of
+        categorical outputs are ignored)."""
+        self.target_loc.copy_(loc.reshape(-1, 1))
+        self.target_scale.copy_(scale.reshape(-1, 1))
+
     def _normal(self, out: Tensor, current: Tensor | None) -> tuple[Tensor, Tensor]:
-        mean = out[:, 0]
+        mean = self.target_loc + self.target_scale * out[:, 0]
         if self.residual and current is not None:
             mean = mean + current
         log_std = self.log_std_min + self.log_std_span * torch.sigmoid(out[:, 1])
