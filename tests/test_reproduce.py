@@ -10,6 +10,7 @@ import pytest
 
 from cdl.eval.metrics import score_metrics
 from cdl.reproduce import Budget, build_report, grid_jobs, reproduce
+from cdl.train import TrainConfig
 
 
 def _fake_run(root: Path, graph: str, method: str, seed: int, rng: np.random.Generator) -> None:
@@ -114,6 +115,15 @@ def test_grid_jobs_follow_the_paper_grid(tmp_path) -> None:
     assert quick.steps == 1000 and quick.seeds == 1
     quick_reg = next(j for j in grid_jobs("chemical", tmp_path, quick) if j.method == "reg")
     assert quick_reg.train["model"]["penalty_start"] == 200  # 20% of training, as in the paper
+    # --quick: every method gets the same short-run training settings; only CDL its CMI EMA.
+    quick_jobs = {j.method: j for j in grid_jobs("chemical", tmp_path, quick) if j.seed == 0}
+    for job in quick_jobs.values():
+        assert job.train["batch_size"] == 128 and job.train["lr_schedule"] == "cosine"
+        TrainConfig.from_dict(job.train).validate()
+    assert quick_jobs["cdl"].train["model"] == {"ema_discount": 0.95}
+    assert "ema_discount" not in quick_jobs["mlp"].train["model"]
+    paper_jobs = grid_jobs("chemical", tmp_path, Budget.for_env("chemical"))
+    assert all(TrainConfig.from_dict(j.train).batch_size == 32 for j in paper_jobs)
     assert len(grid_jobs("physical", tmp_path, Budget.for_env("physical"))) == 5 * 3
     with pytest.raises(ValueError, match="unknown methods"):
         grid_jobs("chemical", tmp_path, budget, methods=("cdl", "nope"))

@@ -122,6 +122,17 @@ PAPER: dict[str, Any] = {
 """The paper's numbers quoted in the report (from ``reference-facts.md`` / the paper)."""
 
 QUICK_GNN = {"node_dim": 64, "edge_dim": 64, "node_hidden": (64,), "edge_hidden": (64,)}
+QUICK_STEPS = 800
+QUICK_TRANSITIONS = 20_000
+QUICK_TRAIN: dict[str, Any] = {
+    "batch_size": 128,
+    "lr": 3e-3,
+    "lr_schedule": "cosine",
+    "eval_every": 5,
+    "eval_batch": 128,
+}
+QUICK_CDL: dict[str, Any] = {"ema_discount": 0.95}
+"""``--quick``: every method trains with the short-run settings of ``cdl train --fast``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,6 +148,11 @@ class Budget:
     gnn: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Overrides of the GNN config (``--quick`` shrinks it: paper-size GNN costs seconds per
     update on a CPU)."""
+    train: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """:class:`cdl.train.TrainConfig` overrides applied to every run alike (``--quick``: the
+    short-run settings of ``cdl train --fast``: batch 128, lr 3e-3 with a cosine decay)."""
+    cdl: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Overrides of the CDL config (``--quick``: a CMI moving average for short runs)."""
 
     @classmethod
     def for_env(
@@ -150,7 +166,15 @@ class Budget:
         num_starts: int | None = None,
     ) -> Budget:
         if quick:
-            base = cls(steps=800, num_transitions=10_000, seeds=1, num_starts=500, gnn=QUICK_GNN)
+            base = cls(
+                steps=QUICK_STEPS,
+                num_transitions=QUICK_TRANSITIONS,
+                seeds=1,
+                num_starts=500,
+                gnn=QUICK_GNN,
+                train=QUICK_TRAIN,
+                cdl=QUICK_CDL,
+            )
         else:
             base = cls(PAPER_STEPS[env], PAPER_TRANSITIONS[env], 3)
         return dataclasses.replace(
@@ -226,6 +250,8 @@ def grid_jobs(
                     model["penalty_start"] = round(PAPER_PENALTY[env][1] * scale)
                 if method == "gnn":
                     model.update(budget.gnn)
+                if method == "cdl":
+                    model.update(budget.cdl)
                 train = {
                     "env": env,
                     "method": method,
@@ -236,6 +262,7 @@ def grid_jobs(
                     "steps": budget.steps,
                     "num_threads": 1,
                     "progress": False,
+                    **budget.train,
                     "model": model,
                 }
                 if env == "chemical":
@@ -516,6 +543,10 @@ def build_report(
     ]
     if budget.gnn:
         lines.append(f"| GNN size | {budget.gnn} | 256-wide, [256, 256] nets |")
+    if budget.train:
+        lines.append(f"| training settings (all methods) | {budget.train} | batch 32, lr 3e-4 |")
+    if budget.cdl:
+        lines.append(f"| CDL settings | {budget.cdl} | CMI EMA discount 0.999 |")
     if wall_time_s is not None:
         lines += ["", f"Wall time of this invocation: {wall_time_s / 60:.1f} min."]
     runs_done = sum(len(v) for v in results.values())

@@ -438,14 +438,28 @@ impl PerInputLinear<'_> {
                 .zip(gb.par_chunks_mut(s * f))
                 .enumerate()
                 .for_each(|(jj, (gw_j, gb_j))| {
+                    // Per sample, each slot's single non-zero input `(column, value)` (the
+                    // common case: one-hot or one real value), or `None` for the general path.
+                    let mut single: Vec<Option<(usize, f32)>> = vec![None; s];
                     for sample in 0..n {
+                        for (slot, one) in single.iter_mut().enumerate() {
+                            *one = match sparse.get(sample, slot, s) {
+                                &[(col, v)] => Some((col as usize, v)),
+                                _ => None,
+                            };
+                        }
                         let base = (jj * n + sample) * f;
                         let (g, a) = (&grad[base..base + f], &arg[base..base + f]);
                         for t in 0..f {
                             let slot = a[t] as usize;
                             gb_j[slot * f + t] += g[t];
-                            for &(col, v) in sparse.get(sample, slot, s) {
-                                gw_j[col as usize * f + t] += g[t] * v;
+                            match single[slot] {
+                                Some((col, v)) => gw_j[col * f + t] += g[t] * v,
+                                None => {
+                                    for &(col, v) in sparse.get(sample, slot, s) {
+                                        gw_j[col as usize * f + t] += g[t] * v;
+                                    }
+                                }
                             }
                         }
                     }

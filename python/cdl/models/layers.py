@@ -147,16 +147,26 @@ class PerInputFeatures(nn.Module):
         self.feature_dim = feature_dim
         widths = [*hidden, feature_dim]
         first = widths[0]
-        self.first_w = nn.ParameterList()
-        self.first_b = nn.ParameterList()
-        for g in encoder.groups:
-            m = len(g.inputs)
-            # A one-hot input selects one weight column: its fan-in is 1, whatever the number
-            # of classes. Zero biases, so that every input's features start equally spread and
-            # each input holds the max in about 1 / S of the dimensions (see the class doc).
-            fan_in = 1 if g.categorical else g.width
-            self.first_w.append(_uniform((m, num_outputs * first, g.width), fan_in))
-            self.first_b.append(nn.Parameter(torch.zeros(m, num_outputs * first, 1)))
+        # First layer in the fused kernel's layout: weight [J, K, first] over the K encoded
+        # input columns (slot order), bias [J, S, first]; the kernel reads them as they are.
+        # A one-hot input selects one weight column: its fan-in is 1, whatever the number of
+        # classes. Zero biases, so that every input's features start equally spread and each
+        # input holds the max in about 1 / S of the dimensions.
+        columns = [g.width for g in encoder.groups for _ in g.inputs]
+        self.weight = nn.Parameter(torch.empty(num_outputs, sum(columns), first))
+        self.bias = nn.Parameter(torch.zeros(num_outputs, encoder.num_slots, first))
+        self._group_slots: list[tuple[int, int, int, int]] = []  # slot0, m, column0, width
+        slot0 = column0 = 0
+        with torch.no_grad():
+            for g in encoder.groups:
+                m = len(g.inputs)
+                fan_in = 1 if g.categorical else g.width
+                bound = 1.0 / math.sqrt(max(1, fan_in))
+                self.weight[:, column0 : column0 + m * g.width].uniform_(-bound, bound)
+                self._group_slots.append((slot0, m, column0, g.width))
+                slot0, column0 = slot0 + m, column0 + m * g.width
+        widths_t = torch.tensor([0, *itertools.accumulate(columns)], dtype=torch.int64)
+        self.register_buffer("_slot_start", widths_t, persistent=False)
         s = encoder.num_slots
         self.hidden_w = nn.ParameterList()
         self.hidden_b = nn.ParameterList()
@@ -219,7 +229,7 @@ class PerInputFeatures(nn.Module):
                 x, w, b, slot_start = self._kernel_inputs(groups)
                 mask = np.ones((x.shape[0], self.num_outputs, b.shape[1]), dtype=np.bool_)
                 top_n, arg_n, second_n = _core.max_features_top2(
-                    x.numpy(), w.numpy(), b.numpy(), slot_start.numpy(), mask
+                    x.numpy(), w.detach().numpy(), b.detach().numpy(), slot_start.numpy(), mask
                 )
                 # [J, N, F] -> [1, J, F, N]
                 top, second = (torch.from_numpy(t).transpose(1, 2)[None] for t in (top_n, second_n))
@@ -235,30 +245,21 @@ class PerInputFeatures(nn.Module):
 
     def _kernel_inputs(self, groups: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Inputs ``x [N, K]``, weights ``w [J, K, F]``, ``b [J, S, F]`` and slot columns of
-        the fused kernel (differentiable rearrangements of the stacked parameters)."""
+        the fused kernel (the parameters themselves: they are stored in its layout)."""
         n = groups[0].shape[-1]
-        j, f = self.num_outputs, self.feature_dim
         x = torch.cat([g.reshape(-1, n) for g in groups], dim=0).T.contiguous()
-        w = torch.cat(
-            [
-                wg.reshape(wg.shape[0], j, f, -1).permute(1, 0, 3, 2).reshape(j, -1, f)
-                for wg in self.first_w
-            ],
-            dim=1,
-        ).contiguous()
-        b = torch.cat(
-            [bg.reshape(bg.shape[0], j, f).transpose(0, 1) for bg in self.first_b], 1
-        ).contiguous()
-        widths = [g.shape[1] for g in groups for _ in range(g.shape[0])]
-        slot_start = torch.tensor([0, *itertools.accumulate(widths)], dtype=torch.int64)
-        return x, w, b, slot_start
+        return x, self.weight, self.bias, self._slot_start
 
     def forward(self, groups: Sequence[Tensor]) -> Tensor:
-        parts = [
-            torch.baddbmm(b, w, x)
-            for x, w, b in zip(groups, self.first_w, self.first_b, strict=True)
-        ]
-        h = torch.cat(parts, dim=0)  # [S, J * w0, N]
+        j = self.num_outputs
+        first = self.weight.shape[2]
+        parts = []
+        for x, (slot0, m, column0, width) in zip(groups, self._group_slots, strict=True):
+            w = self.weight[:, column0 : column0 + m * width].reshape(j, m, width, first)
+            w = w.permute(1, 0, 3, 2).reshape(m, j * first, width)
+            b = self.bias[:, slot0 : slot0 + m].permute(1, 0, 2).reshape(m, j * first, 1)
+            parts.append(torch.baddbmm(b, w, x))
+        h = torch.cat(parts, dim=0)  # [S, J * first, N]
         n = h.shape[-1]
         s = h.shape[0]
         if len(self.hidden_w):
