@@ -121,8 +121,8 @@ PAPER: dict[str, Any] = {
 }
 """The paper's numbers quoted in the report (from ``reference-facts.md`` / the paper)."""
 
-QUICK_GNN = {"node_dim": 64, "edge_dim": 64, "node_hidden": (64,), "edge_hidden": (64,)}
-QUICK_STEPS = 800
+QUICK_GNN = {"node_dim": 32, "edge_dim": 32, "node_hidden": (32,), "edge_hidden": (32,)}
+QUICK_STEPS = 400
 QUICK_TRANSITIONS = 20_000
 QUICK_TRAIN: dict[str, Any] = {
     "batch_size": 128,
