@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from cdl.data import make_env
 from cdl.models import CDL, METHODS, CDLConfig, DynamicsModel
 from cdl.models.layers import InputEncoder, PerInputFeatures, VariableHeads, masked_max
 from cdl.spec import ActionSpec, Variable, VariableSpec
@@ -304,17 +305,6 @@ def test_mlp_extractors_train_through_the_tensor_path() -> None:
     assert all(p.grad is not None for p in model.features.hidden_w)
 
 
-def chemical_like_spec(num_objects: int = 10, colors: int = 5) -> VariableSpec:
-    state = []
-    for k in range(num_objects):
-        state += [
-            Variable(f"obj{k}.color", "categorical", colors),
-            Variable(f"obj{k}.x", "continuous"),
-            Variable(f"obj{k}.y", "continuous"),
-        ]
-    return VariableSpec(state, ActionSpec("discrete", num_objects * colors))
-
-
 def test_every_input_holds_the_max_in_its_share_of_dimensions_at_init() -> None:
     # The max over inputs only passes gradient to the arg-max input, so an input that never
     # holds the max never learns. At init (after standardisation) each of the S inputs must hold
@@ -324,7 +314,7 @@ def test_every_input_holds_the_max_in_its_share_of_dimensions_at_init() -> None:
     # position 5%.)
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(3)
-    spec = chemical_like_spec()
+    spec = make_env("chemical", 1, 0, num_objects=10).variables
     model = CDL(spec)
     obs, act = random_batch(spec, 512, gen)
     model.fit_normalization(obs.numpy(), obs.numpy())

@@ -214,12 +214,7 @@ impl Pool<'_> {
             }
         }
         let mut active: Vec<(i32, usize)> = Vec::with_capacity(s);
-        let mut no_second: Vec<f32> = Vec::new();
-        let second_j = match second_j {
-            Some(sec) => sec,
-            None => &mut no_second[..],
-        };
-        let top2 = !second_j.is_empty();
+        let mut second_j = second_j;
         for sample in 0..self.n {
             let m = &self.mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
             active.clear();
@@ -243,10 +238,9 @@ impl Pool<'_> {
             // Validated by the caller: every row allows a slot.
             let rows = sample * f..(sample + 1) * f;
             let (o, a) = (&mut out_j[rows.clone()], &mut arg_j[rows.clone()]);
-            if top2 {
-                pool_row::<true>(&buf, &active, f, o, a, &mut second_j[rows]);
-            } else {
-                pool_row::<false>(&buf, &active, f, o, a, &mut []);
+            match second_j.as_deref_mut() {
+                Some(sec) => pool_row::<true>(&buf, &active, f, o, a, &mut sec[rows]),
+                None => pool_row::<false>(&buf, &active, f, o, a, &mut []),
             }
         }
     }

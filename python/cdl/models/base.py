@@ -157,8 +157,9 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         for residual heads), so that the network works in units of each variable's spread:
         a variable with std 0.01 is predicted as precisely, relative to its spread, as one
         with std 1. The statistics are buffers (saved with the weights). A constant variable
-        gets scale 1. Categorical variables are untouched. :func:`cdl.train.train` calls this
-        once, before the first update.
+        gets scale 1. Categorical variables are untouched, and so is a model without an
+        ``encoder`` and ``heads``. :func:`cdl.train.train` calls this once, before the first
+        update.
         """
         x = np.asarray(obs, dtype=np.float64)
         y = np.asarray(next_obs, dtype=np.float64)

@@ -103,11 +103,11 @@ class InputEncoder(nn.Module):
         """State groups of ``obs [N, d]`` as ``[m, k, N]`` tensors (categorical one-hot)."""
         out = []
         for n, g in enumerate(self.groups[:-1]):
-            x = obs[:, self.state_index(n)].T  # [m, N]
+            idx = self.state_index(n)
+            x = obs[:, idx].T  # [m, N]
             if g.categorical:
                 out.append(F.one_hot(x.long(), g.width).to(obs.dtype).permute(0, 2, 1))
             else:
-                idx = self.state_index(n)
                 loc, scale = self.input_loc[idx, None], self.input_scale[idx, None]
                 out.append(((x - loc) / scale).unsqueeze(1))
         return out
@@ -122,8 +122,13 @@ class InputEncoder(nn.Module):
         return [*self.encode_state(obs), self.encode_action(action, obs.dtype)]
 
 
+def _bound(fan_in: int) -> float:
+    """Half-width of the uniform initialisation of a layer with ``fan_in`` inputs."""
+    return 1.0 / math.sqrt(max(1, fan_in))
+
+
 def _uniform(shape: Sequence[int], fan_in: int) -> nn.Parameter:
-    bound = 1.0 / math.sqrt(max(1, fan_in))
+    bound = _bound(fan_in)
     return nn.Parameter(torch.empty(*shape).uniform_(-bound, bound))
 
 
@@ -160,8 +165,7 @@ class PerInputFeatures(nn.Module):
         with torch.no_grad():
             for g in encoder.groups:
                 m = len(g.inputs)
-                fan_in = 1 if g.categorical else g.width
-                bound = 1.0 / math.sqrt(max(1, fan_in))
+                bound = _bound(1 if g.categorical else g.width)
                 self.weight[:, column0 : column0 + m * g.width].uniform_(-bound, bound)
                 self._group_slots.append((slot0, m, column0, g.width))
                 slot0, column0 = slot0 + m, column0 + m * g.width
