@@ -69,6 +69,39 @@ def test_fused_pool_matches_tensor_formulation(action: str, mask_kind: str) -> N
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+@pytest.mark.parametrize("mask_kind", ["shared", "per_sample"])
+def test_fused_zeroed_pool_matches_tensor_formulation(action: str, mask_kind: str) -> None:
+    """Reg's pooling ``max_i m_i f^i``: values and the gradients of x, weights, biases and the
+    (straight-through) mask, the zero-tie split among masked inputs included."""
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(2)
+    spec = mixed_spec(action)
+    enc = InputEncoder(spec)
+    feats = PerInputFeatures(enc, len(spec), 8)
+    with torch.no_grad():
+        feats.bias.normal_(generator=gen)
+    obs, act = random_batch(spec, 23, gen)
+    groups = enc.encode(obs, act)
+    for g in groups[:-1]:
+        g.requires_grad_(True)
+    s, j, n = enc.num_slots, len(spec), obs.shape[0]
+    shape = (s, j) if mask_kind == "shared" else (s, j, n)
+    soft = torch.rand(shape, generator=gen).requires_grad_(True)
+    mask = (soft > 0.5).float() + (soft - soft.detach())
+    fused = feats.pool_zeroed(groups, mask)
+    full = mask[:, :, None].expand(s, j, n) if mask_kind == "shared" else mask
+    reference = (feats(groups) * full[:, :, None, :]).amax(dim=0)
+    torch.testing.assert_close(fused, reference, rtol=0, atol=1e-6)
+    assert bool((reference == 0).any()), "the case needs outputs whose max is a masked input"
+    weight = torch.randn(fused.shape, generator=gen)
+    inputs = [*feats.parameters(), *groups[:-1], soft]
+    g_fused = torch.autograd.grad((fused * weight).sum(), inputs)
+    g_ref = torch.autograd.grad((reference * weight).sum(), inputs)
+    for a, b in zip(g_fused, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_fused_pool_rejects_an_output_without_inputs() -> None:
     spec = mixed_spec()
     enc = InputEncoder(spec)

@@ -218,6 +218,31 @@ class PerInputFeatures(nn.Module):
         out = _FusedMaxFeatures.apply(x, w, b, mask_n, slot_start, input_grad)
         return out.transpose(1, 2)  # [J, F, N]
 
+    def pool_zeroed(self, groups: Sequence[Tensor], mask: Tensor) -> Tensor:
+        """``max_i mask_i * f^i`` -> ``[J, feature_dim, N]``: a masked input contributes exactly 0
+        (Reg's pooling), with the gradient of that product for the mask too.
+
+        ``mask`` (slot order, values 0 or 1 forward; e.g. a straight-through sample) is ``[S, J]``
+        or ``[S, J, N]``. The tensor formulation is ``(features * mask).amax(0)``, whose gradient
+        splits a tie evenly: where 0 (a masked input) is the max, each of the ``n`` masked inputs
+        of that output gets ``grad * f^i / n``. On the CPU with linear extractors the fused kernel
+        computes the same values and gradients without materialising the features: the max runs
+        over the kept inputs plus a zero-width slot that stands for every masked one, and the
+        masked inputs' share of the gradient is one batched product with the weights.
+        """
+        x0 = groups[0]
+        n = x0.shape[-1]
+        if mask.ndim == 2:
+            mask = mask[:, :, None].expand(*mask.shape, n)
+        if not self.linear or x0.device.type != "cpu" or x0.dtype != torch.float32:
+            return (self(groups) * mask[:, :, None, :]).amax(dim=0)
+        x, w, b, slot_start = self._kernel_inputs(groups)
+        input_grad = torch.tensor(
+            [g.requires_grad for g in groups for _ in range(g.shape[0])], dtype=torch.bool
+        )
+        out = _FusedZeroedMax.apply(x, w, b, mask, slot_start, input_grad)
+        return out.transpose(1, 2)  # [J, F, N]
+
     def pool_each_dropped(self, groups: Sequence[Tensor]) -> Tensor:
         """Pooled features with nothing dropped and with each input dropped in turn.
 
@@ -320,6 +345,83 @@ class _FusedMaxFeatures(torch.autograd.Function):
         )
         gx_t = torch.from_numpy(gx) if ctx.needs_input_grad[0] else None
         return gx_t, torch.from_numpy(gw), torch.from_numpy(gb), None, None, None
+
+
+class _FusedZeroedMax(torch.autograd.Function):
+    """``max_i mask_i * (W_i x_i + b_i)`` in the fused kernel, batch first, gradients for
+    ``x``, ``w``, ``b`` and the mask (see :meth:`PerInputFeatures.pool_zeroed`).
+
+    ``x [N, K]``, ``w [J, K, F]``, ``b [J, S, F]``, ``mask [S, J, N]`` -> ``[J, N, F]``. Slot
+    ``S`` is an extra zero-width slot (its feature is its zero bias) that is on wherever some
+    input of the output is masked: the max then includes the masked inputs' common value 0.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        x: Tensor,
+        w: Tensor,
+        b: Tensor,
+        mask: Tensor,
+        slot_start: Tensor,
+        input_grad: Tensor,
+    ) -> Tensor:
+        from cdl import _core
+
+        keep = mask.detach() > 0.5  # [S, J, N]
+        dropped = ~keep
+        zero_slot = dropped.any(dim=0)  # [J, N]
+        mask_n = torch.cat([keep, zero_slot[None]], dim=0).permute(2, 1, 0).contiguous()
+        b_ext = torch.cat([b.detach(), b.new_zeros(b.shape[0], 1, b.shape[2])], dim=1)
+        slots_ext = torch.cat([slot_start, slot_start[-1:]])
+        xd, wd = x.detach().contiguous(), w.detach().contiguous()
+        out, arg = _core.max_features_forward(
+            xd.numpy(), wd.numpy(), b_ext.contiguous().numpy(), slots_ext.numpy(), mask_n.numpy()
+        )
+        out_t = torch.from_numpy(out)
+        ctx.save_for_backward(xd, wd, b.detach(), slot_start, slots_ext, dropped, out_t)
+        ctx.arg = arg  # type: ignore[attr-defined]
+        ctx.input_grad = input_grad  # type: ignore[attr-defined]
+        return out_t
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, grad: Tensor
+    ) -> tuple[Tensor | None, ...]:
+        from cdl import _core
+
+        x, w, b, slot_start, slots_ext, dropped, out = ctx.saved_tensors  # type: ignore[attr-defined]
+        arg = ctx.arg  # type: ignore[attr-defined]
+        grad = grad.contiguous()
+        flags = ctx.input_grad.numpy() & ctx.needs_input_grad[0]  # type: ignore[attr-defined]
+        gw, gb, gx = _core.max_features_backward(
+            x.numpy(),
+            w.numpy(),
+            slots_ext.numpy(),
+            arg,
+            grad.numpy(),
+            np.append(flags, False),
+        )
+        s = b.shape[1]
+        grad_mask = None
+        if ctx.needs_input_grad[3]:
+            arg_t = torch.from_numpy(arg).long()  # [J, N, F]
+            # A kept arg-max input: d(m_i f_i) / d m_i = f_i, the pooled value itself.
+            on = grad.new_zeros(*grad.shape[:2], s + 1)
+            on.scatter_add_(2, arg_t, grad * out)
+            # The zero slot holds the max: each masked input gets grad * f_i / (number masked),
+            # sum_f grad_f (W_i x_i + b_i)_f = x_i . (W_i grad) + b_i . grad.
+            gz = grad * (arg_t == s)
+            per_column = torch.bmm(gz, w.transpose(1, 2)) * x[None]  # [J, N, K]
+            column_slot = torch.repeat_interleave(torch.arange(s), slot_start[1:] - slot_start[:-1])
+            zero = torch.bmm(gz, b.transpose(1, 2))  # [J, N, S]
+            zero.index_add_(2, column_slot, per_column)
+            masked = dropped.permute(1, 2, 0).to(grad.dtype)  # [J, N, S]
+            share = masked / masked.sum(dim=2, keepdim=True).clamp_min(1.0)
+            grad_mask = (on[:, :, :s] + zero * share).permute(2, 0, 1)  # [S, J, N]
+        gx_t = torch.from_numpy(gx) if ctx.needs_input_grad[0] else None
+        gb_t = torch.from_numpy(gb)[:, :s]
+        return gx_t, torch.from_numpy(gw), gb_t, grad_mask, None, None
 
 
 def masked_max(features: Tensor, mask: Tensor | None = None) -> Tensor:

@@ -120,13 +120,13 @@ class Reg(Modular):
         return torch.where(diag, torch.ones_like(mask), mask)
 
     def pool(self, groups: list[Tensor], context: object) -> Tensor:
-        features = self.features(groups)  # [S, J, f, N]
+        """``h_j = max_i M_ji f_j^i`` (:meth:`PerInputFeatures.pool_zeroed`, fused when linear)."""
         if context is None:  # inference: the thresholded graph, diagonal on
             keep = (self.edge_probs() >= self.config.threshold) | self._diag
-            mask = self.encoder.to_slots(keep).to(features.dtype)[:, :, None, None]
+            mask = self.encoder.to_slots(keep).to(groups[0].dtype)  # [S, J]
         else:
-            mask = cast(Tensor, context)[:, :, None, :]  # [S, J, 1, B]
-        return (features * mask).amax(dim=0)
+            mask = cast(Tensor, context)  # [S, J, B]
+        return self.features.pool_zeroed(groups, mask)
 
     def penalty(self, step: int) -> tuple[Tensor | None, dict[str, float]]:
         probs = self.edge_probs()
