@@ -233,6 +233,22 @@ def test_gnn_needs_messages_and_mlp_all_inputs() -> None:
         assert len(set(lp[:, 1].tolist())) == 3
 
 
+@pytest.mark.parametrize("edge_hidden", [(), (8,), (8, 6)])
+def test_gnn_message_sum_matches_the_per_edge_formulation(edge_hidden: tuple[int, ...]) -> None:
+    """The last edge layer applied after the sum over senders gives the per-edge messages' sum."""
+    torch.manual_seed(0)
+    model = GNN(
+        TOY_SPEC, GNNConfig(node_dim=5, edge_dim=7, node_hidden=(9,), edge_hidden=edge_hidden)
+    )
+    x = torch.randn(11, 4, 5 + 3)  # [N, d, node_dim + action]
+    src, dst = model.edge_src(x), model.edge_dst(x)
+    pre = src[:, :, None, :] + dst[:, None, :, :]  # [N, i, j, h]
+    messages = model.edge_rest(torch.relu(pre)) if len(model.edge_rest) else pre
+    off_diagonal = ~torch.eye(4, dtype=torch.bool)[None, :, :, None]
+    reference = (messages * off_diagonal).sum(dim=1)
+    torch.testing.assert_close(model._incoming(src, dst), reference, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", BASELINES)
 def test_save_load_round_trip(tmp_path, name: str) -> None:
     model = _toy_model(name)

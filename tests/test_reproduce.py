@@ -94,7 +94,7 @@ def test_report_marks_missing_runs(tmp_path) -> None:
 
 
 def test_grid_jobs_follow_the_paper_grid(tmp_path) -> None:
-    budget = Budget.for_env("chemical")
+    budget = Budget.for_env("chemical", "paper")
     assert (budget.steps, budget.num_transitions, budget.seeds) == (500_000, 100_000, 3)
     jobs = grid_jobs("chemical", tmp_path, budget)
     assert len(jobs) == 3 * 5 * 3
@@ -111,7 +111,7 @@ def test_grid_jobs_follow_the_paper_grid(tmp_path) -> None:
     for j in jobs:
         by_cell.setdefault((j.graph, j.seed), set()).add(j.data_dir)
     assert all(len(dirs) == 1 for dirs in by_cell.values())
-    quick = Budget.for_env("chemical", quick=True, steps=1000)
+    quick = Budget.for_env("chemical", "quick", steps=1000)
     assert quick.steps == 1000 and quick.seeds == 1
     quick_reg = next(j for j in grid_jobs("chemical", tmp_path, quick) if j.method == "reg")
     assert quick_reg.train["model"]["penalty_start"] == 200  # 20% of training, as in the paper
@@ -122,9 +122,20 @@ def test_grid_jobs_follow_the_paper_grid(tmp_path) -> None:
         TrainConfig.from_dict(job.train).validate()
     assert quick_jobs["cdl"].train["model"] == {"ema_discount": 0.95}
     assert "ema_discount" not in quick_jobs["mlp"].train["model"]
-    paper_jobs = grid_jobs("chemical", tmp_path, Budget.for_env("chemical"))
+    paper_jobs = grid_jobs("chemical", tmp_path, Budget.for_env("chemical", "paper"))
     assert all(TrainConfig.from_dict(j.train).batch_size == 32 for j in paper_jobs)
+    assert {TrainConfig.from_dict(j.train).steps for j in paper_jobs} == {500_000}
+    # The default (standard) budget: the whole grid, 3 seeds, the paper's data and start states,
+    # the short-run settings and the small GNN.
+    standard = Budget.for_env("chemical")
+    assert (standard.name, standard.seeds, standard.num_transitions) == ("standard", 3, 100_000)
+    assert standard.num_starts == 5000 and standard.gnn["node_dim"] == 32
+    standard_jobs = grid_jobs("chemical", tmp_path, standard)
+    assert len(standard_jobs) == 45
+    assert all(TrainConfig.from_dict(j.train).batch_size == 128 for j in standard_jobs)
     assert len(grid_jobs("physical", tmp_path, Budget.for_env("physical"))) == 5 * 3
+    with pytest.raises(ValueError, match="budget must be one of"):
+        Budget.for_env("chemical", "huge")
     with pytest.raises(ValueError, match="unknown methods"):
         grid_jobs("chemical", tmp_path, budget, methods=("cdl", "nope"))
 
@@ -139,6 +150,12 @@ def test_tiny_grid_runs_skips_finished_and_reports(tmp_path, capsys) -> None:
     assert "Evaluated runs: 2 of 2." in text
     result = json.loads((tmp_path / "runs/chain/reg/seed0/result.json").read_text())
     assert result["steps"] == 30 and result["evaluation"]["prediction"]["horizon"] == 2
+    assert "| budget | custom | paper |" in text
+    seconds = [
+        json.loads((tmp_path / f"runs/chain/{m}/seed0/result.json").read_text())["wall_time_s"]
+        for m in ("reg", "mlp")
+    ]
+    assert f"Training time of the evaluated runs, summed: {sum(seconds) / 3600:.2f} h." in text
     lines = (tmp_path / "runs/chain/reg/seed0/curves.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == list(range(1, 31))
     # Both methods trained on the one dataset of (chain, seed 0).

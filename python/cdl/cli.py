@@ -147,8 +147,16 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         "skipped and checkpointed ones resumed, so rerunning the command continues.",
     )
     p.add_argument("env", choices=["chemical", "physical"], help="environment")
-    p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-quick])")
-    p.add_argument("--quick", action="store_true", help="smoke budget: ~10 minutes on 2 cores")
+    p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-BUDGET])")
+    p.add_argument(
+        "--budget",
+        choices=["quick", "standard", "paper"],
+        default="standard",
+        help="quick: 1 seed, 400 updates, ~10 min on 2 cores; standard (default): the whole grid "
+        "with 3 seeds, 2,500 updates at batch 128, in a few hours on 2 cores; paper: the paper's "
+        "500K / 2M updates at batch 32 and its network sizes (thousands of core-hours on a CPU)",
+    )
+    p.add_argument("--quick", action="store_true", help="shorthand for --budget quick")
     p.add_argument("--steps", type=int, help="training updates per run (paper 500K / 2M)")
     p.add_argument("--seeds", type=int, help="seeds per cell (paper 3)")
     p.add_argument("--num-transitions", type=int, help="transitions per dataset (paper 100K/2M)")

@@ -15,9 +15,11 @@ the machine has cores (``--num-cpus`` to change), or on an existing cluster with
 (every node needs ``cdl`` installed and ``DIR`` on a shared file system). ``--serial`` runs
 in-process without Ray. Budget flags scale the protocol down: ``--steps`` (paper: 500K chemical,
 2M physical), ``--seeds`` (paper: 3), ``--num-transitions`` (paper: 100K chemical, 2M physical),
-``--num-starts`` (paper: 5K prediction start states), and ``--quick`` for a smoke version in
-about ten minutes of two cores. With fewer steps than the paper, Reg's penalty starts at the same
-fraction of training (chemical: 100K of 500K updates).
+``--num-starts`` (paper: 5K prediction start states). ``--budget`` names a preset
+(:data:`BUDGETS`): ``standard`` (the default) runs the whole grid with 3 seeds in a few hours of
+two cores, ``quick`` is a smoke version in about ten minutes, ``paper`` the paper's budget.
+With fewer steps than the paper, Reg's penalty starts at the same fraction of training
+(chemical: 100K of 500K updates).
 
 ``DIR/report.md`` holds the paper's Table 1 (graph accuracy, CDL vs Reg) and App. Table 4
 (accuracy, recall, precision, F1, ROC AUC at the best-F1 threshold) with the paper's numbers
@@ -121,21 +123,28 @@ PAPER: dict[str, Any] = {
 }
 """The paper's numbers quoted in the report (from ``reference-facts.md`` / the paper)."""
 
-QUICK_GNN = {"node_dim": 32, "edge_dim": 32, "node_hidden": (32,), "edge_hidden": (32,)}
-QUICK_STEPS = 400
-QUICK_TRANSITIONS = 20_000
-QUICK_TRAIN: dict[str, Any] = {
+SMALL_GNN = {"node_dim": 32, "edge_dim": 32, "node_hidden": (32,), "edge_hidden": (32,)}
+"""The GNN of the ``quick`` and ``standard`` budgets (the paper's 256-wide one costs seconds per
+update on a CPU: about 40x this one)."""
+SHORT_RUN_TRAIN: dict[str, Any] = {
     "batch_size": 128,
     "lr": 3e-3,
     "lr_schedule": "cosine",
     "eval_every": 5,
     "eval_batch": 128,
 }
-QUICK_CDL: dict[str, Any] = {"ema_discount": 0.95}
-"""``--quick``: every method trains with the short-run settings of ``cdl train --fast``."""
+"""Training settings of the ``quick`` and ``standard`` budgets: those of ``cdl train --fast``,
+for every method alike."""
+SHORT_RUN_CDL: dict[str, Any] = {"ema_discount": 0.95}
+"""CDL's CMI moving average for short runs (the paper's 0.999 averages over ~10K evaluations)."""
+BUDGETS = ("quick", "standard", "paper")
+"""Named budgets: ``quick`` (a smoke test, ~10 minutes of 2 cores), ``standard`` (the default:
+the whole grid, 3 seeds, in a few hours of 2 cores) and ``paper`` (the paper's updates, batch and
+network sizes: thousands of core-hours on a CPU)."""
+STANDARD_STEPS = {"chemical": 2_500, "physical": 2_500}
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass
 class Budget:
     """The training and evaluation budget of a grid (``DIR/grid.json`` records it)."""
 
@@ -145,38 +154,37 @@ class Budget:
     num_starts: int = 5000
     horizon: int = 5
     num_objects: int = 10
+    name: str = "custom"
+    """The named budget this one starts from (:data:`BUDGETS`)."""
     gnn: dict[str, Any] = dataclasses.field(default_factory=dict)
-    """Overrides of the GNN config (``--quick`` shrinks it: paper-size GNN costs seconds per
-    update on a CPU)."""
+    """Overrides of the GNN config (``quick`` / ``standard``: :data:`SMALL_GNN`)."""
     train: dict[str, Any] = dataclasses.field(default_factory=dict)
-    """:class:`cdl.train.TrainConfig` overrides applied to every run alike (``--quick``: the
-    short-run settings of ``cdl train --fast``: batch 128, lr 3e-3 with a cosine decay)."""
+    """:class:`cdl.train.TrainConfig` overrides applied to every run alike (``quick`` /
+    ``standard``: :data:`SHORT_RUN_TRAIN`)."""
     cdl: dict[str, Any] = dataclasses.field(default_factory=dict)
-    """Overrides of the CDL config (``--quick``: a CMI moving average for short runs)."""
+    """Overrides of the CDL config (``quick`` / ``standard``: :data:`SHORT_RUN_CDL`)."""
 
     @classmethod
     def for_env(
         cls,
         env: str,
+        budget: str = "standard",
         *,
-        quick: bool = False,
         steps: int | None = None,
         seeds: int | None = None,
         num_transitions: int | None = None,
         num_starts: int | None = None,
     ) -> Budget:
-        if quick:
-            base = cls(
-                steps=QUICK_STEPS,
-                num_transitions=QUICK_TRANSITIONS,
-                seeds=1,
-                num_starts=500,
-                gnn=QUICK_GNN,
-                train=QUICK_TRAIN,
-                cdl=QUICK_CDL,
-            )
+        """The named ``budget`` for ``env``, with any of its numbers overridden."""
+        if budget not in BUDGETS:
+            raise ValueError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+        short = {"gnn": SMALL_GNN, "train": SHORT_RUN_TRAIN, "cdl": SHORT_RUN_CDL}
+        if budget == "quick":
+            base = cls(400, 20_000, 1, num_starts=500, name=budget, **short)
+        elif budget == "standard":
+            base = cls(STANDARD_STEPS[env], PAPER_TRANSITIONS[env], 3, name=budget, **short)
         else:
-            base = cls(PAPER_STEPS[env], PAPER_TRANSITIONS[env], 3)
+            base = cls(PAPER_STEPS[env], PAPER_TRANSITIONS[env], 3, name=budget)
         return dataclasses.replace(
             base,
             steps=steps if steps is not None else base.steps,
@@ -536,6 +544,7 @@ def build_report(
         "",
         "| setting | this grid | paper |",
         "|---|---|---|",
+        f"| budget | {budget.name} | paper |",
         f"| training updates | {budget.steps:,} | {PAPER_STEPS[env]:,} |",
         f"| transitions | {budget.num_transitions:,} | {PAPER_TRANSITIONS[env]:,} |",
         f"| seeds | {budget.seeds} | 3 |",
@@ -549,6 +558,8 @@ def build_report(
         lines.append(f"| CDL settings | {budget.cdl} | CMI EMA discount 0.999 |")
     if wall_time_s is not None:
         lines += ["", f"Wall time of this invocation: {wall_time_s / 60:.1f} min."]
+    run_seconds = sum(float(r.get("wall_time_s", 0.0)) for v in results.values() for r in v)
+    lines += ["", f"Training time of the evaluated runs, summed: {run_seconds / 3600:.2f} h."]
     runs_done = sum(len(v) for v in results.values())
     expected = len(graphs) * len(methods) * budget.seeds
     lines += ["", f"Evaluated runs: {runs_done} of {expected}."]
@@ -762,15 +773,16 @@ def _display_threshold(result: dict[str, Any]) -> float:
 
 def main(args: Any) -> int:
     """``cdl reproduce ENV ...`` (flags in :mod:`cdl.cli`)."""
+    name = "quick" if args.quick else args.budget
     budget = Budget.for_env(
         args.env,
-        quick=args.quick,
+        name,
         steps=args.steps,
         seeds=args.seeds,
         num_transitions=args.num_transitions,
         num_starts=args.num_starts,
     )
-    out = args.out or f"reproduce-{args.env}{'-quick' if args.quick else ''}"
+    out = args.out or f"reproduce-{args.env}{'' if name == 'standard' else '-' + name}"
     graphs = args.graphs if args.env == "chemical" else None
     if args.graphs and args.env != "chemical":
         raise SystemExit("--graphs applies to the chemical env only")

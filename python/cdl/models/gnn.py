@@ -13,15 +13,18 @@ every node: ``x_i = [e_i, a]``. One round of message passing over the complete d
   (Categorical logits or Normal mean and scale, as in every model here).
 
 The first layer of ``f_edge`` is split as ``W [x_i, x_j] = W_src x_i + W_dst x_j`` so that it
-costs ``O(d)`` per sample instead of ``O(d^2)``; the later layers run on all ``d (d - 1)`` edges
-at once. The loss is the ``H``-step negative log-likelihood of :mod:`cdl.models.predictor`.
+costs ``O(d)`` per sample instead of ``O(d^2)``; the hidden layers run on all ``d (d - 1)`` edges
+at once, and the last (linear) layer after the sum over senders. The loss is the ``H``-step
+negative log-likelihood of :mod:`cdl.models.predictor`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import cast
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cdl.models import register
@@ -70,7 +73,6 @@ class GNN(PredictorModel):
     name = "gnn"
     Config = GNNConfig
     config: GNNConfig
-    _off_diagonal: Tensor
     _variable_order: Tensor
 
     def __init__(self, spec: VariableSpec, config: GNNConfig | None = None) -> None:
@@ -95,8 +97,6 @@ class GNN(PredictorModel):
         self.edge_rest = mlp(edge_widths)
         self.node_net = mlp([width + cfg.edge_dim, *cfg.node_hidden, cfg.node_dim])
         self.project = PerVariableMLP(d, cfg.node_dim, (), self.heads.out_dim)
-        off = ~torch.eye(d, dtype=torch.bool)
-        self.register_buffer("_off_diagonal", off[None, :, :, None], persistent=False)
         slot_of_input = [self.encoder.input_of_slot.index(i) for i in range(d)]
         self.register_buffer("_variable_order", torch.tensor(slot_of_input), persistent=False)
 
@@ -109,8 +109,25 @@ class GNN(PredictorModel):
         n, d = emb.shape[-1], emb.shape[0]
         action = groups[-1][0].T  # [N, n_a]
         x = torch.cat([emb.permute(2, 0, 1), action[:, None, :].expand(n, d, -1)], dim=-1)
-        pre = self.edge_src(x)[:, :, None, :] + self.edge_dst(x)[:, None, :, :]  # [N, i, j, h]
-        messages = self.edge_rest(torch.relu(pre)) if len(self.edge_rest) else pre
-        incoming = (messages * self._off_diagonal).sum(dim=1)  # [N, j, edge_dim]
+        incoming = self._incoming(self.edge_src(x), self.edge_dst(x))  # [N, j, edge_dim]
         nodes = self.node_net(torch.cat([x, incoming], dim=-1))  # [N, d, node_dim]
         return self.project(nodes.permute(1, 2, 0))
+
+    def _incoming(self, src: Tensor, dst: Tensor) -> Tensor:
+        """``sum_{i != j} f_edge([x_i, x_j])`` from the first layer's halves ``[N, d, h]``.
+
+        The edge network's last layer is linear, so it is applied once per receiver to the sum of
+        its inputs over the senders (``W sum_i h_ij + (d - 1) b``) instead of once per edge; with
+        no hidden layer the messages are linear and the sum costs ``O(d)``.
+        """
+        d = src.shape[1]
+        layers = list(self.edge_rest)
+        if not layers:
+            return src.sum(dim=1, keepdim=True) - src + (d - 1) * dst
+        h = torch.relu(src[:, :, None, :] + dst[:, None, :, :])  # [N, i, j, h]
+        own = torch.relu(src + dst)  # the pairs i = j, [N, j, h], to subtract
+        for layer in layers[:-1]:
+            h, own = layer(h), layer(own)
+        summed = h.sum(dim=1) - own  # [N, j, h']
+        last = cast(nn.Linear, layers[-1])
+        return F.linear(summed, last.weight, (d - 1) * last.bias)
