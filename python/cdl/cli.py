@@ -152,9 +152,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         "--budget",
         choices=["quick", "standard", "paper"],
         default="standard",
-        help="quick: 1 seed, 400 updates, ~10 min on 2 cores; standard (default): the whole grid "
-        "with 3 seeds, 2,500 updates at batch 128, in a few hours on 2 cores; paper: the paper's "
-        "500K / 2M updates at batch 32 and its network sizes (thousands of core-hours on a CPU)",
+        help="quick: 1 seed, 400 updates, ~6 min on 2 cores; standard (default): the whole "
+        "grid with 3 seeds, 2,500 updates at batch 128 (chemical: 77 min on 2 cores); paper: the "
+        "paper's 500K / 2M updates at batch 32 and its network sizes (thousands of core-hours)",
     )
     p.add_argument("--quick", action="store_true", help="shorthand for --budget quick")
     p.add_argument("--steps", type=int, help="training updates per run (paper 500K / 2M)")

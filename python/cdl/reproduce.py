@@ -854,7 +854,7 @@ def benchmark_methods(args: Any) -> None:
     for name in METHODS_ORDER:
         cls = METHODS[name]
         model = cls(spec, cls.Config.for_env("chemical", "collider"))
-        opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-4, fused=True)  # as cdl.train
 
         def update(model: Any = model, opt: Any = opt) -> None:
             loss, _ = model.loss(obs, actions, 1)
