@@ -75,6 +75,7 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     assert "| Monolithic | OOD sigma=1000 | 0.300 | 0.300 |" in text
     assert "| Reg | 120 |" in text and "| Monolithic | 50 |" in text
     assert "Evaluated runs: 4 of 4." in text
+    assert "the ground truth has every edge" not in text
     for name in (
         "graph-collider-reg.png",
         "prediction-collider.png",
@@ -83,6 +84,23 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     ):
         assert (tmp_path / "figures" / name).stat().st_size > 1000
         assert f"figures/{name}" in text
+
+
+def test_report_flags_a_dense_truth(tmp_path) -> None:
+    """With every edge true, best-F1 accuracy is 100% for any scores; the report says so."""
+    _fake_run(tmp_path, "collider", "reg", 0, np.random.default_rng(0))
+    path = tmp_path / "runs/collider/reg/seed0/result.json"
+    result = json.loads(path.read_text())
+    truth = np.ones((3, 4), dtype=bool)
+    scores = np.asarray(result["scores"])
+    result["ground_truth"] = truth.tolist()
+    result["evaluation"]["graph"] = score_metrics(scores, truth, 0.5)
+    path.write_text(json.dumps(result))
+    budget = Budget(steps=20, num_transitions=100, seeds=1, num_starts=100, horizon=2)
+    text = build_report(tmp_path, "chemical", budget, methods=("reg",), graphs=("collider",))
+    text = text.read_text()
+    assert "| Chemical (collider) | 100.0 ± 0.0 (" in text
+    assert "Chemical (collider): the ground truth has every edge" in text
 
 
 def test_report_marks_missing_runs(tmp_path) -> None:

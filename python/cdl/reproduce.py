@@ -600,6 +600,16 @@ def build_report(
             ]
             paper = [_paper(g, m, "accuracy", 100, 1) for m in graph_methods]
             lines.append(f"| {_graph_label(env, g, budget)} | " + " | ".join(ours + paper) + " |")
+        dense = [g for g in graphs if _dense_truth(results, g, graph_methods)]
+        if dense:
+            names = ", ".join(_graph_label(env, g, budget) for g in dense)
+            lines += [
+                "",
+                f"{names}: the ground truth has every edge, so the best-F1 threshold of the "
+                "linear search is any one at or below the lowest score, and every method scores "
+                "100% there whatever it learned (ROC AUC is undefined: no absent edge). Only the "
+                "accuracy at the method's own threshold (in brackets) measures learning here.",
+            ]
         lines += [
             "",
             "## Causal graph quality (App. Table 4)",
@@ -761,6 +771,18 @@ def build_report(
     path = root / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _dense_truth(
+    results: dict[tuple, list[dict]], graph: str | None, methods: Sequence[str]
+) -> bool:
+    """Whether the ground truth of ``graph`` (any evaluated run's) has every off-diagonal edge."""
+    for m in methods:
+        for r in results.get((graph, m), []):
+            if r.get("ground_truth") is not None:
+                truth = np.asarray(r["ground_truth"], dtype=bool)
+                return bool(truth[~np.eye(*truth.shape, dtype=bool)].all())
+    return False
 
 
 def _display_threshold(result: dict[str, Any]) -> float:
