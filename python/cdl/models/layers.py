@@ -298,6 +298,39 @@ class PerInputFeatures(nn.Module):
         return h.reshape(s, self.num_outputs, self.feature_dim, n)
 
 
+def _kernel_forward(
+    x: Tensor, w: Tensor, b: Tensor, slot_start: Tensor, mask_n: Tensor
+) -> tuple[Tensor, Tensor, Tensor, np.ndarray]:
+    """The fused forward kernel on detached inputs: ``(x, w, pooled [J, N, F], arg-max)``."""
+    from cdl import _core
+
+    xd, wd = x.detach().contiguous(), w.detach().contiguous()
+    out, arg = _core.max_features_forward(
+        xd.numpy(), wd.numpy(), b.detach().contiguous().numpy(), slot_start.numpy(), mask_n.numpy()
+    )
+    return xd, wd, torch.from_numpy(out), arg
+
+
+def _kernel_backward(
+    ctx: torch.autograd.function.FunctionCtx,
+    x: Tensor,
+    w: Tensor,
+    slot_start: Tensor,
+    arg: np.ndarray,
+    grad: Tensor,
+    flags: np.ndarray,
+) -> tuple[Tensor | None, Tensor, Tensor]:
+    """``(grad_x or None, grad_w, grad_b)`` of the fused kernel routed by ``arg``; ``flags``
+    selects the slots whose input gradient is computed."""
+    from cdl import _core
+
+    needs_x = ctx.needs_input_grad[0]  # type: ignore[attr-defined]
+    gw, gb, gx = _core.max_features_backward(
+        x.numpy(), w.numpy(), slot_start.numpy(), arg, grad.contiguous().numpy(), flags & needs_x
+    )
+    return (torch.from_numpy(gx) if needs_x else None), torch.from_numpy(gw), torch.from_numpy(gb)
+
+
 class _FusedMaxFeatures(torch.autograd.Function):
     """Linear per-input features + masked max in one Rust pass (``cdl._core``), batch first.
 
@@ -315,36 +348,20 @@ class _FusedMaxFeatures(torch.autograd.Function):
         slot_start: Tensor,
         input_grad: Tensor,
     ) -> Tensor:
-        from cdl import _core
-
-        xn = x.detach().contiguous().numpy()
-        wn = w.detach().contiguous().numpy()
-        out, arg = _core.max_features_forward(
-            xn, wn, b.detach().contiguous().numpy(), slot_start.numpy(), mask.numpy()
-        )
-        ctx.save_for_backward(x.detach().contiguous(), w.detach().contiguous(), slot_start)
+        xd, wd, out, arg = _kernel_forward(x, w, b, slot_start, mask)
+        ctx.save_for_backward(xd, wd, slot_start)
         ctx.arg = arg  # type: ignore[attr-defined]
         ctx.input_grad = input_grad  # type: ignore[attr-defined]
-        return torch.from_numpy(out)
+        return out
 
     @staticmethod
     def backward(  # type: ignore[override]
         ctx: torch.autograd.function.FunctionCtx, grad: Tensor
     ) -> tuple[Tensor | None, ...]:
-        from cdl import _core
-
         x, w, slot_start = ctx.saved_tensors  # type: ignore[attr-defined]
-        flags = ctx.input_grad.numpy() & ctx.needs_input_grad[0]  # type: ignore[attr-defined]
-        gw, gb, gx = _core.max_features_backward(
-            x.numpy(),
-            w.numpy(),
-            slot_start.numpy(),
-            ctx.arg,  # type: ignore[attr-defined]
-            grad.contiguous().numpy(),
-            flags,
-        )
-        gx_t = torch.from_numpy(gx) if ctx.needs_input_grad[0] else None
-        return gx_t, torch.from_numpy(gw), torch.from_numpy(gb), None, None, None
+        flags = ctx.input_grad.numpy()  # type: ignore[attr-defined]
+        gx, gw, gb = _kernel_backward(ctx, x, w, slot_start, ctx.arg, grad, flags)  # type: ignore[attr-defined]
+        return gx, gw, gb, None, None, None
 
 
 class _FusedZeroedMax(torch.autograd.Function):
@@ -366,19 +383,13 @@ class _FusedZeroedMax(torch.autograd.Function):
         slot_start: Tensor,
         input_grad: Tensor,
     ) -> Tensor:
-        from cdl import _core
-
         keep = mask.detach() > 0.5  # [S, J, N]
         dropped = ~keep
         zero_slot = dropped.any(dim=0)  # [J, N]
         mask_n = torch.cat([keep, zero_slot[None]], dim=0).permute(2, 1, 0).contiguous()
         b_ext = torch.cat([b.detach(), b.new_zeros(b.shape[0], 1, b.shape[2])], dim=1)
         slots_ext = torch.cat([slot_start, slot_start[-1:]])
-        xd, wd = x.detach().contiguous(), w.detach().contiguous()
-        out, arg = _core.max_features_forward(
-            xd.numpy(), wd.numpy(), b_ext.contiguous().numpy(), slots_ext.numpy(), mask_n.numpy()
-        )
-        out_t = torch.from_numpy(out)
+        xd, wd, out_t, arg = _kernel_forward(x, w, b_ext, slots_ext, mask_n)
         ctx.save_for_backward(xd, wd, b.detach(), slot_start, slots_ext, dropped, out_t)
         ctx.arg = arg  # type: ignore[attr-defined]
         ctx.input_grad = input_grad  # type: ignore[attr-defined]
@@ -388,20 +399,11 @@ class _FusedZeroedMax(torch.autograd.Function):
     def backward(  # type: ignore[override]
         ctx: torch.autograd.function.FunctionCtx, grad: Tensor
     ) -> tuple[Tensor | None, ...]:
-        from cdl import _core
-
         x, w, b, slot_start, slots_ext, dropped, out = ctx.saved_tensors  # type: ignore[attr-defined]
         arg = ctx.arg  # type: ignore[attr-defined]
         grad = grad.contiguous()
-        flags = ctx.input_grad.numpy() & ctx.needs_input_grad[0]  # type: ignore[attr-defined]
-        gw, gb, gx = _core.max_features_backward(
-            x.numpy(),
-            w.numpy(),
-            slots_ext.numpy(),
-            arg,
-            grad.numpy(),
-            np.append(flags, False),
-        )
+        flags = np.append(ctx.input_grad.numpy(), False)  # type: ignore[attr-defined]
+        gx, gw, gb_ext = _kernel_backward(ctx, x, w, slots_ext, arg, grad, flags)
         s = b.shape[1]
         grad_mask = None
         if ctx.needs_input_grad[3]:
@@ -419,9 +421,7 @@ class _FusedZeroedMax(torch.autograd.Function):
             masked = dropped.permute(1, 2, 0).to(grad.dtype)  # [J, N, S]
             share = masked / masked.sum(dim=2, keepdim=True).clamp_min(1.0)
             grad_mask = (on[:, :, :s] + zero * share).permute(2, 0, 1)  # [S, J, N]
-        gx_t = torch.from_numpy(gx) if ctx.needs_input_grad[0] else None
-        gb_t = torch.from_numpy(gb)[:, :s]
-        return gx_t, torch.from_numpy(gw), gb_t, grad_mask, None, None
+        return gx, gw, gb_ext[:, :s], grad_mask, None, None
 
 
 def masked_max(features: Tensor, mask: Tensor | None = None) -> Tensor:
