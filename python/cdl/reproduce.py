@@ -16,8 +16,8 @@ the machine has cores (``--num-cpus`` to change), or on an existing cluster with
 in-process without Ray. Budget flags scale the protocol down: ``--steps`` (paper: 500K chemical,
 2M physical), ``--seeds`` (paper: 3), ``--num-transitions`` (paper: 100K chemical, 2M physical),
 ``--num-starts`` (paper: 5K prediction start states). ``--budget`` names a preset
-(:data:`BUDGETS`): ``standard`` (the default) runs the whole grid with 3 seeds in a few hours of
-two cores, ``quick`` is a smoke version in about ten minutes, ``paper`` the paper's budget.
+(:data:`BUDGETS`): ``standard`` (the default) runs the whole grid with 3 seeds (chemical: 77
+minutes of two cores), ``quick`` is a smoke version (6 minutes), ``paper`` the paper's budget.
 With fewer steps than the paper, Reg's penalty starts at the same fraction of training
 (chemical: 100K of 500K updates).
 
@@ -138,9 +138,9 @@ for every method alike."""
 SHORT_RUN_CDL: dict[str, Any] = {"ema_discount": 0.95}
 """CDL's CMI moving average for short runs (the paper's 0.999 averages over ~10K evaluations)."""
 BUDGETS = ("quick", "standard", "paper")
-"""Named budgets: ``quick`` (a smoke test, ~10 minutes of 2 cores), ``standard`` (the default:
-the whole grid, 3 seeds, in a few hours of 2 cores) and ``paper`` (the paper's updates, batch and
-network sizes: thousands of core-hours on a CPU)."""
+"""Named budgets: ``quick`` (a smoke test, chemical 6 minutes of 2 cores), ``standard`` (the
+default: the whole grid, 3 seeds, chemical 77 minutes of 2 cores) and ``paper`` (the paper's
+updates, batch and network sizes: thousands of core-hours on a CPU)."""
 STANDARD_STEPS = {"chemical": 2_500, "physical": 2_500}
 
 
