@@ -72,6 +72,19 @@ struct Sparse {
     entries: Vec<(u32, f32)>,
     /// `[N * S + 1]` offsets into `entries`.
     start: Vec<usize>,
+    /// `[N * S]`: the common shapes of a slot's input, found once per forward pass.
+    kind: Vec<Kind>,
+}
+
+/// The shape of one (sample, slot)'s input.
+#[derive(Clone, Copy)]
+enum Kind {
+    /// A single non-zero input equal to 1 (one-hot) in this column.
+    OneHot(usize),
+    /// A single non-zero input of another value.
+    Single(usize, f32),
+    /// No or several non-zero inputs.
+    General,
 }
 
 impl Sparse {
@@ -80,9 +93,11 @@ impl Sparse {
         let slots = slot_start.len() - 1;
         let mut entries = Vec::new();
         let mut start = Vec::with_capacity(n * slots + 1);
+        let mut kind = Vec::with_capacity(n * slots);
         start.push(0);
         for row in x.chunks_exact(k.max(1)).take(n) {
             for s in 0..slots {
+                let first = entries.len();
                 let cols = slot_start[s]..slot_start[s + 1];
                 for (col, &v) in cols.clone().zip(&row[cols]) {
                     if v != 0.0 {
@@ -90,9 +105,18 @@ impl Sparse {
                     }
                 }
                 start.push(entries.len());
+                kind.push(match entries[first..] {
+                    [(col, 1.0)] => Kind::OneHot(col as usize),
+                    [(col, v)] => Kind::Single(col as usize, v),
+                    _ => Kind::General,
+                });
             }
         }
-        Sparse { entries, start }
+        Sparse {
+            entries,
+            start,
+            kind,
+        }
     }
 
     fn get(&self, sample: usize, slot: usize, slots: usize) -> &[(u32, f32)] {
@@ -101,16 +125,31 @@ impl Sparse {
     }
 }
 
-/// Lanes of one register-resident chunk of features (an AVX2 register of f32).
+/// Lanes of one AVX2 register of f32.
 const LANES: usize = 8;
 
+/// Where one allowed slot's feature row comes from, for one (output, sample).
+#[derive(Clone, Copy)]
+enum Source {
+    /// A precomputed row of `buf` at this offset (one-hot inputs, general inputs' scratch).
+    Row(usize),
+    /// `b[bias + t] + value * w[weight + t]`, computed in the pooling loop (one real input).
+    Affine {
+        bias: usize,
+        weight: usize,
+        value: f32,
+    },
+}
+
 /// Max (and with `TOP2` the second largest) over the `active` slots of features `c .. c + L`,
-/// kept in registers: `active` lists `(slot, offset of the slot's feature row in buf)`. Ties keep
-/// the earlier slot; NaN never wins, so `a` then keeps the first allowed slot.
+/// kept in registers: `active` lists `(slot, source of its feature row)`. Ties keep the earlier
+/// slot; NaN never wins, so `a` then keeps the first allowed slot.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn pool_chunk<const L: usize, const TOP2: bool>(
     buf: &[f32],
-    active: &[(i32, usize)],
+    layer: &PerInputLinear<'_>,
+    active: &[(i32, Source)],
     c: usize,
     o: &mut [f32],
     a: &mut [i32],
@@ -119,8 +158,22 @@ fn pool_chunk<const L: usize, const TOP2: bool>(
     let mut mo = [f32::NEG_INFINITY; L];
     let mut ma = [active[0].0; L];
     let mut ms = [f32::NEG_INFINITY; L];
-    for &(slot, off) in active {
-        let v: &[f32; L] = buf[off + c..off + c + L].try_into().unwrap();
+    let mut v = [0.0f32; L];
+    for &(slot, source) in active {
+        match source {
+            Source::Row(off) => v.copy_from_slice(&buf[off + c..off + c + L]),
+            Source::Affine {
+                bias,
+                weight,
+                value,
+            } => {
+                let b: &[f32; L] = layer.b[bias + c..bias + c + L].try_into().unwrap();
+                let w: &[f32; L] = layer.w[weight + c..weight + c + L].try_into().unwrap();
+                for l in 0..L {
+                    v[l] = b[l] + value * w[l];
+                }
+            }
+        }
         for l in 0..L {
             let gt = v[l] > mo[l];
             if TOP2 {
@@ -138,22 +191,24 @@ fn pool_chunk<const L: usize, const TOP2: bool>(
     }
 }
 
-/// [`pool_chunk`] over all `f` features: full chunks of [`LANES`], then the tail one by one.
+/// [`pool_chunk`] over all `f` features: chunks of [`LANES`], then the tail one by one.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn pool_row<const TOP2: bool>(
     buf: &[f32],
-    active: &[(i32, usize)],
+    layer: &PerInputLinear<'_>,
+    active: &[(i32, Source)],
     f: usize,
     o: &mut [f32],
     a: &mut [i32],
     second: &mut [f32],
 ) {
-    let full = f / LANES * LANES;
-    for c in (0..full).step_by(LANES) {
-        pool_chunk::<LANES, TOP2>(buf, active, c, o, a, second);
+    let narrow = f / LANES * LANES;
+    for c in (0..narrow).step_by(LANES) {
+        pool_chunk::<LANES, TOP2>(buf, layer, active, c, o, a, second);
     }
-    for c in full..f {
-        pool_chunk::<1, TOP2>(buf, active, c, o, a, second);
+    for c in narrow..f {
+        pool_chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
     }
 }
 
@@ -173,7 +228,7 @@ impl Pool<'_> {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { self.run_avx2(jj, out_j, arg_j, second_j) };
         }
-        self.run_portable(jj, out_j, arg_j, second_j)
+        self.run_inner::<false>(jj, out_j, arg_j, second_j)
     }
 
     /// The same loop compiled for AVX2 + FMA (8 lanes instead of SSE2's 4).
@@ -186,11 +241,13 @@ impl Pool<'_> {
         arg_j: &mut [i32],
         second_j: Option<&mut [f32]>,
     ) {
-        self.run_portable(jj, out_j, arg_j, second_j)
+        self.run_inner::<true>(jj, out_j, arg_j, second_j)
     }
 
+    /// The pooling loop; `AVX2` (only set from [`Pool::run_avx2`]) selects the explicit
+    /// AVX2 pooling of [`simd::pool_row`].
     #[inline(always)]
-    fn run_portable(
+    fn run_inner<const AVX2: bool>(
         &self,
         jj: usize,
         out_j: &mut [f32],
@@ -201,8 +258,9 @@ impl Pool<'_> {
         let (k, s, j, f) = (l.width(), l.slots(), l.outputs, l.features);
         // buf = [table: K x F | scratch: S x F]. The feature of a one-hot input is
         // `b + 1 * w[col]`: precomputed per column in the table (bitwise equal to the general
-        // path), it makes the common case a row read. Other inputs' features are computed per
-        // sample into the slot's scratch row.
+        // path), it makes the common case a row read. A single real input is `b + v * w[col]`,
+        // computed while pooling; other inputs' features are computed per sample into the
+        // slot's scratch row.
         let mut buf = vec![0.0f32; (k + s) * f];
         for slot in 0..s {
             let bias = &l.b[(jj * s + slot) * f..][..f];
@@ -213,34 +271,163 @@ impl Pool<'_> {
                 }
             }
         }
-        let mut active: Vec<(i32, usize)> = Vec::with_capacity(s);
+        let mut active: Vec<(i32, Source)> = Vec::with_capacity(s);
         let mut second_j = second_j;
         for sample in 0..self.n {
             let m = &self.mask[(sample * j + jj) * s..(sample * j + jj + 1) * s];
             active.clear();
-            for slot in (0..s).filter(|&slot| m[slot]) {
-                let offset = match self.sparse.get(sample, slot, s) {
-                    &[(col, 1.0)] => col as usize * f,
-                    entries => {
+            let kinds = &self.sparse.kind[sample * s..(sample + 1) * s];
+            for (slot, &input) in kinds.iter().enumerate().filter(|&(slot, _)| m[slot]) {
+                let source = match input {
+                    Kind::OneHot(col) => Source::Row(col * f),
+                    Kind::Single(col, value) => Source::Affine {
+                        bias: (jj * s + slot) * f,
+                        weight: (jj * k + col) * f,
+                        value,
+                    },
+                    Kind::General => {
                         let feat = &mut buf[(k + slot) * f..(k + slot + 1) * f];
                         feat.copy_from_slice(&l.b[(jj * s + slot) * f..][..f]);
-                        for &(col, v) in entries {
+                        for &(col, v) in self.sparse.get(sample, slot, s) {
                             let row = &l.w[(jj * k + col as usize) * f..][..f];
                             for (acc, &w) in feat.iter_mut().zip(row) {
                                 *acc += v * w;
                             }
                         }
-                        (k + slot) * f
+                        Source::Row((k + slot) * f)
                     }
                 };
-                active.push((slot as i32, offset));
+                active.push((slot as i32, source));
             }
             // Validated by the caller: every row allows a slot.
             let rows = sample * f..(sample + 1) * f;
             let (o, a) = (&mut out_j[rows.clone()], &mut arg_j[rows.clone()]);
-            match second_j.as_deref_mut() {
-                Some(sec) => pool_row::<true>(&buf, &active, f, o, a, &mut sec[rows]),
-                None => pool_row::<false>(&buf, &active, f, o, a, &mut []),
+            match (AVX2, second_j.as_deref_mut()) {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: AVX2 is only set by `run_avx2`, which runs where the CPU has AVX2.
+                (true, Some(sec)) => unsafe {
+                    simd::pool_row::<true>(&buf, l, &active, f, o, a, &mut sec[rows])
+                },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                (true, None) => unsafe {
+                    simd::pool_row::<false>(&buf, l, &active, f, o, a, &mut [])
+                },
+                (_, Some(sec)) => pool_row::<true>(&buf, l, &active, f, o, a, &mut sec[rows]),
+                (_, None) => pool_row::<false>(&buf, l, &active, f, o, a, &mut []),
+            }
+        }
+    }
+}
+
+/// The pooling loop in explicit AVX2: the running max, arg-max and second largest stay in
+/// registers (the portable loop's arrays end up in memory), four registers at a time.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::{LANES, PerInputLinear, Source, pool_chunk};
+    use std::arch::x86_64::*;
+
+    /// Registers pooled together, so consecutive slots' compare-and-select chains overlap.
+    const GROUP: usize = 4;
+
+    /// `G` registers of features `c .. c + 8 G`: the same result as [`pool_chunk`] (strict `>`,
+    /// so ties keep the earlier slot and NaN never wins; `b + v * w` as a multiply then an add).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn chunk<const G: usize, const TOP2: bool>(
+        buf: &[f32],
+        layer: &PerInputLinear<'_>,
+        active: &[(i32, Source)],
+        c: usize,
+        o: &mut [f32],
+        a: &mut [i32],
+        second: &mut [f32],
+    ) {
+        // SAFETY: the caller runs on a CPU with AVX2 and FMA; every load and store
+        // goes through a bounds-checked slice of the needed width.
+        unsafe {
+            let width = G * LANES;
+            let mut mo = [_mm256_set1_ps(f32::NEG_INFINITY); G];
+            let mut ma = [_mm256_castsi256_ps(_mm256_set1_epi32(active[0].0)); G];
+            let mut ms = [_mm256_set1_ps(f32::NEG_INFINITY); G];
+            let mut v = [_mm256_setzero_ps(); G];
+            for &(slot, source) in active {
+                let slot_v = _mm256_castsi256_ps(_mm256_set1_epi32(slot));
+                match source {
+                    Source::Row(off) => {
+                        let row = &buf[off + c..off + c + width];
+                        for (g, vg) in v.iter_mut().enumerate() {
+                            *vg = _mm256_loadu_ps(row.as_ptr().add(g * LANES));
+                        }
+                    }
+                    Source::Affine {
+                        bias,
+                        weight,
+                        value,
+                    } => {
+                        let b = &layer.b[bias + c..bias + c + width];
+                        let w = &layer.w[weight + c..weight + c + width];
+                        let x = _mm256_set1_ps(value);
+                        for (g, vg) in v.iter_mut().enumerate() {
+                            let wx = _mm256_mul_ps(x, _mm256_loadu_ps(w.as_ptr().add(g * LANES)));
+                            *vg = _mm256_add_ps(_mm256_loadu_ps(b.as_ptr().add(g * LANES)), wx);
+                        }
+                    }
+                }
+                for g in 0..G {
+                    let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(v[g], mo[g]);
+                    if TOP2 {
+                        let loser = _mm256_blendv_ps(v[g], mo[g], gt);
+                        let better = _mm256_cmp_ps::<_CMP_GT_OQ>(loser, ms[g]);
+                        ms[g] = _mm256_blendv_ps(ms[g], loser, better);
+                    }
+                    // max_ps(v, mo) is `v > mo ? v : mo`, NaN and ties included.
+                    mo[g] = _mm256_max_ps(v[g], mo[g]);
+                    ma[g] = _mm256_blendv_ps(ma[g], slot_v, gt);
+                }
+            }
+            let (o, a) = (&mut o[c..c + width], &mut a[c..c + width]);
+            for g in 0..G {
+                _mm256_storeu_ps(o.as_mut_ptr().add(g * LANES), mo[g]);
+                let arg = _mm256_castps_si256(ma[g]);
+                _mm256_storeu_si256(a.as_mut_ptr().add(g * LANES).cast(), arg);
+            }
+            if TOP2 {
+                let second = &mut second[c..c + width];
+                for (g, msg) in ms.iter().enumerate() {
+                    _mm256_storeu_ps(second.as_mut_ptr().add(g * LANES), *msg);
+                }
+            }
+        }
+    }
+
+    /// [`super::pool_row`] in AVX2: groups of four registers, single registers, then the tail
+    /// through the portable [`pool_chunk`].
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn pool_row<const TOP2: bool>(
+        buf: &[f32],
+        layer: &PerInputLinear<'_>,
+        active: &[(i32, Source)],
+        f: usize,
+        o: &mut [f32],
+        a: &mut [i32],
+        second: &mut [f32],
+    ) {
+        // SAFETY: the caller runs on a CPU with AVX2 and FMA; every load and store
+        // goes through a bounds-checked slice of the needed width.
+        unsafe {
+            let grouped = f / (GROUP * LANES) * (GROUP * LANES);
+            let vectors = f / LANES * LANES;
+            for c in (0..grouped).step_by(GROUP * LANES) {
+                chunk::<GROUP, TOP2>(buf, layer, active, c, o, a, second);
+            }
+            for c in (grouped..vectors).step_by(LANES) {
+                chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
+            }
+            for c in vectors..f {
+                pool_chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
             }
         }
     }
