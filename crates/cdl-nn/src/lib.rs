@@ -141,20 +141,31 @@ enum Source {
     },
 }
 
-/// Max (and with `TOP2` the second largest) over the `active` slots of features `c .. c + L`,
-/// kept in registers: `active` lists `(slot, source of its feature row)`. Ties keep the earlier
-/// slot; NaN never wins, so `a` then keeps the first allowed slot.
+/// What one (output, sample) pools: the allowed slots with the source of each one's feature
+/// row, in `buf` (table and scratch rows) or computed from the layer's weights.
+struct RowInputs<'a> {
+    buf: &'a [f32],
+    layer: &'a PerInputLinear<'a>,
+    active: &'a [(i32, Source)],
+}
+
+/// Where one (output, sample)'s pooled row goes, `[F]` each (`second` only with `TOP2`).
+struct RowOutputs<'a> {
+    max: &'a mut [f32],
+    arg: &'a mut [i32],
+    second: &'a mut [f32],
+}
+
+/// Max (and with `TOP2` the second largest) over the allowed slots of features `c .. c + L`,
+/// kept in registers. Ties keep the earlier slot; NaN never wins, so the arg-max then keeps the
+/// first allowed slot.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn pool_chunk<const L: usize, const TOP2: bool>(
-    buf: &[f32],
-    layer: &PerInputLinear<'_>,
-    active: &[(i32, Source)],
+    inputs: &RowInputs<'_>,
     c: usize,
-    o: &mut [f32],
-    a: &mut [i32],
-    second: &mut [f32],
+    out: &mut RowOutputs<'_>,
 ) {
+    let (buf, layer, active) = (inputs.buf, inputs.layer, inputs.active);
     let mut mo = [f32::NEG_INFINITY; L];
     let mut ma = [active[0].0; L];
     let mut ms = [f32::NEG_INFINITY; L];
@@ -184,31 +195,35 @@ fn pool_chunk<const L: usize, const TOP2: bool>(
             ma[l] = if gt { slot } else { ma[l] };
         }
     }
-    o[c..c + L].copy_from_slice(&mo);
-    a[c..c + L].copy_from_slice(&ma);
+    out.max[c..c + L].copy_from_slice(&mo);
+    out.arg[c..c + L].copy_from_slice(&ma);
     if TOP2 {
-        second[c..c + L].copy_from_slice(&ms);
+        out.second[c..c + L].copy_from_slice(&ms);
     }
 }
 
-/// [`pool_chunk`] over all `f` features: chunks of [`LANES`], then the tail one by one.
+/// [`pool_chunk`] over all `f` features. With `AVX2` (set only where the CPU has it) the full
+/// registers go through [`simd::pool_vectors`]; the rest in chunks of [`LANES`], then one by one.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn pool_row<const TOP2: bool>(
-    buf: &[f32],
-    layer: &PerInputLinear<'_>,
-    active: &[(i32, Source)],
+fn pool_row<const AVX2: bool, const TOP2: bool>(
+    inputs: &RowInputs<'_>,
     f: usize,
-    o: &mut [f32],
-    a: &mut [i32],
-    second: &mut [f32],
+    out: &mut RowOutputs<'_>,
 ) {
-    let narrow = f / LANES * LANES;
-    for c in (0..narrow).step_by(LANES) {
-        pool_chunk::<LANES, TOP2>(buf, layer, active, c, o, a, second);
+    #[cfg(target_arch = "x86_64")]
+    let done = match AVX2 {
+        // SAFETY: AVX2 is only set by `Pool::run_avx2`, which runs where the CPU has AVX2.
+        true => unsafe { simd::pool_vectors::<TOP2>(inputs, f, out) },
+        false => 0,
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    let narrow = done + (f - done) / LANES * LANES;
+    for c in (done..narrow).step_by(LANES) {
+        pool_chunk::<LANES, TOP2>(inputs, c, out);
     }
     for c in narrow..f {
-        pool_chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
+        pool_chunk::<1, TOP2>(inputs, c, out);
     }
 }
 
@@ -245,7 +260,7 @@ impl Pool<'_> {
     }
 
     /// The pooling loop; `AVX2` (only set from [`Pool::run_avx2`]) selects the explicit
-    /// AVX2 pooling of [`simd::pool_row`].
+    /// AVX2 pooling of [`simd::pool_vectors`].
     #[inline(always)]
     fn run_inner<const AVX2: bool>(
         &self,
@@ -301,20 +316,22 @@ impl Pool<'_> {
             }
             // Validated by the caller: every row allows a slot.
             let rows = sample * f..(sample + 1) * f;
-            let (o, a) = (&mut out_j[rows.clone()], &mut arg_j[rows.clone()]);
-            match (AVX2, second_j.as_deref_mut()) {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: AVX2 is only set by `run_avx2`, which runs where the CPU has AVX2.
-                (true, Some(sec)) => unsafe {
-                    simd::pool_row::<true>(&buf, l, &active, f, o, a, &mut sec[rows])
-                },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: as above.
-                (true, None) => unsafe {
-                    simd::pool_row::<false>(&buf, l, &active, f, o, a, &mut [])
-                },
-                (_, Some(sec)) => pool_row::<true>(&buf, l, &active, f, o, a, &mut sec[rows]),
-                (_, None) => pool_row::<false>(&buf, l, &active, f, o, a, &mut []),
+            let inputs = RowInputs {
+                buf: &buf,
+                layer: l,
+                active: &active,
+            };
+            let mut out = RowOutputs {
+                max: &mut out_j[rows.clone()],
+                arg: &mut arg_j[rows.clone()],
+                second: &mut [],
+            };
+            match second_j.as_deref_mut() {
+                Some(sec) => {
+                    out.second = &mut sec[rows];
+                    pool_row::<AVX2, true>(&inputs, f, &mut out)
+                }
+                None => pool_row::<AVX2, false>(&inputs, f, &mut out),
             }
         }
     }
@@ -324,26 +341,23 @@ impl Pool<'_> {
 /// registers (the portable loop's arrays end up in memory), four registers at a time.
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{LANES, PerInputLinear, Source, pool_chunk};
+    use super::{LANES, RowInputs, RowOutputs, Source};
     use std::arch::x86_64::*;
 
     /// Registers pooled together, so consecutive slots' compare-and-select chains overlap.
     const GROUP: usize = 4;
 
-    /// `G` registers of features `c .. c + 8 G`: the same result as [`pool_chunk`] (strict `>`,
-    /// so ties keep the earlier slot and NaN never wins; `b + v * w` as a multiply then an add).
+    /// `G` registers of features `c .. c + 8 G`: the same result as [`super::pool_chunk`]
+    /// (strict `>`, so ties keep the earlier slot and NaN never wins; `b + v * w` as a multiply
+    /// then an add).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn chunk<const G: usize, const TOP2: bool>(
-        buf: &[f32],
-        layer: &PerInputLinear<'_>,
-        active: &[(i32, Source)],
+        inputs: &RowInputs<'_>,
         c: usize,
-        o: &mut [f32],
-        a: &mut [i32],
-        second: &mut [f32],
+        out: &mut RowOutputs<'_>,
     ) {
+        let (buf, layer, active) = (inputs.buf, inputs.layer, inputs.active);
         // SAFETY: the caller runs on a CPU with AVX2 and FMA; every load and store
         // goes through a bounds-checked slice of the needed width.
         unsafe {
@@ -387,14 +401,14 @@ mod simd {
                     ma[g] = _mm256_blendv_ps(ma[g], slot_v, gt);
                 }
             }
-            let (o, a) = (&mut o[c..c + width], &mut a[c..c + width]);
+            let (o, a) = (&mut out.max[c..c + width], &mut out.arg[c..c + width]);
             for g in 0..G {
                 _mm256_storeu_ps(o.as_mut_ptr().add(g * LANES), mo[g]);
                 let arg = _mm256_castps_si256(ma[g]);
                 _mm256_storeu_si256(a.as_mut_ptr().add(g * LANES).cast(), arg);
             }
             if TOP2 {
-                let second = &mut second[c..c + width];
+                let second = &mut out.second[c..c + width];
                 for (g, msg) in ms.iter().enumerate() {
                     _mm256_storeu_ps(second.as_mut_ptr().add(g * LANES), *msg);
                 }
@@ -402,34 +416,26 @@ mod simd {
         }
     }
 
-    /// [`super::pool_row`] in AVX2: groups of four registers, single registers, then the tail
-    /// through the portable [`pool_chunk`].
+    /// The full registers of a row: groups of four, then single ones. Returns how many
+    /// features it pooled (`f` rounded down to [`LANES`]); [`super::pool_row`] does the tail.
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn pool_row<const TOP2: bool>(
-        buf: &[f32],
-        layer: &PerInputLinear<'_>,
-        active: &[(i32, Source)],
+    pub(super) unsafe fn pool_vectors<const TOP2: bool>(
+        inputs: &RowInputs<'_>,
         f: usize,
-        o: &mut [f32],
-        a: &mut [i32],
-        second: &mut [f32],
-    ) {
-        // SAFETY: the caller runs on a CPU with AVX2 and FMA; every load and store
-        // goes through a bounds-checked slice of the needed width.
+        out: &mut RowOutputs<'_>,
+    ) -> usize {
+        let grouped = f / (GROUP * LANES) * (GROUP * LANES);
+        let vectors = f / LANES * LANES;
+        // SAFETY: this function's own target features, which its caller guarantees.
         unsafe {
-            let grouped = f / (GROUP * LANES) * (GROUP * LANES);
-            let vectors = f / LANES * LANES;
             for c in (0..grouped).step_by(GROUP * LANES) {
-                chunk::<GROUP, TOP2>(buf, layer, active, c, o, a, second);
+                chunk::<GROUP, TOP2>(inputs, c, out);
             }
             for c in (grouped..vectors).step_by(LANES) {
-                chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
-            }
-            for c in vectors..f {
-                pool_chunk::<1, TOP2>(buf, layer, active, c, o, a, second);
+                chunk::<1, TOP2>(inputs, c, out);
             }
         }
+        vectors
     }
 }
 
