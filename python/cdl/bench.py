@@ -99,6 +99,71 @@ def _bench_env(args: argparse.Namespace) -> None:
     ENV_BENCHES[args.rest[0]](args)
 
 
+def _bench_kernel(args: argparse.Namespace) -> None:
+    """The fused per-input-linear + masked-max kernel at the ``--fast`` training size (chemical
+    collider10: 128 samples x 3 variants, 30 outputs, 31 inputs, d_f 64), against the tensor
+    formulation (a matmul per input and a running ``torch.maximum``) in the same process."""
+    import torch
+
+    from cdl import _core
+
+    rng = np.random.default_rng(0)
+    n, j, f = args.steps or 384, 30, 64
+    widths = [5, 1, 1] * 10 + [50]  # colour one-hot, x, y per object; the 50-way action
+    starts = np.cumsum([0, *widths]).astype(np.int64)
+    k, s = int(starts[-1]), len(widths)
+    x = np.zeros((n, k), np.float32)
+    for slot, width in enumerate(widths):
+        cols = starts[slot] + (rng.integers(width, size=n) if width > 1 else np.zeros(n, int))
+        x[np.arange(n), cols] = 1.0 if width > 1 else rng.standard_normal(n)
+    w = rng.standard_normal((j, k, f)).astype(np.float32)
+    b = rng.standard_normal((j, s, f)).astype(np.float32)
+    mask = rng.random((n, j, s)) < 0.97
+    mask[:, :, 0] = True
+    _, arg = _core.max_features_forward(x, w, b, starts, mask)
+    grad = rng.standard_normal((j, n, f)).astype(np.float32)
+    wanted = np.array([width != 50 for width in widths])
+
+    xt, wt, bt = torch.from_numpy(x), torch.from_numpy(w), torch.from_numpy(b)
+    keep = torch.from_numpy(mask).permute(1, 0, 2)  # [J, N, S]
+
+    def tensor_forward() -> None:
+        out = torch.full((j, n, f), float("-inf"))
+        for slot in range(s):
+            lo, hi = int(starts[slot]), int(starts[slot + 1])
+            feat = torch.matmul(xt[:, lo:hi], wt[:, lo:hi]) + bt[:, slot : slot + 1]
+            feat = feat.masked_fill(~keep[:, :, slot : slot + 1], float("-inf"))
+            out = torch.maximum(out, feat)
+
+    rows = [
+        ("tensor formulation, forward", best_time(tensor_forward)),
+        ("fused forward", best_time(lambda: _core.max_features_forward(x, w, b, starts, mask))),
+        (
+            "fused top-2 forward (CMI)",
+            best_time(lambda: _core.max_features_top2(x, w, b, starts, mask)),
+        ),
+        (
+            "fused backward, input gradient",
+            best_time(lambda: _core.max_features_backward(x, w, starts, arg, grad, wanted)),
+        ),
+        (
+            "fused backward, weights only",
+            best_time(
+                lambda: _core.max_features_backward(
+                    x, w, starts, arg, grad, np.zeros(s, dtype=bool)
+                )
+            ),
+        ),
+    ]
+    base = rows[0][1]
+    print(
+        f"fused kernel, N = {n}, J = {j}, S = {s}, F = {f}; torch threads {torch.get_num_threads()}"
+    )
+    print(f"{'pass':<34} {'ms':>8} {'vs tensor forward':>18}")
+    for name, t in rows:
+        print(f"{name:<34} {1e3 * t:>8.3f} {base / t:>17.1f}x")
+
+
 def _bench_train(args: argparse.Namespace) -> None:
     import os
 
@@ -119,7 +184,12 @@ def _bench_train(args: argparse.Namespace) -> None:
     print(f"release baseline: {RELEASE_UPDATES_PER_S} updates/s (batch 64, [64, 64] extractors)")
 
 
-TARGETS: dict[str, Target] = {"graph": _bench_graph, "env": _bench_env, "train": _bench_train}
+TARGETS: dict[str, Target] = {
+    "graph": _bench_graph,
+    "env": _bench_env,
+    "kernel": _bench_kernel,
+    "train": _bench_train,
+}
 
 
 def _bench_methods(args: argparse.Namespace) -> None:
@@ -135,7 +205,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", choices=sorted(TARGETS), help="what to benchmark")
     p.add_argument("rest", nargs="*", help="target-specific positional arguments")
     p.add_argument("--density", type=float, default=0.05, help="edge density (graph)")
-    p.add_argument("--steps", type=int, help="env steps per timed round (env benches)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        help="env steps per timed round (env benches); rows (kernel); updates (train)",
+    )
     p.add_argument("--transitions", type=int, help="transitions to collect (env manipulation)")
 
 
