@@ -204,3 +204,15 @@ def test_cli_train_prints_graph_partition_and_f1(tmp_path: Path, capsys) -> None
         cli_main(argv)
     assert cli_main(["train", "--resume", str(out), "--steps", "16", "--no-progress"]) == 0
     assert json.loads((out / "result.json").read_text())["steps"] == 16
+
+
+def test_keep_freed_memory_takes_effect_once_on_glibc() -> None:
+    import platform
+    import sys
+
+    from cdl import _alloc
+
+    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+    # mallopt accepts both values (it rejects an mmap threshold above glibc's maximum).
+    assert _alloc.keep_freed_memory() is glibc
+    assert _alloc.keep_freed_memory() is glibc

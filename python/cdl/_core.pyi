@@ -143,6 +143,15 @@ def max_features_top2(
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.float32]]:
     """``max_features_forward`` plus the second largest feature ``[J, N, F]``."""
 
+def max_features_dropped(
+    x: npt.NDArray[np.float32],
+    w: npt.NDArray[np.float32],
+    b: npt.NDArray[np.float32],
+    slot_start: npt.NDArray[np.int64],
+) -> npt.NDArray[np.float32]:
+    """Pooled features ``[J, S + 1, N, F]``: block 0 pools every slot, block ``1 + s`` every
+    slot but ``s`` (the inputs of CMI estimation, from one top-2 pass)."""
+
 def max_features_backward(
     x: npt.NDArray[np.float32],
     w: npt.NDArray[np.float32],

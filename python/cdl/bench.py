@@ -163,6 +163,26 @@ def _bench_kernel(args: argparse.Namespace) -> None:
     for name, t in rows:
         print(f"{name:<34} {1e3 * t:>8.3f} {base / t:>17.1f}x")
 
+    # CMI's input: all S + 1 pooled variants of one held-out batch (128, the --fast size).
+    m = 128
+    xm, full = x[:m], np.ones((m, j, s), dtype=bool)
+
+    def top2_then_torch() -> None:
+        top_n, arg_n, second_n = _core.max_features_top2(xm, w, b, starts, full)
+        top, second = (torch.from_numpy(t).transpose(1, 2)[None] for t in (top_n, second_n))
+        arg_t = torch.from_numpy(arg_n).transpose(1, 2)[None]
+        ids = torch.arange(s).view(s, 1, 1, 1)
+        rest = torch.where(arg_t == ids, second, top).permute(1, 2, 0, 3).reshape(j, f, -1)
+        torch.cat([top[0], rest], dim=2)
+
+    cmi_rows = [
+        ("top-2 kernel, then torch where/cat", best_time(top2_then_torch)),
+        ("fused dropped variants", best_time(lambda: _core.max_features_dropped(xm, w, b, starts))),
+    ]
+    print(f"\nCMI input, all {s + 1} variants of N = {m} samples")
+    for name, t in cmi_rows:
+        print(f"{name:<34} {1e3 * t:>8.3f} {cmi_rows[0][1] / t:>17.1f}x")
+
 
 def _bench_train(args: argparse.Namespace) -> None:
     import os

@@ -48,6 +48,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cdl._alloc import keep_freed_memory
 from cdl.data import (
     DEFAULT_POLICY,
     DEFAULT_TRANSITIONS,
@@ -338,6 +339,7 @@ def train(
     # 1. Seeding: the one place.
     torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
+    keep_freed_memory()
 
     # 2. Environment and data.
     env = _build_env(config, run_dir)
@@ -666,6 +668,8 @@ def _updates_per_second(
     held_s: SegmentSampler,
     batch: int,
     count: int,
+    eval_every: int = 10,
+    eval_batch: int = 32,
 ) -> tuple[float, float]:
     """Updates per wall-clock second and per CPU-second (all threads of the process)."""
 
@@ -675,8 +679,8 @@ def _updates_per_second(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step % 10 == 0:
-            model.on_eval(*held_s.sample_transitions(32), step)
+        if step % eval_every == 0:
+            model.on_eval(*held_s.sample_transitions(eval_batch), step)
 
     for step in range(5):
         update(step)
@@ -690,19 +694,31 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
     """Training updates per second of CDL on chemical collider (``cdl bench train``).
 
     Each timed update is one segment batch, one Adam step and, every 10th update, the CMI
-    evaluation on 32 held-out transitions, as in training. Returns one row per setting.
+    evaluation on 32 held-out transitions, as in training (every 5th on 128 for ``--fast``).
+    Returns one row per setting. The first row runs the paper's setting with glibc's default
+    allocator settings, before :func:`cdl._alloc.keep_freed_memory` is applied for the rest
+    (as training applies it), where this process has not applied it already.
     """
+    from cdl import _alloc
+
     torch.set_num_threads(1)
     env = make_env("chemical", 16, 0, num_objects=num_objects, graph="collider")
     data = collect(env, 5000, seed=0)
     train_data, heldout = data.split(0.1)
-    settings = [
-        ("paper: linear extractors, d_f 64, q [64, 32]", {}, 32, 3),
-        ("paper sizes, release batch 64, H 2", {}, 64, 2),
-        ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2),
+    paper = "paper: linear extractors, d_f 64, q [64, 32]"
+    # (name, model overrides, batch, H, CMI every, CMI batch)
+    settings: list[tuple[str, dict[str, Any], int, int, int, int]] = [
+        (paper, {}, 32, 3, 10, 32),
+        ("paper sizes, release batch 64, H 2", {}, 64, 2, 10, 32),
+        ("paper sizes, --fast (CMI on 128 every 5)", {}, 128, 3, 5, 128),
+        ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
     ]
+    if _alloc._applied is None:
+        settings.insert(0, (paper + ", default malloc", {}, 32, 3, 10, 32))
     rows = []
-    for name, overrides, batch, horizon in settings:
+    for name, overrides, batch, horizon, eval_every, eval_batch in settings:
+        if not name.endswith("default malloc"):
+            _alloc.keep_freed_memory()
         torch.manual_seed(0)
         config = dataclasses.replace(
             METHODS["cdl"].Config.for_env("chemical", "collider"), **overrides
@@ -713,7 +729,9 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         held_s = SegmentSampler(heldout, 1, seed=2)
 
         count = updates if not overrides else max(20, updates // 10)
-        per_s, per_cpu_s = _updates_per_second(model, opt, train_s, held_s, batch, count)
+        per_s, per_cpu_s = _updates_per_second(
+            model, opt, train_s, held_s, batch, count, eval_every, eval_batch
+        )
         rows.append(
             {
                 "setting": name,

@@ -578,6 +578,39 @@ impl PerInputLinear<'_> {
         Ok((out, arg, second))
     }
 
+    /// The pooled features with nothing dropped and with each slot dropped in turn, as one
+    /// `[J, S + 1, N, F]` array: block 0 pools every slot, block `1 + s` every slot but `s`.
+    /// One [`forward_top2`](Self::forward_top2) pass gives them all: without slot `s` the max
+    /// is the second largest feature where `s` holds the max, the max elsewhere. This is the
+    /// input of CMI estimation, written here in the layout the predictor reads. Needs at least
+    /// two slots.
+    pub fn forward_dropped(&self, x: &[f32], n: usize) -> Result<Vec<f32>, NnError> {
+        self.validate()?;
+        let (s, j, f) = (self.slots(), self.outputs, self.features);
+        let mask = vec![true; n * j * s];
+        let (top, arg, second) = self.forward_top2(x, n, &mask)?;
+        let block = n * f;
+        let mut out = vec![0.0f32; j * (s + 1) * block];
+        if block == 0 {
+            return Ok(out);
+        }
+        out.par_chunks_mut((s + 1) * block)
+            .zip(top.par_chunks(block))
+            .zip(arg.par_chunks(block).zip(second.par_chunks(block)))
+            .for_each(|((out_j, top_j), (arg_j, second_j))| {
+                let (full, rest) = out_j.split_at_mut(block);
+                full.copy_from_slice(top_j);
+                for (slot, dst) in rest.chunks_exact_mut(block).enumerate() {
+                    let slot = slot as i32;
+                    for (((d, &t), &a), &sec) in dst.iter_mut().zip(top_j).zip(arg_j).zip(second_j)
+                    {
+                        *d = if a == slot { sec } else { t };
+                    }
+                }
+            });
+        Ok(out)
+    }
+
     /// Gradients of `sum(grad * forward(x, mask).0)` given the forward arg-max `arg`.
     ///
     /// `x` is `[N, K]`, `arg` and `grad` are `[J, N, F]`; `input_grad[s]` says whether the

@@ -252,6 +252,39 @@ fn top2_gives_the_max_without_the_argmax_slot() {
 }
 
 #[test]
+fn dropped_blocks_are_the_forward_pass_without_each_slot() {
+    let widths = [3, 1, 1, 4, 2, 1];
+    let (n, j, f, s) = (7, 3, 11, widths.len());
+    let mut c = case(21, n, j, f, &widths);
+    c.mask.iter_mut().for_each(|m| *m = true);
+    let out = layer(&c).forward_dropped(&c.x, c.n).unwrap();
+    assert_eq!(out.len(), j * (s + 1) * n * f);
+    let block = |jj: usize, b: usize| &out[(jj * (s + 1) + b) * n * f..][..n * f];
+    for variant in 0..=s {
+        let mut dropped = case(21, n, j, f, &widths);
+        dropped.mask.iter_mut().enumerate().for_each(|(i, m)| {
+            *m = variant == 0 || i % s != variant - 1;
+        });
+        let reference = naive(&dropped);
+        for jj in 0..j {
+            let expect = &reference[jj * n * f..][..n * f];
+            for (t, (&o, &e)) in block(jj, variant).iter().zip(expect).enumerate() {
+                assert!(
+                    (o - e).abs() < 1e-5,
+                    "output {jj}, variant {variant}, entry {t}: {o} vs {e}"
+                );
+            }
+        }
+    }
+    // One slot cannot be dropped and leave an input to pool.
+    let one = case(22, 2, 1, 4, &[3]);
+    assert!(matches!(
+        layer(&one).forward_dropped(&one.x, one.n),
+        Err(NnError::NoActiveInput { .. })
+    ));
+}
+
+#[test]
 fn register_chunks_and_tails_match_the_reference() {
     // 8-lane chunks plus a tail of 5; the argmax of ties keeps the first allowed slot.
     for f in [8, 21] {

@@ -1,10 +1,10 @@
 //! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
 
 use cdl_nn::PerInputLinear;
-use numpy::ndarray::{Array2, Array3};
+use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
-    IntoPyArray, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
-    PyUntypedArrayMethods,
+    IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadonlyArray3, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -118,6 +118,29 @@ fn max_features_top2<'py>(
     ))
 }
 
+/// The pooled features `[J, S + 1, N, F]` with nothing dropped (block 0) and with each slot
+/// `s` dropped in turn (block `1 + s`), every slot allowed otherwise: CMI's inputs in one pass.
+#[pyfunction]
+fn max_features_dropped<'py>(
+    py: Python<'py>,
+    x: PyReadonlyArray2<'py, f32>,
+    w: PyReadonlyArray3<'py, f32>,
+    b: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+) -> PyResult<Bound<'py, PyArray4<f32>>> {
+    let starts = slot_starts(&slot_start)?;
+    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
+    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
+    let s = starts.len().saturating_sub(1);
+    let xs = slice("x", &x)?;
+    let out = py
+        .detach(|| layer.forward_dropped(xs, n))
+        .map_err(CoreError::from)?;
+    Ok(Array4::from_shape_vec((j, s + 1, n, f), out)
+        .expect("the kernel returns J * (S + 1) * N * F values")
+        .into_pyarray(py))
+}
+
 type Backward<'py> = (
     Bound<'py, PyArray3<f32>>,
     Bound<'py, PyArray3<f32>>,
@@ -164,6 +187,7 @@ fn max_features_backward<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;
+    m.add_function(wrap_pyfunction!(max_features_dropped, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_backward, m)?)?;
     Ok(())
 }

@@ -256,16 +256,15 @@ class PerInputFeatures(nn.Module):
                 from cdl import _core
 
                 x, w, b, slot_start = self._kernel_inputs(groups)
-                mask = np.ones((x.shape[0], self.num_outputs, b.shape[1]), dtype=np.bool_)
-                top_n, arg_n, second_n = _core.max_features_top2(
-                    x.numpy(), w.detach().numpy(), b.detach().numpy(), slot_start.numpy(), mask
-                )
-                # [J, N, F] -> [1, J, F, N]
-                top, second = (torch.from_numpy(t).transpose(1, 2)[None] for t in (top_n, second_n))
-                arg = torch.from_numpy(arg_n).transpose(1, 2)[None]
-            else:
-                values, index = self(groups).topk(2, dim=0)  # [2, J, F, N]
-                top, second, arg = values[0:1], values[1:2], index[0:1]
+                blocks = torch.from_numpy(
+                    _core.max_features_dropped(
+                        x.numpy(), w.detach().numpy(), b.detach().numpy(), slot_start.numpy()
+                    )
+                )  # [J, S + 1, N, F], viewed as [J, F, (S + 1) * N]
+                j, variants, n, f = blocks.shape
+                return blocks.view(j, variants * n, f).transpose(1, 2)
+            values, index = self(groups).topk(2, dim=0)  # [2, J, F, N]
+            top, second, arg = values[0:1], values[1:2], index[0:1]
             slots = sum(g.shape[0] for g in groups)
             slot_ids = torch.arange(slots, device=top.device).view(slots, 1, 1, 1)
             dropped = torch.where(arg == slot_ids, second, top)  # [S, J, F, N]
@@ -453,9 +452,11 @@ class PerVariableMLP(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         last = len(self.weights) - 1
         for n, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, w, x)
+            # bmm + in-place bias and ReLU: the same values as baddbmm(b, w, x) without
+            # broadcasting b into a fresh output first (a third of the time at CMI's widths).
+            x = torch.bmm(w, x).add_(b)
             if n < last:
-                x = torch.relu(x)
+                x = torch.relu_(x)
         return x
 
 
