@@ -206,13 +206,36 @@ def test_cli_train_prints_graph_partition_and_f1(tmp_path: Path, capsys) -> None
     assert json.loads((out / "result.json").read_text())["steps"] == 16
 
 
-def test_keep_freed_memory_takes_effect_once_on_glibc() -> None:
+def test_keep_freed_memory_serves_large_tensors_from_the_kept_heap() -> None:
+    import ctypes
     import platform
     import sys
 
     from cdl import _alloc
 
-    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
-    # mallopt accepts both values (it rejects an mmap threshold above glibc's maximum).
-    assert _alloc.keep_freed_memory() is glibc
-    assert _alloc.keep_freed_memory() is glibc
+    if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):
+        assert _alloc.keep_freed_memory() is False
+        return
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [
+            (name, ctypes.c_size_t)
+            for name in (
+                "arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost",
+            )
+        ]  # fmt: skip
+
+    libc = ctypes.CDLL(None)
+    libc.mallinfo2.restype = MallInfo2
+    assert _alloc.keep_freed_memory() is True
+    assert _alloc.keep_freed_memory() is True  # once per process, same answer
+    size = 30 * 2**20  # a CMI feature block at the --fast sizes is ~31 MiB
+    mapped = libc.mallinfo2().hblkhd
+    block = torch.empty(size // 4)
+    block.fill_(1.0)
+    # Served from the heap, not from a fresh mapping ...
+    assert libc.mallinfo2().hblkhd - mapped < size
+    del block
+    # ... and kept there once freed, for the next update to reuse.
+    assert libc.mallinfo2().fordblks >= size

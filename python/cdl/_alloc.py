@@ -4,9 +4,10 @@ One CDL update allocates and frees tensors of up to ~30 MiB many times (the feat
 every prediction step and of the CMI evaluation). glibc's malloc serves blocks that large with a
 fresh ``mmap`` and returns them with ``munmap`` on free, so every use of such a tensor first
 page-faults and zero-fills thousands of pages. :func:`keep_freed_memory` raises the mmap
-threshold to glibc's maximum (32 MiB on 64-bit) and stops the heap from being trimmed, so freed
-blocks are reused: 13 - 15% more updates per second at the ``--fast`` sizes on this project's
-machine (BENCHMARKS.md). Results are unchanged: only where memory comes from changes.
+threshold to 32 MiB (the largest value glibc's own adaptive threshold reaches on 64-bit) and
+stops the heap from being trimmed, so freed blocks are reused: 13 - 15% more updates per second
+at the ``--fast`` sizes on this project's machine (BENCHMARKS.md). Results are unchanged: only
+where memory comes from changes.
 """
 
 from __future__ import annotations
