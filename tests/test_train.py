@@ -11,6 +11,7 @@ import torch
 
 from cdl.cli import main as cli_main
 from cdl.data import SegmentSampler, TransitionDataset, collect, make_env
+from cdl.eval.metrics import score_metrics
 from cdl.models import CDL, DynamicsModel
 from cdl.train import FAST_SETTINGS, TrainConfig, load_run, train, train_dynamics
 
@@ -95,9 +96,20 @@ def test_collider4_graph_is_recovered_exactly(tmp_path: Path) -> None:
     np.testing.assert_array_equal(model.causal_graph(), truth)
     result = json.loads((tmp_path / "run" / "result.json").read_text())
     assert result["metrics"]["f1"] == 1.0 and result["metrics"]["accuracy"] == 1.0
+    # The paper's evaluation (best-F1 threshold) of the same scores, also in the run's metrics.
+    expect = score_metrics(np.array(result["scores"]), truth, result["threshold"])
+    for key in ("roc_auc", "best_threshold", "best_accuracy", "best_f1"):
+        assert result["metrics"][key] == pytest.approx(expect[key])
+    assert result["metrics"]["best_accuracy"] == 1.0 and result["metrics"]["roc_auc"] == 1.0
     assert result["partition"] == result["true_partition"]
     assert (tmp_path / "run" / "graph.png").stat().st_size > 0
-    assert any((tmp_path / "run" / "tb").iterdir())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "run" / "tb"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/f1", "train/best_accuracy", "train/best_f1", "train/roc_auc"} <= tags
+    assert events.Scalars("train/best_accuracy")[-1].value == 1.0
 
 
 def small_config(out: Path, steps: int, **kwargs: object) -> TrainConfig:

@@ -232,13 +232,22 @@ def _build_env(config: TrainConfig, run_dir: Path | None) -> Any:
 
 
 def _graph_metrics(model: DynamicsModel, truth: npt.NDArray[np.bool_] | None) -> dict[str, float]:
-    from cdl.eval.metrics import graph_metrics
+    """The current graph's accuracy, precision, recall and F1 at the model's threshold and, from
+    its scores, ROC AUC and the accuracy and F1 at the best-F1 threshold: the paper's evaluation
+    (App. D.2.1), which searches the threshold after training."""
+    from cdl.eval.metrics import graph_metrics, score_metrics
 
     graph = model.causal_graph()
     if graph is None or truth is None or graph.shape != truth.shape:
         return {}
     m = graph_metrics(graph, truth)
-    return {k: float(m[k]) for k in ("accuracy", "precision", "recall", "f1")}
+    out = {k: float(m[k]) for k in ("accuracy", "precision", "recall", "f1")}
+    scores = model.graph_scores()
+    if scores is not None:
+        sm = score_metrics(scores, truth, model.threshold)
+        keys = ("roc_auc", "best_threshold", "best_accuracy", "best_f1")
+        out.update({k: float(sm[k]) for k in keys})
+    return out
 
 
 def _checkpoint_dir(run_dir: Path) -> Path | None:
@@ -647,6 +656,12 @@ def main(args: Any) -> int:
             f"vs ground truth: accuracy {m['accuracy']:.4f}, precision {m['precision']:.3f}, "
             f"recall {m['recall']:.3f}, F1 {m['f1']:.3f} ({exact}; diagonal excluded)"
         )
+        if "best_accuracy" in m:
+            print(
+                f"  at the best-F1 threshold {m['best_threshold']:.4g} (the paper's evaluation, "
+                f"App. D.2.1): accuracy {m['best_accuracy']:.4f}, F1 {m['best_f1']:.3f}; "
+                f"ROC AUC {m['roc_auc']:.3f}"
+            )
     if config.out:
         print(
             f"results: {config.out}/result.json, {config.out}/graph.png, TensorBoard logs in "
