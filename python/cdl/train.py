@@ -728,11 +728,12 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         ("paper sizes, --fast (CMI on 128 every 5)", {}, 128, 3, 5, 128),
         ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
     ]
+    untuned = "paper sizes, glibc's default malloc"
     if _alloc._applied is None:
-        settings.insert(0, (paper + ", default malloc", {}, 32, 3, 10, 32))
+        settings.insert(0, (untuned, {}, 32, 3, 10, 32))
     rows = []
     for name, overrides, batch, horizon, eval_every, eval_batch in settings:
-        if not name.endswith("default malloc"):
+        if name != untuned:
             _alloc.keep_freed_memory()
         torch.manual_seed(0)
         config = dataclasses.replace(
