@@ -16,7 +16,7 @@ import ctypes
 import platform
 import sys
 
-__all__ = ["keep_freed_memory"]
+__all__ = ["keep_freed_memory", "keep_freed_memory_called"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -47,3 +47,9 @@ def keep_freed_memory() -> bool:
             ok &= mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
             _applied = bool(ok)
     return _applied
+
+
+def keep_freed_memory_called() -> bool:
+    """Whether :func:`keep_freed_memory` has run in this process (benchmarks use it to time the
+    default allocator first)."""
+    return _applied is not None

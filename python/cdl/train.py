@@ -231,22 +231,40 @@ def _build_env(config: TrainConfig, run_dir: Path | None) -> Any:
     return make_env(config.env, config.collect_envs, config.seed, **config.env_arguments())
 
 
-def _graph_metrics(model: DynamicsModel, truth: npt.NDArray[np.bool_] | None) -> dict[str, float]:
+def _score_metrics(
+    model: DynamicsModel, truth: npt.NDArray[np.bool_] | None
+) -> dict[str, float] | None:
+    """:func:`cdl.eval.metrics.score_metrics` of the model's scores, where it has scores and the
+    env a ground truth."""
+    from cdl.eval.metrics import score_metrics
+
+    scores = model.graph_scores()
+    if scores is None or truth is None or scores.shape != truth.shape:
+        return None
+    return {k: float(v) for k, v in score_metrics(scores, truth, model.threshold).items()}
+
+
+def _graph_metrics(
+    model: DynamicsModel,
+    truth: npt.NDArray[np.bool_] | None,
+    scored: dict[str, float] | None = None,
+) -> dict[str, float]:
     """The current graph's accuracy, precision, recall and F1 at the model's threshold and, from
-    its scores, ROC AUC and the accuracy and F1 at the best-F1 threshold: the paper's evaluation
-    (App. D.2.1), which searches the threshold after training."""
-    from cdl.eval.metrics import graph_metrics, score_metrics
+    its scores (``scored``: :func:`_score_metrics`, computed here if not given), ROC AUC and the
+    accuracy and F1 at the best-F1 threshold: the paper's evaluation (App. D.2.1), which
+    searches the threshold after training."""
+    from cdl.eval.metrics import graph_metrics
 
     graph = model.causal_graph()
     if graph is None or truth is None or graph.shape != truth.shape:
         return {}
     m = graph_metrics(graph, truth)
     out = {k: float(m[k]) for k in ("accuracy", "precision", "recall", "f1")}
-    scores = model.graph_scores()
-    if scores is not None:
-        sm = score_metrics(scores, truth, model.threshold)
+    if scored is None:
+        scored = _score_metrics(model, truth)
+    if scored is not None:
         keys = ("roc_auc", "best_threshold", "best_accuracy", "best_f1")
-        out.update({k: float(sm[k]) for k in keys})
+        out.update({k: scored[k] for k in keys})
     return out
 
 
@@ -537,12 +555,10 @@ def _summary(
         summary["abstraction"] = cgraph.abstraction(learned).kept.tolist()
     if truth is not None:
         summary["true_partition"] = cgraph.partition(truth).to_dict()
-    summary["metrics"] = _graph_metrics(model, truth)
-    if scores is not None and truth is not None:
-        from cdl.eval.metrics import score_metrics
-
-        sm = score_metrics(scores, truth, model.threshold)
-        summary["score_metrics"] = {k: float(v) for k, v in sm.items()}
+    scored = _score_metrics(model, truth)
+    summary["metrics"] = _graph_metrics(model, truth, scored)
+    if scored is not None:
+        summary["score_metrics"] = scored
     return summary
 
 
@@ -729,7 +745,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
     ]
     untuned = "paper sizes, glibc's default malloc"
-    if _alloc._applied is None:
+    if not _alloc.keep_freed_memory_called():
         settings.insert(0, (untuned, {}, 32, 3, 10, 32))
     rows = []
     for name, overrides, batch, horizon, eval_every, eval_batch in settings:

@@ -585,7 +585,7 @@ impl PerInputLinear<'_> {
     /// input of CMI estimation, written here in the layout the predictor reads. Needs at least
     /// two slots.
     pub fn forward_dropped(&self, x: &[f32], n: usize) -> Result<Vec<f32>, NnError> {
-        self.validate()?;
+        // `forward_top2` validates the layer and `x` before anything reads them.
         let (s, j, f) = (self.slots(), self.outputs, self.features);
         let mask = vec![true; n * j * s];
         let (top, arg, second) = self.forward_top2(x, n, &mask)?;

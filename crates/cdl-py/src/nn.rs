@@ -1,6 +1,6 @@
 //! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
 
-use cdl_nn::PerInputLinear;
+use cdl_nn::{NnError, PerInputLinear};
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
@@ -61,6 +61,40 @@ fn array3<T: numpy::Element>(
         .into_pyarray(py)
 }
 
+/// Shape `(J, N, F)` and slot count `S` of a forward kernel's call.
+struct Dims {
+    j: usize,
+    n: usize,
+    f: usize,
+    s: usize,
+}
+
+/// Runs a forward `kernel(layer, x, N)` of the layer `w [J, K, F]`, `b [J, S, F]` over the slot
+/// columns `slot_start` on `x [N, K]`, with the GIL released.
+fn run_forward<'py, R: Send>(
+    py: Python<'py>,
+    x: &PyReadonlyArray2<'py, f32>,
+    w: &PyReadonlyArray3<'py, f32>,
+    b: &PyReadonlyArray3<'py, f32>,
+    slot_start: &PyReadonlyArray1<'py, i64>,
+    kernel: impl FnOnce(&PerInputLinear<'_>, &[f32], usize) -> Result<R, NnError> + Send,
+) -> PyResult<(R, Dims)> {
+    let starts = slot_starts(slot_start)?;
+    let layer = per_input_linear(w, slice("b", b)?, &starts)?;
+    let xs = slice("x", x)?;
+    let dims = Dims {
+        j: layer.outputs,
+        n: x.shape()[0],
+        f: layer.features,
+        s: starts.len().saturating_sub(1),
+    };
+    let n = dims.n;
+    let out = py
+        .detach(|| kernel(&layer, xs, n))
+        .map_err(CoreError::from)?;
+    Ok((out, dims))
+}
+
 type Forward<'py> = (Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<i32>>);
 
 /// Pooled features `[J, N, F]` and arg-max slots `[J, N, F]` of the per-input linear extractors
@@ -75,14 +109,10 @@ fn max_features_forward<'py>(
     slot_start: PyReadonlyArray1<'py, i64>,
     mask: PyReadonlyArray3<'py, bool>,
 ) -> PyResult<Forward<'py>> {
-    let starts = slot_starts(&slot_start)?;
-    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
-    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
-    let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
-    let (out, arg) = py
-        .detach(|| layer.forward(xs, n, ms))
-        .map_err(CoreError::from)?;
-    let shape = (j, n, f);
+    let ms = slice("mask", &mask)?;
+    let ((out, arg), d) =
+        run_forward(py, &x, &w, &b, &slot_start, |l, xs, n| l.forward(xs, n, ms))?;
+    let shape = (d.j, d.n, d.f);
     Ok((array3(py, shape, out), array3(py, shape, arg)))
 }
 
@@ -103,14 +133,11 @@ fn max_features_top2<'py>(
     slot_start: PyReadonlyArray1<'py, i64>,
     mask: PyReadonlyArray3<'py, bool>,
 ) -> PyResult<Top2<'py>> {
-    let starts = slot_starts(&slot_start)?;
-    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
-    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
-    let (xs, ms) = (slice("x", &x)?, slice("mask", &mask)?);
-    let (top, arg, second) = py
-        .detach(|| layer.forward_top2(xs, n, ms))
-        .map_err(CoreError::from)?;
-    let shape = (j, n, f);
+    let ms = slice("mask", &mask)?;
+    let ((top, arg, second), d) = run_forward(py, &x, &w, &b, &slot_start, |l, xs, n| {
+        l.forward_top2(xs, n, ms)
+    })?;
+    let shape = (d.j, d.n, d.f);
     Ok((
         array3(py, shape, top),
         array3(py, shape, arg),
@@ -128,15 +155,10 @@ fn max_features_dropped<'py>(
     b: PyReadonlyArray3<'py, f32>,
     slot_start: PyReadonlyArray1<'py, i64>,
 ) -> PyResult<Bound<'py, PyArray4<f32>>> {
-    let starts = slot_starts(&slot_start)?;
-    let layer = per_input_linear(&w, slice("b", &b)?, &starts)?;
-    let (n, j, f) = (x.shape()[0], layer.outputs, layer.features);
-    let s = starts.len().saturating_sub(1);
-    let xs = slice("x", &x)?;
-    let out = py
-        .detach(|| layer.forward_dropped(xs, n))
-        .map_err(CoreError::from)?;
-    Ok(Array4::from_shape_vec((j, s + 1, n, f), out)
+    let (out, d) = run_forward(py, &x, &w, &b, &slot_start, |l, xs, n| {
+        l.forward_dropped(xs, n)
+    })?;
+    Ok(Array4::from_shape_vec((d.j, d.s + 1, d.n, d.f), out)
         .expect("the kernel returns J * (S + 1) * N * F values")
         .into_pyarray(py))
 }
