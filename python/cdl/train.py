@@ -457,9 +457,8 @@ def train(
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         obs, actions = samplers["train"].sample(config.batch_size)
-        loss, info = model.loss(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss, info = model.loss_backward(obs, actions, step)
         optimizer.step()
         step += 1
 
@@ -468,7 +467,7 @@ def train(
                 model.on_eval(*samplers["heldout"].sample_transitions(config.eval_batch), step)
             )
         if step % config.log_every == 0 or step == config.steps:
-            info["loss"] = float(loss.detach())
+            info["loss"] = loss
             metrics = _graph_metrics(model, truth)
             if writer is not None:
                 for key, value in {**info, **metrics}.items():
@@ -706,9 +705,8 @@ def _updates_per_second(
 
     def update(step: int) -> None:
         obs, actions = train_s.sample(batch)
-        loss, _ = model.loss(obs, actions, step)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        model.loss_backward(obs, actions, step)
         opt.step()
         if step % eval_every == 0:
             model.on_eval(*held_s.sample_transitions(eval_batch), step)
@@ -737,14 +735,16 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
     data = collect(env, 5000, seed=0)
     train_data, heldout = data.split(0.1)
     paper = "paper: linear extractors, d_f 64, q [64, 32]"
+    autograd = "paper sizes, torch autograd (no fused step)"
     # (name, model overrides, batch, H, CMI every, CMI batch)
     settings: list[tuple[str, dict[str, Any], int, int, int, int]] = [
+        (autograd, {}, 32, 3, 10, 32),
         (paper, {}, 32, 3, 10, 32),
         ("paper sizes, release batch 64, H 2", {}, 64, 2, 10, 32),
         ("paper sizes, --fast (CMI on 128 every 5)", {}, 128, 3, 5, 128),
         ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
     ]
-    untuned = "paper sizes, glibc's default malloc"
+    untuned = "paper sizes, autograd, glibc's default malloc"
     if not _alloc.keep_freed_memory_called():
         settings.insert(0, (untuned, {}, 32, 3, 10, 32))
     rows = []
@@ -756,11 +756,13 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
             METHODS["cdl"].Config.for_env("chemical", "collider"), **overrides
         )
         model = METHODS["cdl"](env.variables, config)
+        model.use_fused_step = name not in (untuned, autograd)
         opt = torch.optim.Adam(model.parameters(), lr=3e-4, fused=True)
         train_s = SegmentSampler(train_data, horizon, seed=1)
         held_s = SegmentSampler(heldout, 1, seed=2)
 
-        count = updates if not overrides else max(20, updates // 10)
+        slow = overrides or not model.use_fused_step
+        count = updates if not slow else max(20, updates // 5)
         per_s, per_cpu_s = _updates_per_second(
             model, opt, train_s, held_s, batch, count, eval_every, eval_batch
         )

@@ -21,8 +21,12 @@
 use rayon::prelude::*;
 use thiserror::Error;
 
+mod update;
+
+pub use update::{Dense, FactoredNet, Segments, StepResult, Variable};
+
 /// Errors of the kernels; each message names the argument at fault.
-#[derive(Debug, Error, PartialEq, Eq)]
+#[derive(Debug, Error, PartialEq)]
 pub enum NnError {
     #[error("{name} must have {expected} elements ({shape}), got {got}")]
     Size {
@@ -35,6 +39,23 @@ pub enum NnError {
     Slots { k: usize, slot_start: Vec<usize> },
     #[error("mask allows no input for sample {sample}, output {output}: at least one is needed")]
     NoActiveInput { sample: usize, output: usize },
+    #[error("{name} value {value} at flat position {position} is out of range [0, {limit})")]
+    OutOfRange {
+        name: &'static str,
+        position: usize,
+        value: i64,
+        limit: usize,
+    },
+    #[error(
+        "{name} value {value} at flat position {position} is not a valid value of its variable"
+    )]
+    BadValue {
+        name: &'static str,
+        position: usize,
+        value: f32,
+    },
+    #[error("network does not fit: {message}")]
+    Network { message: String },
     #[error("arg-max index {value} at flat position {position} is not a slot index (< {slots})")]
     BadArg {
         value: i32,

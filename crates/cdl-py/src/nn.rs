@@ -1,10 +1,10 @@
 //! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
 
-use cdl_nn::{NnError, PerInputLinear};
+use cdl_nn::{Dense, FactoredNet, NnError, PerInputLinear, Segments, Variable};
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArray3, PyUntypedArrayMethods,
+    PyReadonlyArray3, PyReadonlyArray4, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -206,7 +206,154 @@ fn max_features_backward<'py>(
     ))
 }
 
+fn indices(name: &str, values: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize>> {
+    slice(name, values)?
+        .iter()
+        .map(|&v| {
+            usize::try_from(v)
+                .map_err(|_| PyValueError::new_err(format!("{name} must be non-negative, got {v}")))
+        })
+        .collect()
+}
+
+type LayerGrads<'py> = Vec<(Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<f32>>)>;
+type StepOut<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray3<f32>>,
+    LayerGrads<'py>,
+);
+
+/// One fused CDL training update (`cdl_nn::FactoredNet`): the `H`-step rollout of `variants`
+/// masked copies of the batch, the negative log-likelihood `[H, V]` and the gradients of its sum
+/// for the extractors `w [J, K, F]`, `b [J, S, F]` and every layer `layer_w[l] [J, out, in]`,
+/// `layer_b[l] [J, out, 1]`, in those shapes.
+///
+/// State variable `i` is categorical with `classes[i]` classes, or continuous where
+/// `classes[i] == 0`, with the standardisation `norm [d, 4]` = (input loc, input scale, target
+/// loc, target scale). `states [B, H + 1, d]` (float32), `actions [B, H]` (int32),
+/// `mask [V * B, J, S]`, `gumbel [H - 1, J, C, V * B]` (`C` = the most classes, at least 1);
+/// `log_std = (min, span)` of the Normal heads.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn factored_step<'py>(
+    py: Python<'py>,
+    w: PyReadonlyArray3<'py, f32>,
+    b: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    layer_w: Vec<PyReadonlyArray3<'py, f32>>,
+    layer_b: Vec<PyReadonlyArray3<'py, f32>>,
+    state_slot: PyReadonlyArray1<'py, i64>,
+    classes: PyReadonlyArray1<'py, i64>,
+    norm: PyReadonlyArray2<'py, f32>,
+    log_std: (f32, f32),
+    states: PyReadonlyArray3<'py, f32>,
+    actions: PyReadonlyArray2<'py, i32>,
+    mask: PyReadonlyArray3<'py, bool>,
+    gumbel: PyReadonlyArray4<'py, f32>,
+    variants: usize,
+) -> PyResult<StepOut<'py>> {
+    let starts = slot_starts(&slot_start)?;
+    let features = per_input_linear(&w, slice("b", &b)?, &starts)?;
+    if layer_w.len() != layer_b.len() {
+        return Err(PyValueError::new_err(format!(
+            "layer_w and layer_b must list the same layers, got {} and {}",
+            layer_w.len(),
+            layer_b.len()
+        )));
+    }
+    let mut layers = Vec::with_capacity(layer_w.len());
+    for (l, (lw, lb)) in layer_w.iter().zip(&layer_b).enumerate() {
+        let (_, outputs, inputs) = lw.as_array().dim();
+        if lb.shape()[1..] != [outputs, 1] {
+            return Err(PyValueError::new_err(format!(
+                "layer_b[{l}] must have shape [J, {outputs}, 1], got {:?}",
+                lb.shape()
+            )));
+        }
+        layers.push(Dense {
+            w: slice("layer_w", lw)?,
+            b: slice("layer_b", lb)?,
+            inputs,
+            outputs,
+        });
+    }
+    let (state_slot, classes) = (
+        indices("state_slot", &state_slot)?,
+        indices("classes", &classes)?,
+    );
+    if norm.shape() != [classes.len(), 4] {
+        return Err(PyValueError::new_err(format!(
+            "norm must have shape [d={}, 4], got {:?}",
+            classes.len(),
+            norm.shape()
+        )));
+    }
+    let variables: Vec<Variable> = classes
+        .iter()
+        .zip(slice("norm", &norm)?.chunks(4))
+        .map(|(&classes, p)| match classes {
+            0 => Variable::Continuous {
+                input_loc: p[0],
+                input_scale: p[1],
+                target_loc: p[2],
+                target_scale: p[3],
+            },
+            classes => Variable::Categorical { classes },
+        })
+        .collect();
+    let (batch, steps, _) = states.as_array().dim();
+    if steps < 2 {
+        return Err(PyValueError::new_err(format!(
+            "states must have shape [B, H + 1, d] with H >= 1, got {:?}",
+            states.shape()
+        )));
+    }
+    let net = FactoredNet {
+        features,
+        layers,
+        state_slot: &state_slot,
+        variables: &variables,
+        log_std_min: log_std.0,
+        log_std_span: log_std.1,
+    };
+    let seg = Segments {
+        batch,
+        horizon: steps - 1,
+        variants,
+        states: slice("states", &states)?,
+        actions: slice("actions", &actions)?,
+        mask: slice("mask", &mask)?,
+        gumbel: slice("gumbel", &gumbel)?,
+    };
+    let result = py
+        .detach(|| net.loss_and_gradients(&seg))
+        .map_err(CoreError::from)?;
+    let (j, k, f) = w.as_array().dim();
+    let s = starts.len() - 1;
+    let grads = result
+        .layers
+        .into_iter()
+        .zip(&net.layers)
+        .map(|((gw, gb), l)| {
+            (
+                array3(py, (j, l.outputs, l.inputs), gw),
+                array3(py, (j, l.outputs, 1), gb),
+            )
+        })
+        .collect();
+    Ok((
+        Array2::from_shape_vec((seg.horizon, variants), result.nll)
+            .expect("H * V loss terms")
+            .into_pyarray(py),
+        array3(py, (j, k, f), result.features_w),
+        array3(py, (j, s, f), result.features_b),
+        grads,
+    ))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(factored_step, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_dropped, m)?)?;

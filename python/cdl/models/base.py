@@ -119,6 +119,17 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         segments from one episode each. ``step`` is the update index (0-based).
         """
 
+    def loss_backward(self, obs: Tensor, actions: Tensor, step: int) -> tuple[float, dict[str, float]]:
+        """:meth:`loss` of one update with its gradient accumulated into the parameters'
+        ``.grad`` (as ``loss.backward()`` does); returns the loss value and the scalars to log.
+
+        Models may compute both in one fused pass (CDL on categorical variables does); the
+        default is autograd on :meth:`loss`.
+        """
+        loss, info = self.loss(obs, actions, step)
+        loss.backward()
+        return float(loss.detach()), info
+
     @abc.abstractmethod
     def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """``[B, d]`` per-variable log-likelihood of ``next_obs`` under the inference-time

@@ -28,6 +28,7 @@ feature unless input ``i`` holds it, in which case it is the second largest (top
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -127,6 +128,9 @@ class CDL(DynamicsModel):
             d, cfg.feature_dim, tuple(cfg.predictor_hidden), self.heads.out_dim
         )
         self.threshold = float(cfg.threshold)
+        self.use_fused_step = True
+        """Let :meth:`loss_backward` use the fused Rust pass where it is available (set False
+        to train with autograd, e.g. to compare the two)."""
         self.register_buffer("cmi_ema", torch.full((d, d + 1), float(cfg.threshold)))
         self.register_buffer("cmi_last", torch.zeros(d, d + 1))
         self.register_buffer("num_evals", torch.zeros((), dtype=torch.int64))
@@ -167,7 +171,8 @@ class CDL(DynamicsModel):
         return self.heads.mode(out, self._values(obs)).T
 
     # ------------------------------------------------------------------ training
-    def loss(self, obs: Tensor, actions: Tensor, step: int) -> tuple[Tensor, dict[str, float]]:
+    def _check_segments(self, obs: Tensor, actions: Tensor) -> tuple[int, int]:
+        """``(B, H)`` of a training batch, or a ValueError naming the bad argument."""
         if obs.ndim != 3 or obs.shape[2] != len(self.spec) or obs.shape[1] < 2:
             raise ValueError(
                 f"obs must have shape [B, H + 1, {len(self.spec)}] with H >= 1, "
@@ -178,19 +183,31 @@ class CDL(DynamicsModel):
             raise ValueError(
                 f"actions must start with shape [{b}, {horizon}], got {tuple(actions.shape)}"
             )
+        return b, horizon
+
+    def _training_masks(self, b: int, step: int, device: torch.device) -> tuple[Tensor, int]:
+        """The variants' masks ``[S, J, V * B]`` (slot order; full, one input dropped per
+        output and sample, and at causal updates the parents) and ``V``. Draws the dropped
+        inputs from torch's generator."""
         d, slots = len(self.spec), self.encoder.num_slots
         use_causal = step % self.config.causal_every == 0
-        num_variants = 3 if use_causal else 2
-
-        # Masks in slot order, per sample: [S, J, B].
-        dropped = torch.randint(slots, (d, b), device=obs.device)
-        slot_ids = torch.arange(slots, device=obs.device)[:, None, None]
+        dropped = torch.randint(slots, (d, b), device=device)
+        slot_ids = torch.arange(slots, device=device)[:, None, None]
         mask_drop = slot_ids != self.encoder._slot_of_input[dropped][None]
         variant_masks = [torch.ones_like(mask_drop), mask_drop]
         if use_causal:
             parents = self.encoder.to_slots(self.parents())  # [S, J]
             variant_masks.append(parents[:, :, None].expand(-1, -1, b))
-        masks = torch.cat(variant_masks, dim=2)  # [S, J, V * B]
+        return torch.cat(variant_masks, dim=2), len(variant_masks)
+
+    @staticmethod
+    def _nll_info(nll: Sequence[float], horizon: int) -> dict[str, float]:
+        names = ("nll_full", "nll_drop", "nll_causal")
+        return {name: float(v) / horizon for name, v in zip(names, nll, strict=False)}
+
+    def loss(self, obs: Tensor, actions: Tensor, step: int) -> tuple[Tensor, dict[str, float]]:
+        b, horizon = self._check_segments(obs, actions)
+        masks, num_variants = self._training_masks(b, step, obs.device)  # [S, J, V * B]
 
         current = self._values(obs[:, 0]).repeat(1, num_variants)
         nll = torch.zeros(num_variants, device=obs.device)
@@ -213,10 +230,99 @@ class CDL(DynamicsModel):
                 groups = self.heads.feedback(out, self.encoder, current)
                 if self.config.residual:
                     current = self.heads.mode(out, current)
-        info = {"nll_full": float(nll[0]) / horizon, "nll_drop": float(nll[1]) / horizon}
-        if use_causal:
-            info["nll_causal"] = float(nll[2]) / horizon
-        return total, info
+        return total, self._nll_info(nll.tolist(), horizon)
+
+    # ------------------------------------------------------------------ fused update
+    @property
+    def fused_step_available(self) -> bool:
+        """Whether :meth:`loss_backward` can run as one fused Rust pass
+        (``cdl._core.factored_step``): linear extractors, a discrete action, no residual heads,
+        float32 parameters on the CPU (the chemical and physical environments)."""
+        w = self.features.weight
+        return (
+            self.features.linear
+            and self.spec.action.is_discrete
+            and not (self.config.residual and self.heads.any_continuous)
+            and w.device.type == "cpu"
+            and w.dtype == torch.float32
+        )
+
+    def _gumbel_noise(self, horizon: int, n: int) -> Tensor:
+        """``[H - 1, J, C, N]`` Gumbel noise of the fed-back samples, drawn from torch's
+        generator in the order :meth:`loss` draws it (per step, per categorical group)."""
+        d = len(self.spec)
+        groups = [(n_, g.width) for n_, g in enumerate(self.encoder.groups[:-1]) if g.categorical]
+        steps = max(horizon - 1, 0)
+        noise = torch.zeros(steps, d, max([1] + [w for _, w in groups]), n)
+        if len(groups) == 1:  # e.g. chemical colours: one draw gives the same stream
+            index, width = groups[0]
+            idx = self.encoder.state_index(index)
+            uniform_exp = torch.empty(steps, len(idx), width, n).exponential_()
+            noise[:, idx, :width] = -uniform_exp.log_()
+            return noise
+        for t in range(horizon - 1):
+            for index, width in groups:
+                idx = self.encoder.state_index(index)
+                uniform_exp = torch.empty(len(idx), width, n).exponential_()
+                noise[t, idx, :width] = -uniform_exp.log()
+        return noise
+
+    def loss_backward(
+        self, obs: Tensor, actions: Tensor, step: int
+    ) -> tuple[float, dict[str, float]]:
+        """:meth:`loss` and its gradient. Where :attr:`fused_step_available` (the chemical
+        environments) and :attr:`use_fused_step`, both come from one Rust pass that draws the
+        same randomness from torch's generator and returns the same values as autograd up to
+        float rounding (tested); otherwise autograd on :meth:`loss`."""
+        if not (self.use_fused_step and self.fused_step_available):
+            return super().loss_backward(obs, actions, step)
+        from cdl import _core
+
+        b, horizon = self._check_segments(obs, actions)
+        masks, num_variants = self._training_masks(b, step, obs.device)
+        gumbel = self._gumbel_noise(horizon, num_variants * b)
+        features, predictor = self.features, self.predictor
+        encoder, heads = self.encoder, self.heads
+        norm = torch.stack(
+            [
+                encoder.input_loc,
+                encoder.input_scale,
+                heads.target_loc[:, 0],
+                heads.target_scale[:, 0],
+            ],
+            dim=1,
+        )
+        nll, grad_w, grad_b, layer_grads = _core.factored_step(
+            features.weight.detach().numpy(),
+            features.bias.detach().numpy(),
+            features._slot_start.numpy(),
+            [w.detach().numpy() for w in predictor.weights],
+            [b_.detach().numpy() for b_ in predictor.biases],
+            encoder._slot_of_input[:-1].numpy(),
+            np.array([v.num_classes for v in self.spec.state], dtype=np.int64),
+            norm.numpy(),
+            (heads.log_std_min, heads.log_std_span),
+            obs.detach().to(torch.float32).contiguous().numpy(),
+            actions.detach().to(torch.int32).contiguous().numpy(),
+            masks.permute(2, 1, 0).contiguous().numpy(),
+            gumbel.numpy(),
+            num_variants,
+        )
+        params = [features.weight, features.bias]
+        grads = [grad_w, grad_b]
+        for (w, b_), (gw, gb) in zip(
+            zip(predictor.weights, predictor.biases, strict=True), layer_grads, strict=True
+        ):
+            params += [w, b_]
+            grads += [gw, gb]
+        for param, grad in zip(params, grads, strict=True):
+            g = torch.from_numpy(grad)
+            if param.grad is None:
+                param.grad = g
+            else:
+                param.grad.add_(g)
+        per_variant = nll.sum(axis=0)
+        return float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
 
     # ------------------------------------------------------------------ CMI
     @torch.no_grad()

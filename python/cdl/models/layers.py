@@ -562,7 +562,8 @@ class VariableHeads(nn.Module):
         """Differentiable next-step state groups for multi-step training (all ``d`` outputs).
 
         Categorical predictions are fed back as straight-through Gumbel-softmax samples (a
-        one-hot sample forward, the softmax gradient backward); continuous ones as the mean.
+        one-hot sample forward, the softmax gradient backward); continuous ones as the mean,
+        standardised as :meth:`InputEncoder.encode_state` standardises observed values.
         """
         if self.outputs != tuple(range(len(self.spec))):
             raise ValueError("feedback needs a head over all state variables")
@@ -575,5 +576,6 @@ class VariableHeads(nn.Module):
                 groups.append(straight_through_gumbel(logits, dim=1))
             else:
                 assert mean is not None
-                groups.append(mean[idx].unsqueeze(1))
+                loc, scale = encoder.input_loc[idx, None], encoder.input_scale[idx, None]
+                groups.append(((mean[idx] - loc) / scale).unsqueeze(1))
         return groups

@@ -1,0 +1,106 @@
+//! Times one fused CDL update (`FactoredNet::loss_and_gradients`) at the paper's chemical
+//! collider10 sizes: `cargo run --release -p cdl-nn --example step_bench`.
+
+use std::time::Instant;
+
+use cdl_nn::{Dense, FactoredNet, PerInputLinear, Segments, Variable};
+
+fn main() {
+    let (objects, colors, actions, f, b, h, v) = (10usize, 5usize, 50usize, 64usize, 32, 3, 2);
+    let mut variables = Vec::new();
+    for _ in 0..objects {
+        variables.push(Variable::Categorical { classes: colors });
+        for _ in 0..2 {
+            variables.push(Variable::Continuous {
+                input_loc: 0.0,
+                input_scale: 0.01,
+                target_loc: 0.0,
+                target_scale: 0.01,
+            });
+        }
+    }
+    let d = variables.len();
+    let mut slot_start = vec![0usize];
+    for var in &variables {
+        let w = match var {
+            Variable::Categorical { classes } => *classes,
+            Variable::Continuous { .. } => 1,
+        };
+        slot_start.push(slot_start.last().unwrap() + w);
+    }
+    slot_start.push(slot_start.last().unwrap() + actions);
+    let (k, s, j) = (*slot_start.last().unwrap(), d + 1, d);
+    let mut seed = 1u64;
+    let mut uniform = move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+    };
+    let w: Vec<f32> = (0..j * k * f).map(|_| uniform()).collect();
+    let bias: Vec<f32> = (0..j * s * f).map(|_| uniform() * 0.1).collect();
+    let widths = [f, 64, 32, colors];
+    let layer_params: Vec<(Vec<f32>, Vec<f32>)> = widths
+        .windows(2)
+        .map(|p| {
+            (
+                (0..j * p[0] * p[1]).map(|_| uniform() * 0.2).collect(),
+                (0..j * p[1]).map(|_| uniform() * 0.1).collect(),
+            )
+        })
+        .collect();
+    let layers = widths
+        .windows(2)
+        .zip(&layer_params)
+        .map(|(p, (lw, lb))| Dense {
+            w: lw,
+            b: lb,
+            inputs: p[0],
+            outputs: p[1],
+        })
+        .collect();
+    let state_slot: Vec<usize> = (0..d).collect();
+    let net = FactoredNet {
+        features: PerInputLinear {
+            w: &w,
+            b: &bias,
+            slot_start: &slot_start,
+            outputs: j,
+            features: f,
+        },
+        layers,
+        state_slot: &state_slot,
+        variables: &variables,
+        log_std_min: (0.001f32).ln(),
+        log_std_span: 10f32.ln(),
+    };
+    let states: Vec<f32> = (0..b * (h + 1) * d)
+        .map(|p| match variables[p % d] {
+            Variable::Categorical { .. } => (p % colors) as f32,
+            Variable::Continuous { .. } => uniform() * 0.02,
+        })
+        .collect();
+    let acts: Vec<i32> = (0..b * h).map(|p| (p % actions) as i32).collect();
+    let n = v * b;
+    let mask: Vec<bool> = (0..n * j * s).map(|p| p % 17 != 3).collect();
+    let gumbel: Vec<f32> = (0..(h - 1) * j * colors * n).map(|_| uniform()).collect();
+    let seg = Segments {
+        batch: b,
+        horizon: h,
+        variants: v,
+        states: &states,
+        actions: &acts,
+        mask: &mask,
+        gumbel: &gumbel,
+    };
+    for _ in 0..5 {
+        net.loss_and_gradients(&seg).unwrap();
+    }
+    let reps = 200;
+    let start = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(net.loss_and_gradients(&seg).unwrap());
+    }
+    let per = start.elapsed().as_secs_f64() / reps as f64;
+    println!("d = {d}, N = {n}, H = {h}: {:.3} ms per update", per * 1e3);
+}

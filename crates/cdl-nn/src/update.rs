@@ -1,0 +1,892 @@
+//! One whole training update of CDL's network, fused: the `H`-step rollout of every masked
+//! variant, the loss and all parameter gradients in one pass.
+//!
+//! The network is [`PerInputLinear`] followed by a per-variable MLP `q_j` (ReLU between layers)
+//! whose last layer gives the raw outputs of variable `j`'s distribution: the logits of a
+//! Categorical, or a Normal's mean and scale. Inputs are one value per slot: a one-hot class of
+//! a categorical variable or of the discrete action (one weight row), or a standardised
+//! continuous value `x` (one row times `x`). So the feature of a slot is `b + x * W[row]` and
+//! the pooled feature a max over at most `S` rows.
+//!
+//! Columns `n` of a step are `V` masked variants of a batch of `B` segments side by side
+//! (`n = v * B + b`); every variant keeps its own rollout. Per step `t`, column `n`, output `j`:
+//!
+//! ```text
+//! h_j      = max_{s : mask[n, j, s]} ( b[j, s] + x[n, s] * W[j, row(n, s)] )
+//! o_j      = q_j(h_j)
+//! nll[t,v] += -log p(s_j,t+1 | o_j) / B   (summed over j and the B columns of variant v)
+//! ```
+//!
+//! * Categorical: `p = softmax(o_j[..classes])`; the next input is the one-hot
+//!   `argmax(o_j + g[t, j])` (straight-through Gumbel-softmax, temperature 1), whose gradient
+//!   reaches the logits through `softmax(o_j + g)`: `d o_c = p_c (dx_c - sum_c' p_c' dx_c')`.
+//! * Continuous: `mean = target_loc + target_scale * o_0`, `log std = log_std_min +
+//!   log_std_span * sigmoid(o_1)`; the next input is the mean, standardised as observed values
+//!   are: `(mean - input_loc) / input_scale`.
+//!
+//! These are the gradients autograd gives for the tensor formulation (`cdl.models.cdl.CDL.loss`),
+//! which the Python tests check.
+//!
+//! Work is split over outputs `j`: each output's rollout, MLP and gradients are one thread's, in
+//! a fixed order; the input gradient of a step is summed over outputs in index order. So results
+//! are identical for any number of threads. The small matrix products use `matrixmultiply`.
+
+use rayon::prelude::*;
+
+use crate::{NnError, PerInputLinear, check};
+
+/// One per-variable dense layer: `w` is `[J, outputs, inputs]`, `b` is `[J, outputs]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Dense<'a> {
+    pub w: &'a [f32],
+    pub b: &'a [f32],
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+/// A state variable: how it enters as an input and how it is predicted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Variable {
+    /// One-hot input over `classes` columns; a Categorical over the first `classes` outputs.
+    Categorical { classes: usize },
+    /// Input `(value - input_loc) / input_scale` (one column); a Normal with mean
+    /// `target_loc + target_scale * o_0` and log std from `o_1`.
+    Continuous {
+        input_loc: f32,
+        input_scale: f32,
+        target_loc: f32,
+        target_scale: f32,
+    },
+}
+
+impl Variable {
+    fn width(&self) -> usize {
+        match *self {
+            Variable::Categorical { classes } => classes,
+            Variable::Continuous { .. } => 1,
+        }
+    }
+
+    fn outputs(&self) -> usize {
+        match *self {
+            Variable::Categorical { classes } => classes,
+            Variable::Continuous { .. } => 2,
+        }
+    }
+}
+
+/// CDL's network over `J = d` state variables and a discrete action (slot `S - 1` = `d`).
+#[derive(Debug, Clone)]
+pub struct FactoredNet<'a> {
+    /// The feature extractors (`S = d + 1` slots).
+    pub features: PerInputLinear<'a>,
+    /// The layers of every `q_j`, first to last; the first reads `features.features` inputs.
+    pub layers: Vec<Dense<'a>>,
+    /// `[d]`: the slot of each state variable (where its value, and output `j`'s prediction of
+    /// it, enters). The one slot not listed is the action's.
+    pub state_slot: &'a [usize],
+    /// `[d]`: the state variables (their slots' widths must match).
+    pub variables: &'a [Variable],
+    /// The Normal's `log std = log_std_min + log_std_span * sigmoid(o_1)`.
+    pub log_std_min: f32,
+    pub log_std_span: f32,
+}
+
+/// A batch of `B` segments of `H` transitions and the randomness of one update.
+#[derive(Debug, Clone, Copy)]
+pub struct Segments<'a> {
+    pub batch: usize,
+    pub horizon: usize,
+    /// `V`: variants side by side; the step has `N = V * B` columns.
+    pub variants: usize,
+    /// `[B, H + 1, d]`: `s_0 .. s_H` of every segment (classes of categorical variables as
+    /// whole numbers).
+    pub states: &'a [f32],
+    /// `[B, H]` discrete actions.
+    pub actions: &'a [i32],
+    /// `[N, J, S]`, true = the slot is used (the same mask at every step).
+    pub mask: &'a [bool],
+    /// `[H - 1, J, C, N]` Gumbel noise of the fed-back samples, `C` = the most classes (at
+    /// least 1); entries beyond a variable's classes, and of continuous variables, are unused.
+    pub gumbel: &'a [f32],
+}
+
+/// What [`FactoredNet::loss_and_gradients`] returns: the loss terms and the gradient of their
+/// sum with respect to every parameter, in the parameters' layouts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepResult {
+    /// `[H, V]`: the negative log-likelihood of step `t`, variant `v`, summed over variables and
+    /// averaged over the batch.
+    pub nll: Vec<f64>,
+    /// `[J, K, F]`.
+    pub features_w: Vec<f32>,
+    /// `[J, S, F]`.
+    pub features_b: Vec<f32>,
+    /// Per layer: `([J, outputs, inputs], [J, outputs])`.
+    pub layers: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+/// `C[m, n] = beta * C + A[m, k] B[k, n]` with explicit (row, column) strides of `A` and `B`;
+/// `C` is row-major.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let end =
+        |rows: usize, cols: usize, (rs, cs): (usize, usize)| (rows - 1) * rs + (cols - 1) * cs + 1;
+    if k > 0 {
+        assert!(a.len() >= end(m, k, a_strides) && b.len() >= end(k, n, b_strides));
+    }
+    assert!(c.len() >= m * n);
+    // SAFETY: the asserts keep every element `matrixmultiply` reads (A, B) or writes (C,
+    // row-major `m x n`) inside its slice; `c` is a unique borrow, so nothing aliases it.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            a_strides.0 as isize,
+            a_strides.1 as isize,
+            b.as_ptr(),
+            b_strides.0 as isize,
+            b_strides.1 as isize,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// One slot's input in one column: the weight row it selects and the value it is scaled by.
+#[derive(Debug, Clone, Copy, Default)]
+struct Input {
+    row: u32,
+    value: f32,
+}
+
+/// The activations of one output at one step, kept for the backward pass.
+struct Activations {
+    /// `[N, F]` pooled features and `[N, F]` their arg-max slots.
+    pooled: Vec<f32>,
+    arg: Vec<u32>,
+    /// Per layer `[N, width]`: after the ReLU for hidden layers, the raw outputs for the last.
+    layers: Vec<Vec<f32>>,
+    /// `[N, out]`: d loss / d raw outputs of this step's own loss term.
+    dout: Vec<f32>,
+    /// Categorical, fed back: `[N, classes]`, the relaxed sample `softmax(o + g)`.
+    soft: Vec<f32>,
+}
+
+/// One output's rollout state and gradients.
+struct Output {
+    j: usize,
+    steps: Vec<Activations>,
+    /// `[N]`: the input fed back for the next step.
+    next: Vec<Input>,
+    /// `[K, F]`: the feature of every one-hot input row (bias included); other rows unused.
+    table: Vec<f32>,
+    /// `[N, K]`: this output's share of d loss / d (inputs of the current step).
+    dx: Vec<f32>,
+    gw: Vec<f32>,
+    gb: Vec<f32>,
+    layers: Vec<(Vec<f32>, Vec<f32>)>,
+    /// `[H, V]`.
+    nll: Vec<f64>,
+}
+
+/// Shapes of one update, validated.
+struct Dims {
+    j: usize,
+    s: usize,
+    k: usize,
+    f: usize,
+    b: usize,
+    h: usize,
+    v: usize,
+    n: usize,
+    c: usize,
+    action_slot: usize,
+    /// `[S]`: whether the slot's input is one-hot (a categorical variable or the action).
+    one_hot: Vec<bool>,
+}
+
+const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
+
+/// Features pooled per register block: the max and arg-max stay in registers over the slots.
+const POOL_LANES: usize = 16;
+
+/// Max and arg-max of features `e0 .. e0 + L` over `rows` (slot, offset, in `sources[1]`
+/// rather than `sources[0]`) into `h`, `a`; ties keep the earlier slot. Branch-free per lane,
+/// so the compiler vectorises it.
+#[inline(always)]
+fn pool_lanes<const L: usize>(
+    rows: &[(u32, usize, bool)],
+    sources: &[&[f32]; 2],
+    e0: usize,
+    h: &mut [f32],
+    a: &mut [u32],
+) {
+    let mut top = [f32::NEG_INFINITY; L];
+    let mut arg = [rows.first().map_or(0, |x| x.0); L];
+    for &(slot, offset, second) in rows {
+        let src = sources[usize::from(second)];
+        let v: &[f32; L] = src[offset + e0..offset + e0 + L].try_into().unwrap();
+        for l in 0..L {
+            let gt = v[l] > top[l];
+            top[l] = if gt { v[l] } else { top[l] };
+            arg[l] = if gt { slot } else { arg[l] };
+        }
+    }
+    h[e0..e0 + L].copy_from_slice(&top);
+    a[e0..e0 + L].copy_from_slice(&arg);
+}
+
+impl FactoredNet<'_> {
+    fn dims(&self, seg: &Segments<'_>) -> Result<Dims, NnError> {
+        let feat = &self.features;
+        feat.validate()?;
+        let (k, s, j, f) = (feat.width(), feat.slots(), feat.outputs, feat.features);
+        let bad = |message: String| Err(NnError::Network { message });
+        if self.state_slot.len() != j || self.variables.len() != j || s != j + 1 {
+            return bad(format!(
+                "{j} outputs need {j} state slots, {j} variables and {} slots, got {}, {} and {s}",
+                j + 1,
+                self.state_slot.len(),
+                self.variables.len()
+            ));
+        }
+        let mut taken = vec![false; s];
+        for (i, (&slot, var)) in self.state_slot.iter().zip(self.variables).enumerate() {
+            if slot >= s || taken[slot] {
+                return bad(format!(
+                    "state_slot must list distinct slots < {s}, got {:?}",
+                    self.state_slot
+                ));
+            }
+            taken[slot] = true;
+            let width = feat.slot_start[slot + 1] - feat.slot_start[slot];
+            if width != var.width() || width == 0 {
+                return bad(format!(
+                    "variable {i} needs {} input columns, its slot {slot} has {width}",
+                    var.width()
+                ));
+            }
+            if let Variable::Continuous { input_scale, .. } = *var
+                && (input_scale == 0.0 || !input_scale.is_finite())
+            {
+                return bad(format!(
+                    "variable {i}: input_scale must be finite and non-zero"
+                ));
+            }
+        }
+        let action_slot = taken.iter().position(|&t| !t).unwrap_or(0);
+        if feat.slot_start[action_slot + 1] == feat.slot_start[action_slot] {
+            return bad("the action slot has no columns".into());
+        }
+        let mut width = f;
+        for (l, layer) in self.layers.iter().enumerate() {
+            if layer.inputs != width {
+                return bad(format!(
+                    "layer {l} reads {} inputs, the previous gives {width}",
+                    layer.inputs
+                ));
+            }
+            let (o, i) = (layer.outputs, layer.inputs);
+            check(
+                "layer weight",
+                format!("[J={j}, {o}, {i}]"),
+                j * o * i,
+                layer.w.len(),
+            )?;
+            check("layer bias", format!("[J={j}, {o}]"), j * o, layer.b.len())?;
+            width = o;
+        }
+        let needed = self
+            .variables
+            .iter()
+            .map(Variable::outputs)
+            .max()
+            .unwrap_or(0);
+        if self.layers.is_empty() || width < needed {
+            return bad(format!(
+                "the last layer must give at least {needed} outputs, got {}",
+                if self.layers.is_empty() { 0 } else { width }
+            ));
+        }
+        let c = self
+            .variables
+            .iter()
+            .map(|v| match *v {
+                Variable::Categorical { classes } => classes,
+                Variable::Continuous { .. } => 1,
+            })
+            .max()
+            .unwrap_or(1);
+        let (b, h, v) = (seg.batch, seg.horizon, seg.variants);
+        let n = v * b;
+        if h == 0 || b == 0 || v == 0 {
+            return bad(format!(
+                "batch, horizon and variants must be >= 1, got {b}, {h}, {v}"
+            ));
+        }
+        check(
+            "states",
+            format!("[B={b}, H+1={}, d={j}]", h + 1),
+            b * (h + 1) * j,
+            seg.states.len(),
+        )?;
+        check(
+            "actions",
+            format!("[B={b}, H={h}]"),
+            b * h,
+            seg.actions.len(),
+        )?;
+        check(
+            "mask",
+            format!("[N={n}, J={j}, S={s}]"),
+            n * j * s,
+            seg.mask.len(),
+        )?;
+        check(
+            "gumbel",
+            format!("[H-1={}, J={j}, C={c}, N={n}]", h - 1),
+            (h - 1) * j * c * n,
+            seg.gumbel.len(),
+        )?;
+        for (position, &value) in seg.states.iter().enumerate() {
+            let ok = match self.variables[position % j] {
+                Variable::Categorical { classes } => {
+                    value >= 0.0 && value.fract() == 0.0 && (value as usize) < classes
+                }
+                Variable::Continuous { .. } => value.is_finite(),
+            };
+            if !ok {
+                return Err(NnError::BadValue {
+                    name: "states",
+                    position,
+                    value,
+                });
+            }
+        }
+        let actions = feat.slot_start[action_slot + 1] - feat.slot_start[action_slot];
+        for (position, &value) in seg.actions.iter().enumerate() {
+            if value < 0 || value as usize >= actions {
+                return Err(NnError::OutOfRange {
+                    name: "actions",
+                    position,
+                    value: value as i64,
+                    limit: actions,
+                });
+            }
+        }
+        for (row, used) in seg.mask.chunks(s).enumerate() {
+            if !used.iter().any(|&u| u) {
+                return Err(NnError::NoActiveInput {
+                    sample: row / j,
+                    output: row % j,
+                });
+            }
+        }
+        Ok(Dims {
+            j,
+            s,
+            k,
+            f,
+            b,
+            h,
+            v,
+            n,
+            c,
+            action_slot,
+            one_hot: (0..s)
+                .map(
+                    |slot| match self.state_slot.iter().position(|&x| x == slot) {
+                        Some(i) => matches!(self.variables[i], Variable::Categorical { .. }),
+                        None => true,
+                    },
+                )
+                .collect(),
+        })
+    }
+
+    /// The input of state variable `i` observed as `value`.
+    fn observed(&self, i: usize, value: f32) -> Input {
+        let start = self.features.slot_start[self.state_slot[i]] as u32;
+        match self.variables[i] {
+            Variable::Categorical { .. } => Input {
+                row: start + value as u32,
+                value: 1.0,
+            },
+            Variable::Continuous {
+                input_loc,
+                input_scale,
+                ..
+            } => Input {
+                row: start,
+                value: (value - input_loc) / input_scale,
+            },
+        }
+    }
+
+    /// The loss terms of one update and the gradient of their sum (see the module docs).
+    pub fn loss_and_gradients(&self, seg: &Segments<'_>) -> Result<StepResult, NnError> {
+        let d = self.dims(seg)?;
+        let mut outputs: Vec<Output> = (0..d.j)
+            .map(|j| Output {
+                j,
+                steps: Vec::with_capacity(d.h),
+                next: vec![Input::default(); d.n],
+                table: Vec::new(),
+                dx: Vec::new(),
+                gw: vec![0.0; d.k * d.f],
+                gb: vec![0.0; d.s * d.f],
+                layers: self
+                    .layers
+                    .iter()
+                    .map(|l| (vec![0.0; l.outputs * l.inputs], vec![0.0; l.outputs]))
+                    .collect(),
+                nll: vec![0.0; d.h * d.v],
+            })
+            .collect();
+        // `[N, S]`: every slot's input, per step (the action's slot from the segments).
+        let mut inputs = vec![Input::default(); d.n * d.s];
+        for n in 0..d.n {
+            let row = (n % d.b) * (d.h + 1) * d.j;
+            for (i, &value) in seg.states[row..row + d.j].iter().enumerate() {
+                inputs[n * d.s + self.state_slot[i]] = self.observed(i, value);
+            }
+        }
+        let action_start = self.features.slot_start[d.action_slot] as u32;
+        let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
+        for t in 0..d.h {
+            for n in 0..d.n {
+                inputs[n * d.s + d.action_slot] = Input {
+                    row: action_start + seg.actions[(n % d.b) * d.h + t] as u32,
+                    value: 1.0,
+                };
+            }
+            outputs
+                .par_iter_mut()
+                .for_each(|out| self.forward_step(out, t, &inputs, seg, &d));
+            steps.push(inputs.clone());
+            if t + 1 < d.h {
+                for out in &outputs {
+                    let slot = self.state_slot[out.j];
+                    for (n, &next) in out.next.iter().enumerate() {
+                        inputs[n * d.s + slot] = next;
+                    }
+                }
+            }
+        }
+        let mut dx_next: Option<Vec<f32>> = None;
+        for t in (0..d.h).rev() {
+            let needs_dx = t > 0;
+            outputs.par_iter_mut().for_each(|out| {
+                self.backward_step(out, t, &steps[t], dx_next.as_deref(), needs_dx, &d)
+            });
+            dx_next = needs_dx.then(|| {
+                let mut dx = vec![0.0f32; d.n * d.k];
+                dx.par_chunks_mut(d.k).enumerate().for_each(|(n, row)| {
+                    for out in &outputs {
+                        for (a, &g) in row.iter_mut().zip(&out.dx[n * d.k..(n + 1) * d.k]) {
+                            *a += g;
+                        }
+                    }
+                });
+                dx
+            });
+        }
+        let mut result = StepResult {
+            nll: vec![0.0; d.h * d.v],
+            features_w: Vec::with_capacity(d.j * d.k * d.f),
+            features_b: Vec::with_capacity(d.j * d.s * d.f),
+            layers: self
+                .layers
+                .iter()
+                .map(|l| {
+                    (
+                        Vec::with_capacity(d.j * l.outputs * l.inputs),
+                        Vec::with_capacity(d.j * l.outputs),
+                    )
+                })
+                .collect(),
+        };
+        for out in &outputs {
+            for (total, &v) in result.nll.iter_mut().zip(&out.nll) {
+                *total += v;
+            }
+            result.features_w.extend_from_slice(&out.gw);
+            result.features_b.extend_from_slice(&out.gb);
+            for ((w, b), (gw, gb)) in result.layers.iter_mut().zip(&out.layers) {
+                w.extend_from_slice(gw);
+                b.extend_from_slice(gb);
+            }
+        }
+        Ok(result)
+    }
+
+    /// [`Self::forward_impl`], compiled for AVX2 + FMA where the CPU has them.
+    fn forward_step(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { self.forward_avx2(out, t, inputs, seg, d) };
+        }
+        self.forward_impl(out, t, inputs, seg, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_avx2(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) {
+        self.forward_impl(out, t, inputs, seg, d)
+    }
+
+    /// [`Self::backward_impl`], compiled for AVX2 + FMA where the CPU has them.
+    fn backward_step(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        dx_next: Option<&[f32]>,
+        needs_dx: bool,
+        d: &Dims,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { self.backward_avx2(out, t, inputs, dx_next, needs_dx, d) };
+        }
+        self.backward_impl(out, t, inputs, dx_next, needs_dx, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_avx2(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        dx_next: Option<&[f32]>,
+        needs_dx: bool,
+        d: &Dims,
+    ) {
+        self.backward_impl(out, t, inputs, dx_next, needs_dx, d)
+    }
+
+    /// Step `t` of output `out`: pooled features, the MLP, the loss term and its gradient with
+    /// respect to the raw outputs, and the input fed back for step `t + 1`.
+    #[inline(always)]
+    fn forward_impl(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) {
+        let (j, s, f, n, k) = (out.j, d.s, d.f, d.n, d.k);
+        let (w, bias) = (self.features.w, self.features.b);
+        if t == 0 {
+            // The features of every one-hot row, `b[j, slot(row)] + W[j, row]`, once per update.
+            out.table = vec![0.0; k * f];
+            for slot in (0..s).filter(|&slot| d.one_hot[slot]) {
+                let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
+                let rows = self.features.slot_start[slot]..self.features.slot_start[slot + 1];
+                for row in rows {
+                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
+                    for ((v, &b), &w) in
+                        out.table[row * f..(row + 1) * f].iter_mut().zip(br).zip(wr)
+                    {
+                        *v = b + w;
+                    }
+                }
+            }
+        }
+        let table = &out.table;
+        let mut pooled = vec![f32::NEG_INFINITY; n * f];
+        let mut arg = vec![0u32; n * f];
+        // Per column: the features of its continuous slots, and every used slot's feature row.
+        let mut scratch: Vec<f32> = Vec::with_capacity(s * f);
+        let mut rows: Vec<(u32, usize, bool)> = Vec::with_capacity(s);
+        for col in 0..n {
+            let used = &seg.mask[(col * d.j + j) * s..(col * d.j + j + 1) * s];
+            scratch.clear();
+            rows.clear();
+            for (slot, _) in used.iter().enumerate().filter(|(_, u)| **u) {
+                let Input { row, value } = inputs[col * s + slot];
+                let row = row as usize;
+                if d.one_hot[slot] {
+                    rows.push((slot as u32, row * f, false));
+                } else {
+                    let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
+                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
+                    rows.push((slot as u32, scratch.len(), true));
+                    scratch.extend(br.iter().zip(wr).map(|(&b, &w)| b + value * w));
+                }
+            }
+            let h = &mut pooled[col * f..(col + 1) * f];
+            let a = &mut arg[col * f..(col + 1) * f];
+            let sources = [table.as_slice(), scratch.as_slice()];
+            let mut e0 = 0;
+            while e0 + POOL_LANES <= f {
+                pool_lanes::<POOL_LANES>(&rows, &sources, e0, h, a);
+                e0 += POOL_LANES;
+            }
+            for e in e0..f {
+                pool_lanes::<1>(&rows, &sources, e, h, a);
+            }
+        }
+        let last = self.layers.len() - 1;
+        let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (o, i) = (layer.outputs, layer.inputs);
+            let input = if l == 0 { &pooled } else { &layers[l - 1] };
+            let wj = &layer.w[j * o * i..(j + 1) * o * i];
+            let mut z = vec![0.0f32; n * o];
+            // z [N, o] = input [N, i] . W_j^T (W_j is [o, i]).
+            gemm(n, i, o, input, (i, 1), wj, (1, i), 0.0, &mut z);
+            let bj = &layer.b[j * o..(j + 1) * o];
+            for row in z.chunks_mut(o) {
+                for (v, &b) in row.iter_mut().zip(bj) {
+                    *v += b;
+                    if l < last && *v < 0.0 {
+                        *v = 0.0;
+                    }
+                }
+            }
+            layers.push(z);
+        }
+        let out_dim = self.layers[last].outputs;
+        let raw = &layers[last];
+        let mut dout = vec![0.0f32; n * out_dim];
+        let feeds_back = t + 1 < d.h;
+        let var = self.variables[j];
+        let mut soft = Vec::new();
+        let inv_b = 1.0 / d.b as f32;
+        let start = self.features.slot_start[self.state_slot[j]] as u32;
+        let target_of = |col: usize| seg.states[((col % d.b) * (d.h + 1) + t + 1) * d.j + j];
+        match var {
+            Variable::Categorical { classes } => {
+                if feeds_back {
+                    soft = vec![0.0f32; n * classes];
+                }
+                for col in 0..n {
+                    let o = &raw[col * out_dim..col * out_dim + classes];
+                    let target = target_of(col) as usize;
+                    let max = o.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let sum: f32 = o.iter().map(|&v| (v - max).exp()).sum();
+                    let lse = max + sum.ln();
+                    out.nll[t * d.v + col / d.b] -= f64::from(o[target] - lse) / d.b as f64;
+                    let g = &mut dout[col * out_dim..col * out_dim + classes];
+                    for (c, (g, &v)) in g.iter_mut().zip(o).enumerate() {
+                        let hit = if c == target { 1.0 } else { 0.0 };
+                        *g = ((v - lse).exp() - hit) * inv_b;
+                    }
+                    if feeds_back {
+                        let noise = |c: usize| seg.gumbel[((t * d.j + j) * d.c + c) * n + col];
+                        let p = &mut soft[col * classes..(col + 1) * classes];
+                        let mut top = f32::NEG_INFINITY;
+                        for (c, (p, &v)) in p.iter_mut().zip(o).enumerate() {
+                            *p = v + noise(c);
+                            top = top.max(*p);
+                        }
+                        let mut total = 0.0f32;
+                        for p in p.iter_mut() {
+                            *p = (*p - top).exp();
+                            total += *p;
+                        }
+                        let mut best = 0;
+                        for c in 0..classes {
+                            p[c] /= total;
+                            if p[c] > p[best] {
+                                best = c;
+                            }
+                        }
+                        out.next[col] = Input {
+                            row: start + best as u32,
+                            value: 1.0,
+                        };
+                    }
+                }
+            }
+            Variable::Continuous {
+                input_loc,
+                input_scale,
+                target_loc,
+                target_scale,
+            } => {
+                for col in 0..n {
+                    let (o0, o1) = (raw[col * out_dim], raw[col * out_dim + 1]);
+                    let mean = target_loc + target_scale * o0;
+                    let sig = 1.0 / (1.0 + (-o1).exp());
+                    let log_std = self.log_std_min + self.log_std_span * sig;
+                    let inv_std = (-log_std).exp();
+                    let z = (target_of(col) - mean) * inv_std;
+                    let lp = -0.5 * z * z - log_std - HALF_LOG_TWO_PI;
+                    out.nll[t * d.v + col / d.b] -= f64::from(lp) / d.b as f64;
+                    // d(-lp)/d mean = -z / std; d(-lp)/d log std = 1 - z^2.
+                    dout[col * out_dim] = -z * inv_std * target_scale * inv_b;
+                    dout[col * out_dim + 1] =
+                        (1.0 - z * z) * self.log_std_span * sig * (1.0 - sig) * inv_b;
+                    if feeds_back {
+                        out.next[col] = Input {
+                            row: start,
+                            value: (mean - input_loc) / input_scale,
+                        };
+                    }
+                }
+            }
+        }
+        out.steps.push(Activations {
+            pooled,
+            arg,
+            layers,
+            dout,
+            soft,
+        });
+    }
+
+    /// The gradients of step `t` of output `out` (given the next step's input gradient), and
+    /// with `needs_dx` this output's share of the gradient of step `t`'s inputs.
+    #[inline(always)]
+    fn backward_impl(
+        &self,
+        out: &mut Output,
+        t: usize,
+        inputs: &[Input],
+        dx_next: Option<&[f32]>,
+        needs_dx: bool,
+        d: &Dims,
+    ) {
+        let (j, s, f, n, k) = (out.j, d.s, d.f, d.n, d.k);
+        let acts = &out.steps[t];
+        let last = self.layers.len() - 1;
+        let out_dim = self.layers[last].outputs;
+        let mut g = acts.dout.clone();
+        if let Some(dx) = dx_next {
+            // The gradient of the fed-back input, into this step's raw outputs.
+            let start = self.features.slot_start[self.state_slot[j]];
+            match self.variables[j] {
+                Variable::Categorical { classes } => {
+                    for col in 0..n {
+                        let p = &acts.soft[col * classes..(col + 1) * classes];
+                        let dxc = &dx[col * k + start..col * k + start + classes];
+                        let dot: f32 = p.iter().zip(dxc).map(|(p, x)| p * x).sum();
+                        for c in 0..classes {
+                            g[col * out_dim + c] += p[c] * (dxc[c] - dot);
+                        }
+                    }
+                }
+                Variable::Continuous {
+                    input_scale,
+                    target_scale,
+                    ..
+                } => {
+                    for col in 0..n {
+                        g[col * out_dim] += dx[col * k + start] * target_scale / input_scale;
+                    }
+                }
+            }
+        }
+        for l in (0..=last).rev() {
+            let layer = &self.layers[l];
+            let (o, i) = (layer.outputs, layer.inputs);
+            if l < last {
+                for (g, &a) in g.iter_mut().zip(&acts.layers[l]) {
+                    if a <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+            }
+            let input = if l == 0 {
+                &acts.pooled
+            } else {
+                &acts.layers[l - 1]
+            };
+            let (gw, gb) = &mut out.layers[l];
+            // dW [o, i] += g^T [o, N] . input [N, i].
+            gemm(o, n, i, &g, (1, o), input, (i, 1), 1.0, gw);
+            for row in g.chunks(o) {
+                for (b, &v) in gb.iter_mut().zip(row) {
+                    *b += v;
+                }
+            }
+            let wj = &layer.w[j * o * i..(j + 1) * o * i];
+            let mut prev = vec![0.0f32; n * i];
+            // d input [N, i] = g [N, o] . W_j [o, i].
+            gemm(n, o, i, &g, (o, 1), wj, (i, 1), 0.0, &mut prev);
+            g = prev;
+        }
+        // `g` is d loss / d pooled [N, F]: route it to the arg-max slot's bias and weight row,
+        // and (for fed-back steps) to the slot's input through its weight rows.
+        let w = self.features.w;
+        if needs_dx {
+            out.dx.clear();
+            out.dx.resize(n * k, 0.0);
+        }
+        let (gw, gb, dx_all) = (&mut out.gw, &mut out.gb, &mut out.dx);
+        for col in 0..n {
+            let (gr, ar) = (
+                &g[col * f..(col + 1) * f],
+                &acts.arg[col * f..(col + 1) * f],
+            );
+            let col_inputs = &inputs[col * s..(col + 1) * s];
+            for e in 0..f {
+                let slot = ar[e] as usize;
+                let Input { row, value } = col_inputs[slot];
+                let (bi, wi) = (slot * f + e, row as usize * f + e);
+                assert!(bi < gb.len() && wi < gw.len());
+                // SAFETY: both indices were checked by the assert just above.
+                unsafe {
+                    *gb.get_unchecked_mut(bi) += gr[e];
+                    *gw.get_unchecked_mut(wi) += gr[e] * value;
+                }
+            }
+            if needs_dx {
+                let dx = &mut dx_all[col * k..(col + 1) * k];
+                let wj = &w[j * k * f..(j + 1) * k * f];
+                for e in 0..f {
+                    let slot = ar[e] as usize;
+                    if slot == d.action_slot {
+                        continue;
+                    }
+                    let (c0, c1) = (
+                        self.features.slot_start[slot],
+                        self.features.slot_start[slot + 1],
+                    );
+                    for (c, dxc) in dx[c0..c1].iter_mut().enumerate() {
+                        *dxc += gr[e] * wj[(c0 + c) * f + e];
+                    }
+                }
+            }
+        }
+    }
+}
