@@ -890,3 +890,7 @@ impl FactoredNet<'_> {
         }
     }
 }
+
+#[cfg(test)]
+#[path = "update_tests.rs"]
+mod tests;

@@ -119,7 +119,9 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         segments from one episode each. ``step`` is the update index (0-based).
         """
 
-    def loss_backward(self, obs: Tensor, actions: Tensor, step: int) -> tuple[float, dict[str, float]]:
+    def loss_backward(
+        self, obs: Tensor, actions: Tensor, step: int
+    ) -> tuple[float, dict[str, float]]:
         """:meth:`loss` of one update with its gradient accumulated into the parameters'
         ``.grad`` (as ``loss.backward()`` does); returns the loss value and the scalars to log.
 

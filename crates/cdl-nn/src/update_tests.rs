@@ -1,0 +1,330 @@
+use super::*;
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+/// Owned parameters and inputs of one update; `net()` / `segments()` borrow them.
+struct Problem {
+    variables: Vec<Variable>,
+    slot_start: Vec<usize>,
+    state_slot: Vec<usize>,
+    w: Vec<f32>,
+    b: Vec<f32>,
+    layers: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
+    states: Vec<f32>,
+    actions: Vec<i32>,
+    mask: Vec<bool>,
+    gumbel: Vec<f32>,
+    batch: usize,
+    horizon: usize,
+    variants: usize,
+    f: usize,
+}
+
+/// A random problem over `variables`, the action slot placed at `action_at`, `widths` of the
+/// MLP after the `f` features.
+fn problem(seed: u64, variables: Vec<Variable>, action_at: usize, horizon: usize) -> Problem {
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let (d, actions, f, batch, variants) = (variables.len(), 4usize, 6usize, 5usize, 2usize);
+    let s = d + 1;
+    // Slot order: the variables in order with the action inserted at `action_at`.
+    let mut state_slot = Vec::with_capacity(d);
+    let mut widths = Vec::with_capacity(s);
+    for (i, var) in variables.iter().enumerate() {
+        if i == action_at {
+            widths.push(actions);
+        }
+        state_slot.push(widths.len());
+        widths.push(var.width());
+    }
+    if action_at >= d {
+        widths.push(actions);
+    }
+    let mut slot_start = vec![0];
+    for w in &widths {
+        slot_start.push(slot_start.last().unwrap() + w);
+    }
+    let k = *slot_start.last().unwrap();
+    let mut uniform = |scale: f32, n: usize| -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+    };
+    let w = uniform(1.0, d * k * f);
+    let b = uniform(0.5, d * s * f);
+    let out = variables.iter().map(Variable::outputs).max().unwrap();
+    let dims = [f, 7, out];
+    let layers = dims
+        .windows(2)
+        .map(|p| {
+            (
+                uniform(0.6, d * p[1] * p[0]),
+                uniform(0.3, d * p[1]),
+                p[0],
+                p[1],
+            )
+        })
+        .collect();
+    let classes = variables
+        .iter()
+        .map(|v| match v {
+            Variable::Categorical { classes } => *classes,
+            Variable::Continuous { .. } => 1,
+        })
+        .max()
+        .unwrap();
+    let gumbel = uniform(1.0, (horizon - 1) * d * classes * variants * batch);
+    let mut rng = Pcg64Mcg::seed_from_u64(seed + 1);
+    let states = (0..batch * (horizon + 1) * d)
+        .map(|p| match variables[p % d] {
+            Variable::Categorical { classes } => rng.random_range(0..classes) as f32,
+            Variable::Continuous { input_loc, .. } => input_loc + rng.random_range(-1.0..1.0),
+        })
+        .collect();
+    let actions_v = (0..batch * horizon)
+        .map(|_| rng.random_range(0..actions as i32))
+        .collect();
+    let mut mask: Vec<bool> = (0..variants * batch * d * s)
+        .map(|_| rng.random_bool(0.75))
+        .collect();
+    for row in mask.chunks_mut(s) {
+        row[rng.random_range(0..s)] = true;
+    }
+    Problem {
+        variables,
+        slot_start,
+        state_slot,
+        w,
+        b,
+        layers,
+        states,
+        actions: actions_v,
+        mask,
+        gumbel,
+        batch,
+        horizon,
+        variants,
+        f,
+    }
+}
+
+impl Problem {
+    fn net(&self) -> FactoredNet<'_> {
+        FactoredNet {
+            features: PerInputLinear {
+                w: &self.w,
+                b: &self.b,
+                slot_start: &self.slot_start,
+                outputs: self.variables.len(),
+                features: self.f,
+            },
+            layers: self
+                .layers
+                .iter()
+                .map(|(w, b, inputs, outputs)| Dense {
+                    w,
+                    b,
+                    inputs: *inputs,
+                    outputs: *outputs,
+                })
+                .collect(),
+            state_slot: &self.state_slot,
+            variables: &self.variables,
+            log_std_min: -1.0,
+            log_std_span: 1.5,
+        }
+    }
+
+    fn segments(&self) -> Segments<'_> {
+        Segments {
+            batch: self.batch,
+            horizon: self.horizon,
+            variants: self.variants,
+            states: &self.states,
+            actions: &self.actions,
+            mask: &self.mask,
+            gumbel: &self.gumbel,
+        }
+    }
+
+    fn loss(&self) -> f64 {
+        let r = self.net().loss_and_gradients(&self.segments()).unwrap();
+        r.nll.iter().sum()
+    }
+}
+
+fn continuous(loc: f32, scale: f32) -> Variable {
+    Variable::Continuous {
+        input_loc: loc,
+        input_scale: scale,
+        target_loc: loc + 0.5,
+        target_scale: 0.7 * scale,
+    }
+}
+
+/// Central finite differences of the loss against the analytic gradient, on `picks` random
+/// entries of every parameter array. The loss must be smooth in the parameters near the point
+/// (no Gumbel sample fed back), which holds for categorical variables at `H = 1` and for
+/// continuous ones at any `H`.
+fn check_gradients(mut p: Problem, seed: u64) {
+    let grads = p.net().loss_and_gradients(&p.segments()).unwrap();
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let eps = 2e-3f32;
+    let mut checked = 0;
+    let mut differences = |p: &mut Problem, which: usize, grad: &[f32]| {
+        for _ in 0..12 {
+            let at = rng.random_range(0..grad.len());
+            fn param(p: &mut Problem, which: usize, at: usize) -> &mut f32 {
+                match which {
+                    0 => &mut p.w[at],
+                    1 => &mut p.b[at],
+                    l => {
+                        let layer = &mut p.layers[(l - 2) / 2];
+                        if l % 2 == 0 {
+                            &mut layer.0[at]
+                        } else {
+                            &mut layer.1[at]
+                        }
+                    }
+                }
+            }
+            let v = *param(p, which, at);
+            *param(p, which, at) = v + eps;
+            let up = p.loss();
+            *param(p, which, at) = v - eps;
+            let down = p.loss();
+            *param(p, which, at) = v;
+            let numeric = (up - down) / (2.0 * f64::from(eps));
+            let analytic = f64::from(grad[at]);
+            assert!(
+                (numeric - analytic).abs() <= 2e-3 + 2e-2 * analytic.abs(),
+                "parameter array {which}, entry {at}: numeric {numeric}, analytic {analytic}"
+            );
+            checked += 1;
+        }
+    };
+    differences(&mut p, 0, &grads.features_w);
+    differences(&mut p, 1, &grads.features_b);
+    for (l, (gw, gb)) in grads.layers.iter().enumerate() {
+        differences(&mut p, 2 + 2 * l, gw);
+        differences(&mut p, 3 + 2 * l, gb);
+    }
+    assert_eq!(checked, 12 * (2 + 2 * grads.layers.len()));
+}
+
+#[test]
+fn gradients_match_finite_differences_one_step() {
+    let vars = vec![
+        Variable::Categorical { classes: 3 },
+        continuous(2.0, 0.5),
+        Variable::Categorical { classes: 4 },
+        continuous(-1.0, 2.0),
+    ];
+    check_gradients(problem(1, vars, 1, 1), 10);
+}
+
+#[test]
+fn gradients_match_finite_differences_through_fed_back_means() {
+    // Continuous predictions are fed back as their (standardised) means: the rollout is smooth,
+    // so the input gradient path through three steps is checked too.
+    let vars = vec![
+        continuous(2.0, 0.5),
+        continuous(-1.0, 2.0),
+        continuous(0.0, 1.0),
+    ];
+    check_gradients(problem(2, vars, 3, 3), 20);
+}
+
+#[test]
+fn results_do_not_depend_on_thread_count() {
+    let vars = vec![
+        Variable::Categorical { classes: 3 },
+        continuous(2.0, 0.5),
+        Variable::Categorical { classes: 5 },
+    ];
+    let p = problem(3, vars, 0, 3);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| p.net().loss_and_gradients(&p.segments()).unwrap())
+    };
+    assert_eq!(run(1), run(3));
+}
+
+#[test]
+fn fed_back_samples_follow_the_gumbel_noise() {
+    // With overwhelming noise on one class, every fed-back sample is that class, so the loss
+    // of step 2 does not depend on the step-1 logits' own preference: changing the noise on the
+    // other classes only (still dominated) leaves every result equal.
+    let vars = vec![Variable::Categorical { classes: 3 }, continuous(0.0, 1.0)];
+    let mut p = problem(4, vars, 2, 2);
+    let (d, c, n) = (2, 3, p.variants * p.batch);
+    for (i, g) in p.gumbel.iter_mut().enumerate() {
+        let class = (i / n) % c;
+        let j = (i / (n * c)) % d;
+        *g = if j == 0 && class == 1 { 1e4 } else { 0.0 };
+    }
+    let a = p.net().loss_and_gradients(&p.segments()).unwrap();
+    for (i, g) in p.gumbel.iter_mut().enumerate() {
+        if (i / n) % c != 1 {
+            *g = 0.5;
+        }
+    }
+    let b = p.net().loss_and_gradients(&p.segments()).unwrap();
+    assert_eq!(a.nll, b.nll);
+}
+
+#[test]
+fn bad_inputs_are_reported() {
+    let vars = vec![Variable::Categorical { classes: 3 }, continuous(0.0, 1.0)];
+    let mut p = problem(5, vars, 2, 2);
+    p.states[0] = 3.0;
+    let err = p.net().loss_and_gradients(&p.segments()).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            NnError::BadValue {
+                name: "states",
+                position: 0,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    p.states[0] = 1.0;
+    p.actions[2] = 4;
+    let err = p.net().loss_and_gradients(&p.segments()).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            NnError::OutOfRange {
+                name: "actions",
+                position: 2,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    p.actions[2] = 0;
+    let s = 3;
+    for slot in 0..s {
+        p.mask[s + slot] = false; // sample 0, output 1
+    }
+    let err = p.net().loss_and_gradients(&p.segments()).unwrap_err();
+    assert_eq!(
+        err,
+        NnError::NoActiveInput {
+            sample: 0,
+            output: 1
+        }
+    );
+    p.mask[s] = true;
+    p.gumbel.pop();
+    let err = p.net().loss_and_gradients(&p.segments()).unwrap_err();
+    assert!(matches!(err, NnError::Size { name: "gumbel", .. }), "{err}");
+    p.gumbel.push(0.0);
+    p.net().loss_and_gradients(&p.segments()).unwrap();
+    let mut net = p.net();
+    net.layers.remove(0);
+    let err = net.loss_and_gradients(&p.segments()).unwrap_err();
+    assert!(matches!(err, NnError::Network { .. }), "{err}");
+}

@@ -1,0 +1,244 @@
+"""The fused Rust training update of CDL (``_core.factored_step``) against torch autograd."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from cdl import _core
+from cdl.data import DEFAULT_POLICY, SegmentSampler, collect, make_env
+from cdl.models import CDL, CDLConfig
+from cdl.models.layers import InputEncoder, VariableHeads
+from cdl.spec import ActionSpec, Variable, VariableSpec
+
+
+def mixed_spec() -> VariableSpec:
+    """Two categorical groups (3 and 4 classes) and continuous variables, interleaved, so slot
+    order differs from variable order and the Gumbel noise comes from two groups."""
+    state = [
+        Variable("c0", "categorical", 3),
+        Variable("x0", "continuous"),
+        Variable("c1", "categorical", 3),
+        Variable("c2", "categorical", 4),
+        Variable("x1", "continuous"),
+    ]
+    return VariableSpec(state, ActionSpec("discrete", 6))
+
+
+def segments(spec: VariableSpec, b: int, horizon: int, seed: int) -> tuple[torch.Tensor, ...]:
+    gen = torch.Generator().manual_seed(seed)
+    cols = []
+    for v in spec.state:
+        if v.is_categorical:
+            cols.append(torch.randint(v.num_classes, (b, horizon + 1), generator=gen).float())
+        else:
+            cols.append(3.0 + 0.5 * torch.randn(b, horizon + 1, generator=gen))
+    obs = torch.stack(cols, dim=2)
+    actions = torch.randint(spec.action.n, (b, horizon), generator=gen)
+    return obs, actions
+
+
+def model_for(spec: VariableSpec, seed: int = 0, **overrides: object) -> CDL:
+    torch.manual_seed(seed)
+    model = CDL(spec, CDLConfig(feature_dim=16, predictor_hidden=(12, 8), **overrides))
+    obs, _ = segments(spec, 64, 1, seed + 100)
+    flat = obs.reshape(-1, len(spec)).numpy()
+    model.fit_normalization(flat, flat[::-1].copy())  # loc ~3, scale ~0.5: not the identity
+    # A graph that is neither full nor empty, for the parents-only variant.
+    gen = torch.Generator().manual_seed(seed + 7)
+    model.cmi_ema.copy_(torch.rand(model.cmi_ema.shape, generator=gen) * 2 * model.threshold)
+    return model
+
+
+def grads_of(model: CDL, obs: torch.Tensor, actions: torch.Tensor, step: int, fused: bool):
+    model.use_fused_step = fused
+    model.zero_grad(set_to_none=True)
+    torch.manual_seed(1234)
+    loss, info = model.loss_backward(obs, actions, step)
+    after = torch.rand(3)  # the generator's state after the update
+    grads = {name: p.grad.clone() for name, p in model.named_parameters()}
+    return loss, info, grads, after
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3])
+@pytest.mark.parametrize("step", [0, 1])  # 0: with the parents-only variant
+def test_fused_update_matches_autograd(horizon: int, step: int) -> None:
+    spec = mixed_spec()
+    model = model_for(spec)
+    assert model.fused_step_available
+    obs, actions = segments(spec, 9, horizon, seed=horizon)
+    loss_a, info_a, grads_a, rng_a = grads_of(model, obs, actions, step, fused=False)
+    loss_f, info_f, grads_f, rng_f = grads_of(model, obs, actions, step, fused=True)
+    assert torch.equal(rng_a, rng_f), "the fused update must draw the same randomness"
+    assert loss_f == pytest.approx(loss_a, rel=1e-5)
+    assert (
+        info_f.keys()
+        == info_a.keys()
+        == ({"nll_full", "nll_drop", "nll_causal"} if step == 0 else {"nll_full", "nll_drop"})
+    )
+    for key in info_a:
+        assert info_f[key] == pytest.approx(info_a[key], rel=1e-5)
+    assert grads_f.keys() == grads_a.keys()
+    for name, g in grads_a.items():
+        scale = float(g.abs().max())
+        assert scale > 0, f"{name} got no gradient"
+        torch.testing.assert_close(grads_f[name], g, rtol=1e-4, atol=1e-5 * scale, msg=name)
+
+
+@pytest.mark.parametrize("env_name", ["chemical", "physical"])
+def test_fused_update_matches_autograd_on_the_envs(env_name: str) -> None:
+    kwargs = {"num_objects": 4, "graph": "full"} if env_name == "chemical" else {"num_objects": 3}
+    env = make_env(env_name, 4, 0, **kwargs)
+    data = collect(env, 400, policy=DEFAULT_POLICY[env_name], seed=0)
+    spec = env.variables
+    torch.manual_seed(0)
+    model = CDL(spec, CDLConfig.for_env(env_name, "full"))
+    model.fit_normalization(data.obs, data.next_obs)
+    assert model.fused_step_available
+    obs, actions = SegmentSampler(data, 3, seed=1).sample(16)
+    loss_a, _, grads_a, _ = grads_of(model, obs, actions, 0, fused=False)
+    loss_f, _, grads_f, _ = grads_of(model, obs, actions, 0, fused=True)
+    assert loss_f == pytest.approx(loss_a, rel=1e-5)
+    for name, g in grads_a.items():
+        scale = float(g.abs().max())
+        torch.testing.assert_close(grads_f[name], g, rtol=1e-4, atol=1e-5 * scale, msg=name)
+
+
+def test_fused_update_accumulates_like_backward() -> None:
+    spec = mixed_spec()
+    model = model_for(spec)
+    obs, actions = segments(spec, 5, 2, seed=0)
+    torch.manual_seed(0)
+    model.loss_backward(obs, actions, 1)
+    once = {n: p.grad.clone() for n, p in model.named_parameters()}
+    torch.manual_seed(0)
+    model.loss_backward(obs, actions, 1)  # no zero_grad: added, as loss.backward() adds
+    for n, p in model.named_parameters():
+        torch.testing.assert_close(p.grad, 2 * once[n])
+
+
+def test_fused_update_is_used_only_where_it_applies() -> None:
+    spec = mixed_spec()
+    assert model_for(spec).fused_step_available
+    assert not CDL(spec, CDLConfig(extractor_hidden=(8,))).fused_step_available
+    assert not CDL(spec, CDLConfig(residual=True)).fused_step_available
+    continuous_action = VariableSpec(list(spec.state), ActionSpec("continuous", 2))
+    assert not CDL(continuous_action).fused_step_available
+
+
+def test_fused_update_does_not_depend_on_the_thread_count(tmp_path) -> None:
+    script = textwrap.dedent(
+        """
+        import sys, numpy as np, torch
+        sys.path.insert(0, sys.argv[2])
+        from test_fused_update import mixed_spec, model_for, segments
+        spec = mixed_spec()
+        model = model_for(spec)
+        obs, actions = segments(spec, 40, 3, seed=5)
+        torch.manual_seed(0)
+        loss, _ = model.loss_backward(obs, actions, 0)
+        np.savez(sys.argv[1], loss=loss,
+                 **{n: p.grad.numpy() for n, p in model.named_parameters()})
+        """
+    )
+    results = []
+    for threads in (1, 2):
+        out = tmp_path / f"t{threads}.npz"
+        env = {**os.environ, "RAYON_NUM_THREADS": str(threads)}
+        here = os.path.dirname(__file__)
+        subprocess.run([sys.executable, "-c", script, str(out), here], check=True, env=env)
+        results.append(dict(np.load(out)))
+    one, two = results
+    assert one.keys() == two.keys()
+    for key in one:
+        assert np.array_equal(one[key], two[key]), key
+
+
+def _step_args(model: CDL, obs: torch.Tensor, actions: torch.Tensor) -> list:
+    """Valid arguments of ``_core.factored_step`` for one non-causal update."""
+    masks, variants = model._training_masks(obs.shape[0], 1, obs.device)
+    enc, heads, feats = model.encoder, model.heads, model.features
+    norm = torch.stack(
+        [enc.input_loc, enc.input_scale, heads.target_loc[:, 0], heads.target_scale[:, 0]], 1
+    )
+    return [
+        feats.weight.detach().numpy(),
+        feats.bias.detach().numpy(),
+        feats._slot_start.numpy(),
+        [w.detach().numpy() for w in model.predictor.weights],
+        [b.detach().numpy() for b in model.predictor.biases],
+        enc._slot_of_input[:-1].numpy(),
+        np.array([v.num_classes for v in model.spec.state], dtype=np.int64),
+        norm.numpy(),
+        (heads.log_std_min, heads.log_std_span),
+        obs.numpy(),
+        actions.to(torch.int32).numpy(),
+        masks.permute(2, 1, 0).contiguous().numpy(),
+        model._gumbel_noise(obs.shape[1] - 1, variants * obs.shape[0]).numpy(),
+        variants,
+    ]
+
+
+def test_fused_update_rejects_bad_inputs() -> None:
+    spec = mixed_spec()
+    model = model_for(spec)
+    obs, actions = segments(spec, 4, 2, seed=0)
+    args = _step_args(model, obs, actions)
+    nll, *_ = _core.factored_step(*args)
+    assert nll.shape == (2, 2)
+
+    def call(index: int, value: object) -> None:
+        bad = list(args)
+        bad[index] = value
+        _core.factored_step(*bad)
+
+    wrong_class = obs.clone()
+    wrong_class[1, 0, 3] = 4.0  # c2 has 4 classes
+    with pytest.raises(ValueError, match="states value 4 at flat position"):
+        call(9, wrong_class.numpy())
+    fractional = obs.clone()
+    fractional[0, 1, 0] = 0.5
+    with pytest.raises(ValueError, match=r"states value 0\.5"):
+        call(9, fractional.numpy())
+    with pytest.raises(ValueError, match=r"actions value 6 .* out of range"):
+        call(10, np.full(tuple(actions.shape), 6, dtype=np.int32))
+    no_input = args[11].copy()
+    no_input[3, 2] = False
+    with pytest.raises(ValueError, match="mask allows no input for sample 3, output 2"):
+        call(11, no_input)
+    with pytest.raises(ValueError, match="gumbel must have"):
+        call(12, args[12][:, :, :, :-1].copy())
+    with pytest.raises(ValueError, match="norm must have shape"):
+        call(7, args[7][:-1].copy())
+    with pytest.raises(ValueError, match="layer 1 reads 16 inputs, the previous gives 12"):
+        call(3, [args[3][0], args[3][0][:, :8].copy(), args[3][2]])
+    with pytest.raises(ValueError, match="states must have shape"):
+        call(9, obs[:, :1].numpy())
+    with pytest.raises(ValueError, match="C-contiguous"):
+        call(11, args[11].transpose(1, 0, 2))
+    with pytest.raises(ValueError, match="obs must have shape"):
+        model.loss_backward(obs[:, :1], actions[:, :0], 0)
+
+
+def test_feedback_standardises_continuous_predictions() -> None:
+    """A fed-back prediction enters the next step exactly as the observed value would."""
+    spec = mixed_spec()
+    enc, heads = InputEncoder(spec), VariableHeads(spec)
+    enc.set_normalization(torch.full((5,), 2.0), torch.full((5,), 0.25))
+    heads.set_normalization(torch.full((5,), 1.0), torch.full((5,), 0.5))
+    values = torch.tensor([[0.0, 2.5, 1.0, 3.0, 1.75], [2.0, 1.5, 2.0, 0.0, 2.0]])
+    out = torch.full((5, heads.out_dim, 2), -30.0)
+    for j, v in enumerate(spec.state):
+        if v.is_categorical:
+            out[j, values[:, j].long(), torch.arange(2)] = 30.0  # the class, surely sampled
+        else:
+            out[j, 0] = (values[:, j] - 1.0) / 0.5  # the mean equals the value
+    fed = heads.feedback(out, enc)
+    for got, want in zip(fed, enc.encode_state(values), strict=True):
+        torch.testing.assert_close(got.detach(), want)
