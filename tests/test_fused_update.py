@@ -242,3 +242,21 @@ def test_feedback_standardises_continuous_predictions() -> None:
     fed = heads.feedback(out, enc)
     for got, want in zip(fed, enc.encode_state(values), strict=True):
         torch.testing.assert_close(got.detach(), want)
+
+
+def test_fused_cmi_matches_the_tensor_path() -> None:
+    spec = mixed_spec()
+    model = model_for(spec)
+    obs, actions = segments(spec, 40, 1, seed=9)
+    batch = (obs[:, 0], actions[:, 0], obs[:, 1])
+    model.use_fused_step = False
+    want = model.cmi_batch(*batch)
+    model.use_fused_step = True
+    got = model.cmi_batch(*batch)
+    assert got.shape == want.shape == (len(spec), len(spec) + 1)
+    assert float(want.abs().max()) > 1e-3  # a test of something
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="states value 7"):
+        bad = obs[:, 0].clone()
+        bad[0, 0] = 7.0
+        model.cmi_batch(bad, actions[:, 0], obs[:, 1])

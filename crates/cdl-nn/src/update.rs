@@ -229,30 +229,48 @@ const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
 /// Features pooled per register block: the max and arg-max stay in registers over the slots.
 const POOL_LANES: usize = 16;
 
-/// Max and arg-max of features `e0 .. e0 + L` over `rows` (slot, offset, in `sources[1]`
-/// rather than `sources[0]`) into `h`, `a`; ties keep the earlier slot. Branch-free per lane,
-/// so the compiler vectorises it.
+/// Max and arg-max (and with `TOP2` the second largest) of features `e0 .. e0 + L` over `rows`
+/// (slot, offset, in `sources[1]` rather than `sources[0]`) into `h`, `a` (and `second`);
+/// ties keep the earlier slot. Branch-free per lane, so the compiler vectorises it.
 #[inline(always)]
-fn pool_lanes<const L: usize>(
+fn pool_lanes<const L: usize, const TOP2: bool>(
     rows: &[(u32, usize, bool)],
     sources: &[&[f32]; 2],
     e0: usize,
     h: &mut [f32],
     a: &mut [u32],
+    second: &mut [f32],
 ) {
     let mut top = [f32::NEG_INFINITY; L];
+    let mut next = [f32::NEG_INFINITY; L];
     let mut arg = [rows.first().map_or(0, |x| x.0); L];
-    for &(slot, offset, second) in rows {
-        let src = sources[usize::from(second)];
+    for &(slot, offset, scratch) in rows {
+        let src = sources[usize::from(scratch)];
         let v: &[f32; L] = src[offset + e0..offset + e0 + L].try_into().unwrap();
         for l in 0..L {
             let gt = v[l] > top[l];
+            if TOP2 {
+                let loser = if gt { top[l] } else { v[l] };
+                next[l] = if loser > next[l] { loser } else { next[l] };
+            }
             top[l] = if gt { v[l] } else { top[l] };
             arg[l] = if gt { slot } else { arg[l] };
         }
     }
     h[e0..e0 + L].copy_from_slice(&top);
     a[e0..e0 + L].copy_from_slice(&arg);
+    if TOP2 {
+        second[e0..e0 + L].copy_from_slice(&next);
+    }
+}
+
+/// The pooled features `[N, F]` of one output: max, arg-max and with `TOP2` the second
+/// largest over the used slots of each column.
+struct Pooled {
+    max: Vec<f32>,
+    arg: Vec<u32>,
+    /// `[N, F]` with `TOP2`, else empty.
+    second: Vec<f32>,
 }
 
 impl FactoredNet<'_> {
@@ -442,6 +460,121 @@ impl FactoredNet<'_> {
         }
     }
 
+    /// `[N, S]`: the inputs of the segments' first states (action slots unset).
+    fn initial_inputs(&self, seg: &Segments<'_>, d: &Dims) -> Vec<Input> {
+        let mut inputs = vec![Input::default(); d.n * d.s];
+        for n in 0..d.n {
+            let row = (n % d.b) * (d.h + 1) * d.j;
+            for (i, &value) in seg.states[row..row + d.j].iter().enumerate() {
+                inputs[n * d.s + self.state_slot[i]] = self.observed(i, value);
+            }
+        }
+        inputs
+    }
+
+    /// Sets the action slot of every column of `inputs` to the action of step `t`.
+    fn set_actions(&self, inputs: &mut [Input], seg: &Segments<'_>, d: &Dims, t: usize) {
+        let action_start = self.features.slot_start[d.action_slot] as u32;
+        for n in 0..d.n {
+            inputs[n * d.s + d.action_slot] = Input {
+                row: action_start + seg.actions[(n % d.b) * d.h + t] as u32,
+                value: 1.0,
+            };
+        }
+    }
+
+    /// CMI estimates on one batch of `B` transitions, `states [B, 2, d]` (`s`, `s'`) and
+    /// `actions [B]`: `[J, S]` in slot order, the batch mean of
+    /// `log p(s_j' | all inputs) - log p(s_j' | all inputs but slot s)` (paper Eq. 2).
+    ///
+    /// The max over all slots but `s` is the largest feature unless slot `s` holds it, then
+    /// the second largest, so one top-2 pass pools all `S + 1` variants.
+    pub fn cmi(&self, states: &[f32], actions: &[i32], batch: usize) -> Result<Vec<f64>, NnError> {
+        let (j, s) = (self.features.outputs, self.features.slots());
+        let mask = vec![true; batch * j * s];
+        let seg = Segments {
+            batch,
+            horizon: 1,
+            variants: 1,
+            states,
+            actions,
+            mask: &mask,
+            gumbel: &[],
+        };
+        let d = self.dims(&seg)?;
+        let mut inputs = self.initial_inputs(&seg, &d);
+        self.set_actions(&mut inputs, &seg, &d, 0);
+        let rows: Vec<Vec<f64>> = (0..d.j)
+            .into_par_iter()
+            .map(|j| self.cmi_output(j, &inputs, &seg, &d))
+            .collect();
+        Ok(rows.concat())
+    }
+
+    /// [`Self::cmi_impl`], compiled for AVX2 + FMA where the CPU has them.
+    fn cmi_output(&self, j: usize, inputs: &[Input], seg: &Segments<'_>, d: &Dims) -> Vec<f64> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { self.cmi_avx2(j, inputs, seg, d) };
+        }
+        self.cmi_impl(j, inputs, seg, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn cmi_avx2(
+        &self,
+        j: usize,
+        inputs: &[Input],
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) -> Vec<f64> {
+        self.cmi_impl(j, inputs, seg, d)
+    }
+
+    /// Output `j`'s row `[S]` of [`Self::cmi`].
+    #[inline(always)]
+    fn cmi_impl(&self, j: usize, inputs: &[Input], seg: &Segments<'_>, d: &Dims) -> Vec<f64> {
+        let (s, f, b) = (d.s, d.f, d.b);
+        let table = self.one_hot_table(j, d);
+        let all = vec![true; s];
+        let top2 = self.pool::<true>(j, &table, inputs, d, b, |_| &all);
+        // Column block 0: nothing dropped; block 1 + slot: that slot dropped.
+        let columns = (s + 1) * b;
+        let mut pooled = Vec::with_capacity(columns * f);
+        pooled.extend_from_slice(&top2.max);
+        for slot in 0..s as u32 {
+            pooled.extend(
+                top2.max
+                    .iter()
+                    .zip(&top2.second)
+                    .zip(&top2.arg)
+                    .map(|((&top, &second), &arg)| if arg == slot { second } else { top }),
+            );
+        }
+        let layers = self.mlp_forward(j, &pooled, columns);
+        let raw = layers.last().expect("validated: at least one layer");
+        let out_dim = raw.len() / columns;
+        let lp: Vec<f32> = (0..columns)
+            .map(|col| {
+                let target = seg.states[((col % b) * 2 + 1) * d.j + j];
+                self.head_log_prob(j, &raw[col * out_dim..(col + 1) * out_dim], target, None)
+            })
+            .collect();
+        (0..s)
+            .map(|slot| {
+                let dropped = &lp[(slot + 1) * b..(slot + 2) * b];
+                let total: f64 = lp[..b]
+                    .iter()
+                    .zip(dropped)
+                    .map(|(&full, &rest)| f64::from(full) - f64::from(rest))
+                    .sum();
+                total / b as f64
+            })
+            .collect()
+    }
+
     /// The loss terms of one update and the gradient of their sum (see the module docs).
     pub fn loss_and_gradients(&self, seg: &Segments<'_>) -> Result<StepResult, NnError> {
         let d = self.dims(seg)?;
@@ -463,22 +596,10 @@ impl FactoredNet<'_> {
             })
             .collect();
         // `[N, S]`: every slot's input, per step (the action's slot from the segments).
-        let mut inputs = vec![Input::default(); d.n * d.s];
-        for n in 0..d.n {
-            let row = (n % d.b) * (d.h + 1) * d.j;
-            for (i, &value) in seg.states[row..row + d.j].iter().enumerate() {
-                inputs[n * d.s + self.state_slot[i]] = self.observed(i, value);
-            }
-        }
-        let action_start = self.features.slot_start[d.action_slot] as u32;
+        let mut inputs = self.initial_inputs(seg, &d);
         let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
         for t in 0..d.h {
-            for n in 0..d.n {
-                inputs[n * d.s + d.action_slot] = Input {
-                    row: action_start + seg.actions[(n % d.b) * d.h + t] as u32,
-                    value: 1.0,
-                };
-            }
+            self.set_actions(&mut inputs, seg, &d, t);
             outputs
                 .par_iter_mut()
                 .for_each(|out| self.forward_step(out, t, &inputs, seg, &d));
@@ -537,6 +658,152 @@ impl FactoredNet<'_> {
             }
         }
         Ok(result)
+    }
+
+    /// `[K, F]`: the feature `b[j, slot(row)] + W[j, row]` of every one-hot input row of output
+    /// `j` (rows of continuous slots are left 0).
+    fn one_hot_table(&self, j: usize, d: &Dims) -> Vec<f32> {
+        let (s, f, k) = (d.s, d.f, d.k);
+        let (w, bias) = (self.features.w, self.features.b);
+        let mut table = vec![0.0; k * f];
+        for slot in (0..s).filter(|&slot| d.one_hot[slot]) {
+            let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
+            let rows = self.features.slot_start[slot]..self.features.slot_start[slot + 1];
+            for row in rows {
+                let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
+                for ((v, &b), &w) in table[row * f..(row + 1) * f].iter_mut().zip(br).zip(wr) {
+                    *v = b + w;
+                }
+            }
+        }
+        table
+    }
+
+    /// Pooled features of output `j` over the `n` columns of `inputs` (`[n, S]`), column `col`
+    /// using the slots `used(col)` (`[S]`); one-hot rows come from `table`.
+    #[inline(always)]
+    fn pool<'m, const TOP2: bool>(
+        &self,
+        j: usize,
+        table: &[f32],
+        inputs: &[Input],
+        d: &Dims,
+        n: usize,
+        used: impl Fn(usize) -> &'m [bool],
+    ) -> Pooled {
+        let (s, f, k) = (d.s, d.f, d.k);
+        let (w, bias) = (self.features.w, self.features.b);
+        let mut max = vec![f32::NEG_INFINITY; n * f];
+        let mut arg = vec![0u32; n * f];
+        let mut second = vec![f32::NEG_INFINITY; if TOP2 { n * f } else { 0 }];
+        // Per column: the features of its continuous slots, and every used slot's feature row.
+        let mut scratch: Vec<f32> = Vec::with_capacity(s * f);
+        let mut rows: Vec<(u32, usize, bool)> = Vec::with_capacity(s);
+        for col in 0..n {
+            scratch.clear();
+            rows.clear();
+            for (slot, _) in used(col).iter().enumerate().filter(|(_, u)| **u) {
+                let Input { row, value } = inputs[col * s + slot];
+                let row = row as usize;
+                if d.one_hot[slot] {
+                    rows.push((slot as u32, row * f, false));
+                } else {
+                    let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
+                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
+                    rows.push((slot as u32, scratch.len(), true));
+                    scratch.extend(br.iter().zip(wr).map(|(&b, &w)| b + value * w));
+                }
+            }
+            let h = &mut max[col * f..(col + 1) * f];
+            let a = &mut arg[col * f..(col + 1) * f];
+            let sec = if TOP2 {
+                &mut second[col * f..(col + 1) * f]
+            } else {
+                &mut []
+            };
+            let sources = [table, scratch.as_slice()];
+            let mut e0 = 0;
+            while e0 + POOL_LANES <= f {
+                pool_lanes::<POOL_LANES, TOP2>(&rows, &sources, e0, h, a, sec);
+                e0 += POOL_LANES;
+            }
+            for e in e0..f {
+                pool_lanes::<1, TOP2>(&rows, &sources, e, h, a, sec);
+            }
+        }
+        Pooled { max, arg, second }
+    }
+
+    /// The activations of output `j`'s MLP on pooled features `[n, F]`: per layer `[n, width]`,
+    /// after the ReLU for hidden layers, the raw outputs for the last.
+    #[inline(always)]
+    fn mlp_forward(&self, j: usize, pooled: &[f32], n: usize) -> Vec<Vec<f32>> {
+        let last = self.layers.len() - 1;
+        let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (o, i) = (layer.outputs, layer.inputs);
+            let input = if l == 0 { pooled } else { &layers[l - 1] };
+            let wj = &layer.w[j * o * i..(j + 1) * o * i];
+            let mut z = vec![0.0f32; n * o];
+            // z [n, o] = input [n, i] . W_j^T (W_j is [o, i]).
+            gemm(n, i, o, input, (i, 1), wj, (1, i), 0.0, &mut z);
+            let bj = &layer.b[j * o..(j + 1) * o];
+            for row in z.chunks_mut(o) {
+                for (v, &b) in row.iter_mut().zip(bj) {
+                    *v += b;
+                    if l < last && *v < 0.0 {
+                        *v = 0.0;
+                    }
+                }
+            }
+            layers.push(z);
+        }
+        layers
+    }
+
+    /// `log p(target | o)` of output `j` from its raw outputs `o` (`[out]`); with `grad =
+    /// (g, scale)` also writes `scale * d(-log p) / d o` into `g` (`[out]`, rows not used left).
+    #[inline(always)]
+    fn head_log_prob(
+        &self,
+        j: usize,
+        o: &[f32],
+        target: f32,
+        grad: Option<(&mut [f32], f32)>,
+    ) -> f32 {
+        match self.variables[j] {
+            Variable::Categorical { classes } => {
+                let o = &o[..classes];
+                let target = target as usize;
+                let max = o.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let sum: f32 = o.iter().map(|&v| (v - max).exp()).sum();
+                let lse = max + sum.ln();
+                if let Some((g, scale)) = grad {
+                    for (c, (g, &v)) in g.iter_mut().zip(o).enumerate() {
+                        let hit = if c == target { 1.0 } else { 0.0 };
+                        *g = ((v - lse).exp() - hit) * scale;
+                    }
+                }
+                o[target] - lse
+            }
+            Variable::Continuous {
+                target_loc,
+                target_scale,
+                ..
+            } => {
+                let mean = target_loc + target_scale * o[0];
+                let sig = 1.0 / (1.0 + (-o[1]).exp());
+                let log_std = self.log_std_min + self.log_std_span * sig;
+                let inv_std = (-log_std).exp();
+                let z = (target - mean) * inv_std;
+                if let Some((g, scale)) = grad {
+                    // d(-lp)/d mean = -z / std; d(-lp)/d log std = 1 - z^2.
+                    g[0] = -z * inv_std * target_scale * scale;
+                    g[1] = (1.0 - z * z) * self.log_std_span * sig * (1.0 - sig) * scale;
+                }
+                -0.5 * z * z - log_std - HALF_LOG_TWO_PI
+            }
+        }
     }
 
     /// [`Self::forward_impl`], compiled for AVX2 + FMA where the CPU has them.
@@ -612,78 +879,18 @@ impl FactoredNet<'_> {
         seg: &Segments<'_>,
         d: &Dims,
     ) {
-        let (j, s, f, n, k) = (out.j, d.s, d.f, d.n, d.k);
-        let (w, bias) = (self.features.w, self.features.b);
+        let (j, s, n) = (out.j, d.s, d.n);
         if t == 0 {
-            // The features of every one-hot row, `b[j, slot(row)] + W[j, row]`, once per update.
-            out.table = vec![0.0; k * f];
-            for slot in (0..s).filter(|&slot| d.one_hot[slot]) {
-                let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
-                let rows = self.features.slot_start[slot]..self.features.slot_start[slot + 1];
-                for row in rows {
-                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
-                    for ((v, &b), &w) in
-                        out.table[row * f..(row + 1) * f].iter_mut().zip(br).zip(wr)
-                    {
-                        *v = b + w;
-                    }
-                }
-            }
+            out.table = self.one_hot_table(j, d);
         }
-        let table = &out.table;
-        let mut pooled = vec![f32::NEG_INFINITY; n * f];
-        let mut arg = vec![0u32; n * f];
-        // Per column: the features of its continuous slots, and every used slot's feature row.
-        let mut scratch: Vec<f32> = Vec::with_capacity(s * f);
-        let mut rows: Vec<(u32, usize, bool)> = Vec::with_capacity(s);
-        for col in 0..n {
-            let used = &seg.mask[(col * d.j + j) * s..(col * d.j + j + 1) * s];
-            scratch.clear();
-            rows.clear();
-            for (slot, _) in used.iter().enumerate().filter(|(_, u)| **u) {
-                let Input { row, value } = inputs[col * s + slot];
-                let row = row as usize;
-                if d.one_hot[slot] {
-                    rows.push((slot as u32, row * f, false));
-                } else {
-                    let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
-                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
-                    rows.push((slot as u32, scratch.len(), true));
-                    scratch.extend(br.iter().zip(wr).map(|(&b, &w)| b + value * w));
-                }
-            }
-            let h = &mut pooled[col * f..(col + 1) * f];
-            let a = &mut arg[col * f..(col + 1) * f];
-            let sources = [table.as_slice(), scratch.as_slice()];
-            let mut e0 = 0;
-            while e0 + POOL_LANES <= f {
-                pool_lanes::<POOL_LANES>(&rows, &sources, e0, h, a);
-                e0 += POOL_LANES;
-            }
-            for e in e0..f {
-                pool_lanes::<1>(&rows, &sources, e, h, a);
-            }
-        }
+        let mask = &seg.mask;
+        let Pooled {
+            max: pooled, arg, ..
+        } = self.pool::<false>(j, &out.table, inputs, d, n, |col| {
+            &mask[(col * d.j + j) * s..(col * d.j + j + 1) * s]
+        });
+        let layers = self.mlp_forward(j, &pooled, n);
         let last = self.layers.len() - 1;
-        let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (o, i) = (layer.outputs, layer.inputs);
-            let input = if l == 0 { &pooled } else { &layers[l - 1] };
-            let wj = &layer.w[j * o * i..(j + 1) * o * i];
-            let mut z = vec![0.0f32; n * o];
-            // z [N, o] = input [N, i] . W_j^T (W_j is [o, i]).
-            gemm(n, i, o, input, (i, 1), wj, (1, i), 0.0, &mut z);
-            let bj = &layer.b[j * o..(j + 1) * o];
-            for row in z.chunks_mut(o) {
-                for (v, &b) in row.iter_mut().zip(bj) {
-                    *v += b;
-                    if l < last && *v < 0.0 {
-                        *v = 0.0;
-                    }
-                }
-            }
-            layers.push(z);
-        }
         let out_dim = self.layers[last].outputs;
         let raw = &layers[last];
         let mut dout = vec![0.0f32; n * out_dim];
@@ -699,17 +906,11 @@ impl FactoredNet<'_> {
                     soft = vec![0.0f32; n * classes];
                 }
                 for col in 0..n {
-                    let o = &raw[col * out_dim..col * out_dim + classes];
-                    let target = target_of(col) as usize;
-                    let max = o.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let sum: f32 = o.iter().map(|&v| (v - max).exp()).sum();
-                    let lse = max + sum.ln();
-                    out.nll[t * d.v + col / d.b] -= f64::from(o[target] - lse) / d.b as f64;
-                    let g = &mut dout[col * out_dim..col * out_dim + classes];
-                    for (c, (g, &v)) in g.iter_mut().zip(o).enumerate() {
-                        let hit = if c == target { 1.0 } else { 0.0 };
-                        *g = ((v - lse).exp() - hit) * inv_b;
-                    }
+                    let o = &raw[col * out_dim..(col + 1) * out_dim];
+                    let g = &mut dout[col * out_dim..(col + 1) * out_dim];
+                    let lp = self.head_log_prob(j, o, target_of(col), Some((g, inv_b)));
+                    out.nll[t * d.v + col / d.b] -= f64::from(lp) / d.b as f64;
+                    let o = &o[..classes];
                     if feeds_back {
                         let noise = |c: usize| seg.gumbel[((t * d.j + j) * d.c + c) * n + col];
                         let p = &mut soft[col * classes..(col + 1) * classes];
@@ -744,18 +945,11 @@ impl FactoredNet<'_> {
                 target_scale,
             } => {
                 for col in 0..n {
-                    let (o0, o1) = (raw[col * out_dim], raw[col * out_dim + 1]);
-                    let mean = target_loc + target_scale * o0;
-                    let sig = 1.0 / (1.0 + (-o1).exp());
-                    let log_std = self.log_std_min + self.log_std_span * sig;
-                    let inv_std = (-log_std).exp();
-                    let z = (target_of(col) - mean) * inv_std;
-                    let lp = -0.5 * z * z - log_std - HALF_LOG_TWO_PI;
+                    let o = &raw[col * out_dim..(col + 1) * out_dim];
+                    let g = &mut dout[col * out_dim..(col + 1) * out_dim];
+                    let lp = self.head_log_prob(j, o, target_of(col), Some((g, inv_b)));
                     out.nll[t * d.v + col / d.b] -= f64::from(lp) / d.b as f64;
-                    // d(-lp)/d mean = -z / std; d(-lp)/d log std = 1 - z^2.
-                    dout[col * out_dim] = -z * inv_std * target_scale * inv_b;
-                    dout[col * out_dim + 1] =
-                        (1.0 - z * z) * self.log_std_span * sig * (1.0 - sig) * inv_b;
+                    let mean = target_loc + target_scale * o[0];
                     if feeds_back {
                         out.next[col] = Input {
                             row: start,

@@ -216,6 +216,108 @@ fn indices(name: &str, values: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize
         .collect()
 }
 
+/// The owned pieces of a [`FactoredNet`] parsed from Python arguments.
+struct NetParts<'a> {
+    starts: Vec<usize>,
+    w: &'a [f32],
+    b: &'a [f32],
+    dims: (usize, usize),
+    layers: Vec<Dense<'a>>,
+    state_slot: Vec<usize>,
+    variables: Vec<Variable>,
+    log_std: (f32, f32),
+}
+
+impl NetParts<'_> {
+    fn net(&self) -> FactoredNet<'_> {
+        FactoredNet {
+            features: PerInputLinear {
+                w: self.w,
+                b: self.b,
+                slot_start: &self.starts,
+                outputs: self.dims.0,
+                features: self.dims.1,
+            },
+            layers: self.layers.clone(),
+            state_slot: &self.state_slot,
+            variables: &self.variables,
+            log_std_min: self.log_std.0,
+            log_std_span: self.log_std.1,
+        }
+    }
+}
+
+/// The network arguments shared by `factored_step` and `factored_cmi`.
+#[allow(clippy::too_many_arguments)]
+fn net_parts<'a>(
+    w: &'a PyReadonlyArray3<'_, f32>,
+    b: &'a PyReadonlyArray3<'_, f32>,
+    slot_start: &PyReadonlyArray1<'_, i64>,
+    layer_w: &'a [PyReadonlyArray3<'_, f32>],
+    layer_b: &'a [PyReadonlyArray3<'_, f32>],
+    state_slot: &PyReadonlyArray1<'_, i64>,
+    classes: &PyReadonlyArray1<'_, i64>,
+    norm: &PyReadonlyArray2<'_, f32>,
+    log_std: (f32, f32),
+) -> PyResult<NetParts<'a>> {
+    let starts = slot_starts(slot_start)?;
+    let (outputs, _, features) = w.as_array().dim();
+    if layer_w.len() != layer_b.len() {
+        return Err(PyValueError::new_err(format!(
+            "layer_w and layer_b must list the same layers, got {} and {}",
+            layer_w.len(),
+            layer_b.len()
+        )));
+    }
+    let mut layers = Vec::with_capacity(layer_w.len());
+    for (l, (lw, lb)) in layer_w.iter().zip(layer_b).enumerate() {
+        let (_, outputs, inputs) = lw.as_array().dim();
+        if lb.shape()[1..] != [outputs, 1] {
+            return Err(PyValueError::new_err(format!(
+                "layer_b[{l}] must have shape [J, {outputs}, 1], got {:?}",
+                lb.shape()
+            )));
+        }
+        layers.push(Dense {
+            w: slice("layer_w", lw)?,
+            b: slice("layer_b", lb)?,
+            inputs,
+            outputs,
+        });
+    }
+    let classes = indices("classes", classes)?;
+    if norm.shape() != [classes.len(), 4] {
+        return Err(PyValueError::new_err(format!(
+            "norm must have shape [d={}, 4], got {:?}",
+            classes.len(),
+            norm.shape()
+        )));
+    }
+    let variables = classes
+        .iter()
+        .zip(slice("norm", norm)?.chunks(4))
+        .map(|(&classes, p)| match classes {
+            0 => Variable::Continuous {
+                input_loc: p[0],
+                input_scale: p[1],
+                target_loc: p[2],
+                target_scale: p[3],
+            },
+            classes => Variable::Categorical { classes },
+        })
+        .collect();
+    Ok(NetParts {
+        starts,
+        w: slice("w", w)?,
+        b: slice("b", b)?,
+        dims: (outputs, features),
+        layers,
+        state_slot: indices("state_slot", state_slot)?,
+        variables,
+        log_std,
+    })
+}
+
 type LayerGrads<'py> = Vec<(Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<f32>>)>;
 type StepOut<'py> = (
     Bound<'py, PyArray2<f64>>,
@@ -253,55 +355,17 @@ fn factored_step<'py>(
     gumbel: PyReadonlyArray4<'py, f32>,
     variants: usize,
 ) -> PyResult<StepOut<'py>> {
-    let starts = slot_starts(&slot_start)?;
-    let features = per_input_linear(&w, slice("b", &b)?, &starts)?;
-    if layer_w.len() != layer_b.len() {
-        return Err(PyValueError::new_err(format!(
-            "layer_w and layer_b must list the same layers, got {} and {}",
-            layer_w.len(),
-            layer_b.len()
-        )));
-    }
-    let mut layers = Vec::with_capacity(layer_w.len());
-    for (l, (lw, lb)) in layer_w.iter().zip(&layer_b).enumerate() {
-        let (_, outputs, inputs) = lw.as_array().dim();
-        if lb.shape()[1..] != [outputs, 1] {
-            return Err(PyValueError::new_err(format!(
-                "layer_b[{l}] must have shape [J, {outputs}, 1], got {:?}",
-                lb.shape()
-            )));
-        }
-        layers.push(Dense {
-            w: slice("layer_w", lw)?,
-            b: slice("layer_b", lb)?,
-            inputs,
-            outputs,
-        });
-    }
-    let (state_slot, classes) = (
-        indices("state_slot", &state_slot)?,
-        indices("classes", &classes)?,
-    );
-    if norm.shape() != [classes.len(), 4] {
-        return Err(PyValueError::new_err(format!(
-            "norm must have shape [d={}, 4], got {:?}",
-            classes.len(),
-            norm.shape()
-        )));
-    }
-    let variables: Vec<Variable> = classes
-        .iter()
-        .zip(slice("norm", &norm)?.chunks(4))
-        .map(|(&classes, p)| match classes {
-            0 => Variable::Continuous {
-                input_loc: p[0],
-                input_scale: p[1],
-                target_loc: p[2],
-                target_scale: p[3],
-            },
-            classes => Variable::Categorical { classes },
-        })
-        .collect();
+    let parts = net_parts(
+        &w,
+        &b,
+        &slot_start,
+        &layer_w,
+        &layer_b,
+        &state_slot,
+        &classes,
+        &norm,
+        log_std,
+    )?;
     let (batch, steps, _) = states.as_array().dim();
     if steps < 2 {
         return Err(PyValueError::new_err(format!(
@@ -309,14 +373,7 @@ fn factored_step<'py>(
             states.shape()
         )));
     }
-    let net = FactoredNet {
-        features,
-        layers,
-        state_slot: &state_slot,
-        variables: &variables,
-        log_std_min: log_std.0,
-        log_std_span: log_std.1,
-    };
+    let net = parts.net();
     let seg = Segments {
         batch,
         horizon: steps - 1,
@@ -330,7 +387,7 @@ fn factored_step<'py>(
         .detach(|| net.loss_and_gradients(&seg))
         .map_err(CoreError::from)?;
     let (j, k, f) = w.as_array().dim();
-    let s = starts.len() - 1;
+    let s = parts.starts.len() - 1;
     let grads = result
         .layers
         .into_iter()
@@ -352,8 +409,57 @@ fn factored_step<'py>(
     ))
 }
 
+/// CMI estimates `[J, S]` (slot order) of the network of `factored_step` on one batch of
+/// transitions `states [B, 2, d]` (`s`, `s'`), `actions [B]` (int32): the batch mean of
+/// `log p(s_j' | all) - log p(s_j' | all but slot s)`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn factored_cmi<'py>(
+    py: Python<'py>,
+    w: PyReadonlyArray3<'py, f32>,
+    b: PyReadonlyArray3<'py, f32>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    layer_w: Vec<PyReadonlyArray3<'py, f32>>,
+    layer_b: Vec<PyReadonlyArray3<'py, f32>>,
+    state_slot: PyReadonlyArray1<'py, i64>,
+    classes: PyReadonlyArray1<'py, i64>,
+    norm: PyReadonlyArray2<'py, f32>,
+    log_std: (f32, f32),
+    states: PyReadonlyArray3<'py, f32>,
+    actions: PyReadonlyArray1<'py, i32>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let parts = net_parts(
+        &w,
+        &b,
+        &slot_start,
+        &layer_w,
+        &layer_b,
+        &state_slot,
+        &classes,
+        &norm,
+        log_std,
+    )?;
+    let (batch, steps, _) = states.as_array().dim();
+    if steps != 2 {
+        return Err(PyValueError::new_err(format!(
+            "states must have shape [B, 2, d] (s and s'), got {:?}",
+            states.shape()
+        )));
+    }
+    let net = parts.net();
+    let (states, actions) = (slice("states", &states)?, slice("actions", &actions)?);
+    let cmi = py
+        .detach(|| net.cmi(states, actions, batch))
+        .map_err(CoreError::from)?;
+    let (j, s) = (parts.dims.0, parts.starts.len() - 1);
+    Ok(Array2::from_shape_vec((j, s), cmi)
+        .expect("J * S estimates")
+        .into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(factored_step, m)?)?;
+    m.add_function(wrap_pyfunction!(factored_cmi, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_dropped, m)?)?;

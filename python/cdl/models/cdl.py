@@ -247,6 +247,36 @@ class CDL(DynamicsModel):
             and w.dtype == torch.float32
         )
 
+    def _fused_network(self) -> tuple[object, ...]:
+        """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
+        the parameters and normalisation buffers, no copies)."""
+        features, predictor, encoder, heads = (
+            self.features,
+            self.predictor,
+            self.encoder,
+            self.heads,
+        )
+        norm = torch.stack(
+            [
+                encoder.input_loc,
+                encoder.input_scale,
+                heads.target_loc[:, 0],
+                heads.target_scale[:, 0],
+            ],
+            dim=1,
+        )
+        return (
+            features.weight.detach().numpy(),
+            features.bias.detach().numpy(),
+            features._slot_start.numpy(),
+            [w.detach().numpy() for w in predictor.weights],
+            [b.detach().numpy() for b in predictor.biases],
+            encoder._slot_of_input[:-1].numpy(),
+            np.array([v.num_classes for v in self.spec.state], dtype=np.int64),
+            norm.numpy(),
+            (heads.log_std_min, heads.log_std_span),
+        )
+
     def _gumbel_noise(self, horizon: int, n: int) -> Tensor:
         """``[H - 1, J, C, N]`` Gumbel noise of the fed-back samples, drawn from torch's
         generator in the order :meth:`loss` draws it (per step, per categorical group)."""
@@ -282,26 +312,8 @@ class CDL(DynamicsModel):
         masks, num_variants = self._training_masks(b, step, obs.device)
         gumbel = self._gumbel_noise(horizon, num_variants * b)
         features, predictor = self.features, self.predictor
-        encoder, heads = self.encoder, self.heads
-        norm = torch.stack(
-            [
-                encoder.input_loc,
-                encoder.input_scale,
-                heads.target_loc[:, 0],
-                heads.target_scale[:, 0],
-            ],
-            dim=1,
-        )
         nll, grad_w, grad_b, layer_grads = _core.factored_step(
-            features.weight.detach().numpy(),
-            features.bias.detach().numpy(),
-            features._slot_start.numpy(),
-            [w.detach().numpy() for w in predictor.weights],
-            [b_.detach().numpy() for b_ in predictor.biases],
-            encoder._slot_of_input[:-1].numpy(),
-            np.array([v.num_classes for v in self.spec.state], dtype=np.int64),
-            norm.numpy(),
-            (heads.log_std_min, heads.log_std_span),
+            *self._fused_network(),
             obs.detach().to(torch.float32).contiguous().numpy(),
             actions.detach().to(torch.int32).contiguous().numpy(),
             masks.permute(2, 1, 0).contiguous().numpy(),
@@ -327,8 +339,17 @@ class CDL(DynamicsModel):
     # ------------------------------------------------------------------ CMI
     @torch.no_grad()
     def cmi_batch(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
-        """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing)."""
+        """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing). Where the
+        fused update applies, one Rust pass (``_core.factored_cmi``) computes it."""
         self.check_batch(obs, action, next_obs)
+        if self.use_fused_step and self.fused_step_available and obs.dtype == torch.float32:
+            from cdl import _core
+
+            states = torch.stack([obs, next_obs], dim=1).contiguous()
+            cmi = _core.factored_cmi(
+                *self._fused_network(), states.numpy(), action.to(torch.int32).contiguous().numpy()
+            )  # [J, S] in slot order
+            return torch.from_numpy(cmi).to(obs.dtype)[:, self.encoder._slot_of_input]
         slots, n = self.encoder.num_slots, obs.shape[0]
         pooled = self.features.pool_each_dropped(self.encoder.encode(obs, action))
         out = self._out(pooled)
