@@ -162,6 +162,56 @@ def max_features_backward(
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """``(grad_w [J, K, F], grad_b [J, S, F], grad_x [N, K])`` of ``sum(grad * pooled)``."""
 
+def factored_step(
+    w: npt.NDArray[np.float32],
+    b: npt.NDArray[np.float32],
+    slot_start: npt.NDArray[np.int64],
+    layer_w: list[npt.NDArray[np.float32]],
+    layer_b: list[npt.NDArray[np.float32]],
+    state_slot: npt.NDArray[np.int64],
+    classes: npt.NDArray[np.int64],
+    norm: npt.NDArray[np.float32],
+    log_std: tuple[float, float],
+    states: npt.NDArray[np.float32],
+    actions: npt.NDArray[np.int32],
+    mask: npt.NDArray[np.bool_],
+    gumbel: npt.NDArray[np.float32],
+    variants: int,
+) -> tuple[
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]],
+]:
+    """One fused CDL training update (``cdl.models.CDL.loss_backward``): the ``H``-step rollout
+    of ``variants`` masked copies of the batch, the negative log-likelihood ``[H, V]`` and the
+    gradients of its sum for ``w [J, K, F]``, ``b [J, S, F]`` and each layer
+    ``(layer_w[l] [J, out, in], layer_b[l] [J, out, 1])``.
+
+    Variable ``i`` is categorical with ``classes[i]`` classes, or continuous where it is 0, with
+    ``norm[i]`` = (input loc, input scale, target loc, target scale); ``state_slot [d]`` is each
+    variable's slot (the remaining slot is the action's). ``states [B, H + 1, d]``,
+    ``actions [B, H]``, ``mask [V * B, J, S]`` (true = use the slot), ``gumbel [H - 1, J, C,
+    V * B]`` (``C`` = the most classes, at least 1), ``log_std = (min, span)`` of the Normal
+    heads. Invalid shapes or values raise ValueError naming the argument."""
+
+def factored_cmi(
+    w: npt.NDArray[np.float32],
+    b: npt.NDArray[np.float32],
+    slot_start: npt.NDArray[np.int64],
+    layer_w: list[npt.NDArray[np.float32]],
+    layer_b: list[npt.NDArray[np.float32]],
+    state_slot: npt.NDArray[np.int64],
+    classes: npt.NDArray[np.int64],
+    norm: npt.NDArray[np.float32],
+    log_std: tuple[float, float],
+    states: npt.NDArray[np.float32],
+    actions: npt.NDArray[np.int32],
+) -> npt.NDArray[np.float64]:
+    """CMI estimates ``[J, S]`` (slot order) of the network of :func:`factored_step` on the
+    transitions ``states [B, 2, d]`` (``s``, ``s'``), ``actions [B]``: the batch mean of
+    ``log p(s_j' | all) - log p(s_j' | all but slot s)``."""
+
 # --- cdl-physical ----------------------------------------------------------------------------
 
 PHYSICAL_OUTCOMES: tuple[str, ...]

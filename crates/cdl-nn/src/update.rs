@@ -33,7 +33,7 @@
 
 use rayon::prelude::*;
 
-use crate::{NnError, PerInputLinear, check};
+use crate::{NnError, PerInputLinear, RowInputs, RowOutputs, Source, check, pool_row};
 
 /// One per-variable dense layer: `w` is `[J, outputs, inputs]`, `b` is `[J, outputs]`.
 #[derive(Debug, Clone, Copy)]
@@ -182,7 +182,7 @@ struct Input {
 struct Activations {
     /// `[N, F]` pooled features and `[N, F]` their arg-max slots.
     pooled: Vec<f32>,
-    arg: Vec<u32>,
+    arg: Vec<i32>,
     /// Per layer `[N, width]`: after the ReLU for hidden layers, the raw outputs for the last.
     layers: Vec<Vec<f32>>,
     /// `[N, out]`: d loss / d raw outputs of this step's own loss term.
@@ -226,49 +226,11 @@ struct Dims {
 
 const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
 
-/// Features pooled per register block: the max and arg-max stay in registers over the slots.
-const POOL_LANES: usize = 16;
-
-/// Max and arg-max (and with `TOP2` the second largest) of features `e0 .. e0 + L` over `rows`
-/// (slot, offset, in `sources[1]` rather than `sources[0]`) into `h`, `a` (and `second`);
-/// ties keep the earlier slot. Branch-free per lane, so the compiler vectorises it.
-#[inline(always)]
-fn pool_lanes<const L: usize, const TOP2: bool>(
-    rows: &[(u32, usize, bool)],
-    sources: &[&[f32]; 2],
-    e0: usize,
-    h: &mut [f32],
-    a: &mut [u32],
-    second: &mut [f32],
-) {
-    let mut top = [f32::NEG_INFINITY; L];
-    let mut next = [f32::NEG_INFINITY; L];
-    let mut arg = [rows.first().map_or(0, |x| x.0); L];
-    for &(slot, offset, scratch) in rows {
-        let src = sources[usize::from(scratch)];
-        let v: &[f32; L] = src[offset + e0..offset + e0 + L].try_into().unwrap();
-        for l in 0..L {
-            let gt = v[l] > top[l];
-            if TOP2 {
-                let loser = if gt { top[l] } else { v[l] };
-                next[l] = if loser > next[l] { loser } else { next[l] };
-            }
-            top[l] = if gt { v[l] } else { top[l] };
-            arg[l] = if gt { slot } else { arg[l] };
-        }
-    }
-    h[e0..e0 + L].copy_from_slice(&top);
-    a[e0..e0 + L].copy_from_slice(&arg);
-    if TOP2 {
-        second[e0..e0 + L].copy_from_slice(&next);
-    }
-}
-
 /// The pooled features `[N, F]` of one output: max, arg-max and with `TOP2` the second
 /// largest over the used slots of each column.
 struct Pooled {
     max: Vec<f32>,
-    arg: Vec<u32>,
+    arg: Vec<i32>,
     /// `[N, F]` with `TOP2`, else empty.
     second: Vec<f32>,
 }
@@ -518,7 +480,7 @@ impl FactoredNet<'_> {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { self.cmi_avx2(j, inputs, seg, d) };
         }
-        self.cmi_impl(j, inputs, seg, d)
+        self.cmi_impl::<false>(j, inputs, seg, d)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -530,21 +492,27 @@ impl FactoredNet<'_> {
         seg: &Segments<'_>,
         d: &Dims,
     ) -> Vec<f64> {
-        self.cmi_impl(j, inputs, seg, d)
+        self.cmi_impl::<true>(j, inputs, seg, d)
     }
 
     /// Output `j`'s row `[S]` of [`Self::cmi`].
     #[inline(always)]
-    fn cmi_impl(&self, j: usize, inputs: &[Input], seg: &Segments<'_>, d: &Dims) -> Vec<f64> {
+    fn cmi_impl<const AVX2: bool>(
+        &self,
+        j: usize,
+        inputs: &[Input],
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) -> Vec<f64> {
         let (s, f, b) = (d.s, d.f, d.b);
         let table = self.one_hot_table(j, d);
         let all = vec![true; s];
-        let top2 = self.pool::<true>(j, &table, inputs, d, b, |_| &all);
+        let top2 = self.pool::<AVX2, true>(j, &table, inputs, d, b, |_| &all);
         // Column block 0: nothing dropped; block 1 + slot: that slot dropped.
         let columns = (s + 1) * b;
         let mut pooled = Vec::with_capacity(columns * f);
         pooled.extend_from_slice(&top2.max);
-        for slot in 0..s as u32 {
+        for slot in 0..s as i32 {
             pooled.extend(
                 top2.max
                     .iter()
@@ -680,9 +648,12 @@ impl FactoredNet<'_> {
     }
 
     /// Pooled features of output `j` over the `n` columns of `inputs` (`[n, S]`), column `col`
-    /// using the slots `used(col)` (`[S]`); one-hot rows come from `table`.
+    /// using the slots `used(col)` (`[S]`); one-hot rows come from `table`, continuous ones are
+    /// computed in the pooling loop (the kernel of [`PerInputLinear::forward`], explicit AVX2
+    /// where `AVX2`).
     #[inline(always)]
-    fn pool<'m, const TOP2: bool>(
+    #[allow(clippy::too_many_arguments)]
+    fn pool<'m, const AVX2: bool, const TOP2: bool>(
         &self,
         j: usize,
         table: &[f32],
@@ -692,44 +663,40 @@ impl FactoredNet<'_> {
         used: impl Fn(usize) -> &'m [bool],
     ) -> Pooled {
         let (s, f, k) = (d.s, d.f, d.k);
-        let (w, bias) = (self.features.w, self.features.b);
         let mut max = vec![f32::NEG_INFINITY; n * f];
-        let mut arg = vec![0u32; n * f];
+        let mut arg = vec![0i32; n * f];
         let mut second = vec![f32::NEG_INFINITY; if TOP2 { n * f } else { 0 }];
-        // Per column: the features of its continuous slots, and every used slot's feature row.
-        let mut scratch: Vec<f32> = Vec::with_capacity(s * f);
-        let mut rows: Vec<(u32, usize, bool)> = Vec::with_capacity(s);
+        let mut active: Vec<(i32, Source)> = Vec::with_capacity(s);
         for col in 0..n {
-            scratch.clear();
-            rows.clear();
+            active.clear();
             for (slot, _) in used(col).iter().enumerate().filter(|(_, u)| **u) {
                 let Input { row, value } = inputs[col * s + slot];
                 let row = row as usize;
-                if d.one_hot[slot] {
-                    rows.push((slot as u32, row * f, false));
-                } else {
-                    let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
-                    let wr = &w[(j * k + row) * f..(j * k + row + 1) * f];
-                    rows.push((slot as u32, scratch.len(), true));
-                    scratch.extend(br.iter().zip(wr).map(|(&b, &w)| b + value * w));
-                }
+                active.push((
+                    slot as i32,
+                    if d.one_hot[slot] {
+                        Source::Row(row * f)
+                    } else {
+                        Source::Affine {
+                            bias: (j * s + slot) * f,
+                            weight: (j * k + row) * f,
+                            value,
+                        }
+                    },
+                ));
             }
-            let h = &mut max[col * f..(col + 1) * f];
-            let a = &mut arg[col * f..(col + 1) * f];
-            let sec = if TOP2 {
-                &mut second[col * f..(col + 1) * f]
-            } else {
-                &mut []
+            let row_inputs = RowInputs {
+                buf: table,
+                layer: &self.features,
+                active: &active,
             };
-            let sources = [table, scratch.as_slice()];
-            let mut e0 = 0;
-            while e0 + POOL_LANES <= f {
-                pool_lanes::<POOL_LANES, TOP2>(&rows, &sources, e0, h, a, sec);
-                e0 += POOL_LANES;
-            }
-            for e in e0..f {
-                pool_lanes::<1, TOP2>(&rows, &sources, e, h, a, sec);
-            }
+            let rows = col * f..(col + 1) * f;
+            let mut out = RowOutputs {
+                max: &mut max[rows.clone()],
+                arg: &mut arg[rows.clone()],
+                second: if TOP2 { &mut second[rows] } else { &mut [] },
+            };
+            pool_row::<AVX2, TOP2>(&row_inputs, f, &mut out);
         }
         Pooled { max, arg, second }
     }
@@ -820,7 +787,7 @@ impl FactoredNet<'_> {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { self.forward_avx2(out, t, inputs, seg, d) };
         }
-        self.forward_impl(out, t, inputs, seg, d)
+        self.forward_impl::<false>(out, t, inputs, seg, d)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -833,7 +800,7 @@ impl FactoredNet<'_> {
         seg: &Segments<'_>,
         d: &Dims,
     ) {
-        self.forward_impl(out, t, inputs, seg, d)
+        self.forward_impl::<true>(out, t, inputs, seg, d)
     }
 
     /// [`Self::backward_impl`], compiled for AVX2 + FMA where the CPU has them.
@@ -871,7 +838,7 @@ impl FactoredNet<'_> {
     /// Step `t` of output `out`: pooled features, the MLP, the loss term and its gradient with
     /// respect to the raw outputs, and the input fed back for step `t + 1`.
     #[inline(always)]
-    fn forward_impl(
+    fn forward_impl<const AVX2: bool>(
         &self,
         out: &mut Output,
         t: usize,
@@ -886,7 +853,7 @@ impl FactoredNet<'_> {
         let mask = &seg.mask;
         let Pooled {
             max: pooled, arg, ..
-        } = self.pool::<false>(j, &out.table, inputs, d, n, |col| {
+        } = self.pool::<AVX2, false>(j, &out.table, inputs, d, n, |col| {
             &mask[(col * d.j + j) * s..(col * d.j + j + 1) * s]
         });
         let layers = self.mlp_forward(j, &pooled, n);
