@@ -251,3 +251,28 @@ def test_keep_freed_memory_serves_large_tensors_from_the_kept_heap() -> None:
     del block
     # ... and kept there once freed, for the next update to reuse.
     assert libc.mallinfo2().fordblks >= size
+
+
+def test_fused_and_autograd_training_agree(tmp_path: Path) -> None:
+    """The fused update trains the same model as autograd, up to accumulated rounding."""
+    fused = train(small_config(tmp_path / "fused", 20)).model
+    autograd = train(small_config(tmp_path / "autograd", 20, fused_update=False)).model
+    assert isinstance(fused, CDL) and isinstance(autograd, CDL)
+    assert fused.use_fused_step and fused.fused_step_available and not autograd.use_fused_step
+    for (name, a), (_, b) in zip(
+        fused.state_dict().items(), autograd.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5, msg=name)
+    stored = json.loads((tmp_path / "autograd" / "train_config.json").read_text())
+    assert stored["fused_update"] is False
+
+
+def test_cli_autograd_flag(tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    argv = [
+        "train", "--num-objects", "2", "--num-transitions", "300", "--steps", "3",
+        "--batch-size", "4", "--model-arg", "feature_dim=4", "--out", str(out),
+        "--no-progress", "--autograd",
+    ]  # fmt: skip
+    assert cli_main(argv) == 0
+    assert json.loads((out / "train_config.json").read_text())["fused_update"] is False

@@ -221,6 +221,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-minutes", type=float, help="default 5")
     p.add_argument("--threads", type=int, default=1, help="torch threads (Rust kernels: all)")
     p.add_argument(
+        "--autograd",
+        action="store_true",
+        help="train with torch autograd instead of the fused Rust update (same loss and "
+        "gradients up to rounding, 2-3x slower; for comparison)",
+    )
+    p.add_argument(
         "--model-arg", action="append", metavar="KEY=VALUE", help="model config field (JSON)"
     )
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (JSON)")

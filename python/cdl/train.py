@@ -127,6 +127,10 @@ class TrainConfig:
     """torch intra-op threads. The heavy part of CDL (the fused feature kernel) runs on the Rust
     thread pool (``RAYON_NUM_THREADS``, default all cores); on a 2-core machine one torch thread
     for the remaining small tensor ops is fastest, as OpenMP threads otherwise contend with it."""
+    fused_update: bool = True
+    """Let models compute each update in one fused Rust pass where they can (CDL on the chemical
+    and physical environments: ``CDL.loss_backward``); ``False`` trains with torch autograd,
+    the same loss and gradients up to float rounding, 2-3x slower."""
     progress: bool = True
 
     def validate(self) -> None:
@@ -412,6 +416,8 @@ def train(
 
     # 3. Model and optimizer.
     model = METHODS[config.method](env.variables, config.model_config())
+    if hasattr(model, "use_fused_step"):
+        model.use_fused_step = config.fused_update
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     start, wall_time = 0, 0.0
     if resume:
@@ -627,6 +633,7 @@ def config_from_args(args: Any) -> tuple[TrainConfig, bool]:
         model=model,
         seed=args.seed,
         num_threads=args.threads,
+        fused_update=not args.autograd,
         progress=not args.no_progress,
         **fields,
     )

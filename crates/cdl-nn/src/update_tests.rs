@@ -328,3 +328,40 @@ fn bad_inputs_are_reported() {
     let err = net.loss_and_gradients(&p.segments()).unwrap_err();
     assert!(matches!(err, NnError::Network { .. }), "{err}");
 }
+
+#[test]
+fn cmi_equals_the_loss_with_each_slot_masked() {
+    // sum_j CMI[j, s] = nll(all but slot s) - nll(all), both from one-step, one-variant updates.
+    let vars = vec![
+        Variable::Categorical { classes: 3 },
+        continuous(2.0, 0.5),
+        Variable::Categorical { classes: 4 },
+    ];
+    let mut p = problem(6, vars, 1, 1);
+    p.variants = 1;
+    let (d, s, b) = (3, 4, p.batch);
+    p.gumbel.clear();
+    let states: Vec<f32> = p.states.clone();
+    let actions: Vec<i32> = p.actions.clone();
+    let cmi = p.net().cmi(&states, &actions, b).unwrap();
+    assert_eq!(cmi.len(), d * s);
+    let nll_with = |p: &mut Problem, dropped: Option<usize>| {
+        p.mask = (0..b * d * s).map(|i| Some(i % s) != dropped).collect();
+        p.net().loss_and_gradients(&p.segments()).unwrap().nll[0]
+    };
+    let full = nll_with(&mut p, None);
+    let mut informative = 0;
+    for slot in 0..s {
+        let want = nll_with(&mut p, Some(slot)) - full;
+        let got: f64 = (0..d).map(|j| cmi[j * s + slot]).sum();
+        assert!(
+            (got - want).abs() < 1e-5 * (1.0 + want.abs()),
+            "slot {slot}: {got} vs {want}"
+        );
+        informative += usize::from(want.abs() > 1e-3);
+    }
+    assert!(
+        informative >= 2,
+        "the masked losses should differ from the full one"
+    );
+}
