@@ -23,6 +23,11 @@ threshold, so every edge starts on, as in the authors' release). The edge ``s_i 
 iff ``CMI_ij >= threshold`` (``epsilon``); the diagonal is present by Assumption A3. All ``d + 1``
 "all but ``i``" variants come from one pass: the max over all inputs but ``i`` is the largest
 feature unless input ``i`` holds it, in which case it is the second largest (top-2 over inputs).
+
+Training updates and CMI estimates run as one fused Rust pass each where the network allows it
+(linear extractors, a discrete action: ``cdl._core.factored_step`` / ``factored_cmi``). They
+return what the tensor formulation here gives with autograd, up to float rounding, from the
+same draws of torch's generator (:meth:`CDL.loss_backward`).
 """
 
 from __future__ import annotations
@@ -281,29 +286,29 @@ class CDL(DynamicsModel):
         """``[H - 1, J, C, N]`` Gumbel noise of the fed-back samples, drawn from torch's
         generator in the order :meth:`loss` draws it (per step, per categorical group)."""
         d = len(self.spec)
-        groups = [(n_, g.width) for n_, g in enumerate(self.encoder.groups[:-1]) if g.categorical]
+        groups = [(k, g.width) for k, g in enumerate(self.encoder.groups[:-1]) if g.categorical]
         steps = max(horizon - 1, 0)
         noise = torch.zeros(steps, d, max([1] + [w for _, w in groups]), n)
         if len(groups) == 1:  # e.g. chemical colours: one draw gives the same stream
             index, width = groups[0]
             idx = self.encoder.state_index(index)
-            uniform_exp = torch.empty(steps, len(idx), width, n).exponential_()
-            noise[:, idx, :width] = -uniform_exp.log_()
+            exponential = torch.empty(steps, len(idx), width, n).exponential_()
+            noise[:, idx, :width] = -exponential.log_()
             return noise
         for t in range(horizon - 1):
             for index, width in groups:
                 idx = self.encoder.state_index(index)
-                uniform_exp = torch.empty(len(idx), width, n).exponential_()
-                noise[t, idx, :width] = -uniform_exp.log()
+                exponential = torch.empty(len(idx), width, n).exponential_()
+                noise[t, idx, :width] = -exponential.log()
         return noise
 
     def loss_backward(
         self, obs: Tensor, actions: Tensor, step: int
     ) -> tuple[float, dict[str, float]]:
-        """:meth:`loss` and its gradient. Where :attr:`fused_step_available` (the chemical
-        environments) and :attr:`use_fused_step`, both come from one Rust pass that draws the
-        same randomness from torch's generator and returns the same values as autograd up to
-        float rounding (tested); otherwise autograd on :meth:`loss`."""
+        """:meth:`loss` and its gradient. Where :attr:`fused_step_available` (the chemical and
+        physical environments) and :attr:`use_fused_step`, both come from one Rust pass that
+        draws the same randomness from torch's generator and returns the same values as
+        autograd up to float rounding (tested); otherwise autograd on :meth:`loss`."""
         if not (self.use_fused_step and self.fused_step_available):
             return super().loss_backward(obs, actions, step)
         from cdl import _core
