@@ -15,20 +15,8 @@ from cdl import _core
 from cdl.data import DEFAULT_POLICY, SegmentSampler, collect, make_env
 from cdl.models import CDL, CDLConfig
 from cdl.models.layers import InputEncoder, VariableHeads
-from cdl.spec import ActionSpec, Variable, VariableSpec
-
-
-def mixed_spec() -> VariableSpec:
-    """Two categorical groups (3 and 4 classes) and continuous variables, interleaved, so slot
-    order differs from variable order and the Gumbel noise comes from two groups."""
-    state = [
-        Variable("c0", "categorical", 3),
-        Variable("x0", "continuous"),
-        Variable("c1", "categorical", 3),
-        Variable("c2", "categorical", 4),
-        Variable("x1", "continuous"),
-    ]
-    return VariableSpec(state, ActionSpec("discrete", 6))
+from cdl.spec import ActionSpec, VariableSpec
+from test_models import mixed_spec  # categorical groups of 3 and 4 classes, continuous between
 
 
 def segments(spec: VariableSpec, b: int, horizon: int, seed: int) -> tuple[torch.Tensor, ...]:

@@ -196,7 +196,7 @@ def _bench_train(args: argparse.Namespace) -> None:
         f"{'vs autograd':>11} {'upd/CPU-s':>10}"
     )
     rows = bench_updates(args.steps or 200)
-    autograd = next(r["updates_per_s"] for r in rows if "torch autograd" in r["setting"])
+    autograd = next(r["updates_per_s"] for r in rows if r["autograd_baseline"])
     for row in rows:
         same_sizes = row["batch"] == 32 and row["horizon"] == 3
         ratio = f"{row['updates_per_s'] / autograd:>10.2f}x" if same_sizes else f"{'-':>11}"

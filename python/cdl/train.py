@@ -776,6 +776,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         rows.append(
             {
                 "setting": name,
+                "autograd_baseline": name == autograd,
                 "batch": batch,
                 "horizon": horizon,
                 "updates_per_s": per_s,

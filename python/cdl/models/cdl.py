@@ -252,6 +252,11 @@ class CDL(DynamicsModel):
             and w.dtype == torch.float32
         )
 
+    @property
+    def _fused(self) -> bool:
+        """Whether updates and CMI estimates take the fused Rust passes now."""
+        return self.use_fused_step and self.fused_step_available
+
     def _fused_network(self) -> tuple[object, ...]:
         """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
         the parameters and normalisation buffers, no copies)."""
@@ -309,7 +314,7 @@ class CDL(DynamicsModel):
         physical environments) and :attr:`use_fused_step`, both come from one Rust pass that
         draws the same randomness from torch's generator and returns the same values as
         autograd up to float rounding (tested); otherwise autograd on :meth:`loss`."""
-        if not (self.use_fused_step and self.fused_step_available):
+        if not self._fused:
             return super().loss_backward(obs, actions, step)
         from cdl import _core
 
@@ -347,7 +352,7 @@ class CDL(DynamicsModel):
         """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing). Where the
         fused update applies, one Rust pass (``_core.factored_cmi``) computes it."""
         self.check_batch(obs, action, next_obs)
-        if self.use_fused_step and self.fused_step_available and obs.dtype == torch.float32:
+        if self._fused and obs.dtype == torch.float32:
             from cdl import _core
 
             states = torch.stack([obs, next_obs], dim=1).contiguous()
