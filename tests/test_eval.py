@@ -423,3 +423,46 @@ def test_cli_eval_prints_a_summary(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "mlp" in out and "params" in out and "1-step accuracy: ID" in out
     assert "OOD sigma=1000" in out
+
+
+def test_cmi_bound_section_of_a_run(tmp_path, capsys) -> None:
+    """`cdl eval --cmi-bound`: the bound is 0 off the ground truth; with a threshold above every
+    bound, every true cross edge is undetectable and max_accuracy says how many that costs."""
+    import json
+
+    from cdl.cli import main
+    from cdl.eval.metrics import off_diagonal_mask
+    from cdl.eval.runs import cmi_bound_section
+    from cdl.train import TrainConfig, train
+
+    run = tmp_path / "cdl"
+    config = dict(env="chemical", graph="collider", num_objects=3, steps=10, num_transitions=600)
+    train(TrainConfig(**config, num_threads=1, progress=False, out=str(run)))
+    section = cmi_bound_section(run, samples=300, replicas=4)
+    truth = np.asarray(json.loads((run / "result.json").read_text())["ground_truth"])
+    bound, stderr = np.asarray(section["bound"]), np.asarray(section["stderr"])
+    assert bound.shape == truth.shape == stderr.shape and section["samples"] == 300
+    assert np.all(bound[~truth] == 0.0) and np.all(bound[truth & off_diagonal_mask(9)] >= 0.0)
+    assert section["threshold"] == 0.02
+    scores = np.asarray(json.loads((run / "result.json").read_text())["scores"])
+    missed = {(e["effect"], e["cause"]) for e in section["missed"]}
+    names = [f"obj{k}.{p}" for k in range(3) for p in ("color", "x", "y")] + ["action"]
+    want = {
+        (names[j], names[i]) for j, i in np.argwhere(truth & off_diagonal_mask(9) & (scores < 0.02))
+    }
+    assert missed == want
+
+    high = tmp_path / "high"
+    model = {"threshold": 50.0}
+    train(TrainConfig(**config, model=model, num_threads=1, progress=False, out=str(high)))
+    section = cmi_bound_section(high, samples=300, replicas=4)
+    cross = truth & off_diagonal_mask(9)
+    assert len(section["undetectable"]) == cross.sum()
+    assert section["max_accuracy"] == pytest.approx(1.0 - cross.sum() / off_diagonal_mask(9).sum())
+    assert (
+        main(["eval", str(high), "--num-starts", "20", "--horizon", "1", "--cmi-bound", "100"]) == 0
+    )
+    out = capsys.readouterr().out
+    assert "CMI upper bound (100 transitions)" in out and "undetectable: obj0.color" in out
+    with pytest.raises(ValueError, match="samples"):
+        cmi_bound_section(run, samples=1)

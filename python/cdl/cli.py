@@ -127,6 +127,15 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--horizon", type=int, default=5, help="prediction steps K (default 5)")
     p.add_argument("--seed", type=int, default=0, help="start-state / OOD noise seed (default 0)")
+    p.add_argument(
+        "--cmi-bound",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also compute an upper bound on the environment's true CMI of every edge from N "
+        "dataset transitions (chemical, physical): lists the true edges no estimator can find "
+        "at the run's threshold and the missed ones the bound does not rule out (default 0: off)",
+    )
     p.set_defaults(func=_run_eval)
 
 

@@ -11,7 +11,11 @@ checkpoint, the transition data) and adds an ``"evaluation"`` section to ``DIR/r
   :mod:`cdl.eval.metrics`);
 * ``prediction`` -- k-step ID and OOD prediction (:mod:`cdl.eval.prediction`) from
   ``num_starts`` start states of the run's held-out episodes (the same 10% split by episode that
-  training held out).
+  training held out);
+* ``cmi_bound`` -- only with ``cmi_bound_samples`` (``cdl eval --cmi-bound N``):
+  :func:`cmi_bound_section`, an upper bound on the environment's true CMI of every edge
+  (:mod:`cdl.eval.oracle`), the true edges no estimator can find at the run's threshold, and
+  the learned graph's misses with their bounds.
 
 The start states and the OOD noise depend only on the held-out data and ``seed``, and the model is
 evaluated in inference mode, so evaluating a run twice gives the same numbers (and every method
@@ -34,7 +38,7 @@ import numpy.typing as npt
 import torch
 
 from cdl.data import TransitionDataset
-from cdl.eval.metrics import graph_metrics, score_metrics
+from cdl.eval.metrics import graph_metrics, off_diagonal_mask, score_metrics
 from cdl.eval.prediction import evaluate_prediction, protocol_for, sample_segments
 from cdl.models import DynamicsModel
 from cdl.models.predictor import num_parameters
@@ -79,11 +83,13 @@ def evaluate(
     num_starts: int = 5000,
     horizon: int = 5,
     seed: int = 0,
+    cmi_bound_samples: int = 0,
 ) -> dict[str, Any]:
     """Evaluate the run in ``run_dir`` and store the numbers in its ``result.json``.
 
-    Returns the ``"evaluation"`` section. Raises ``ValueError`` when ``run_dir`` is not a
-    finished run (no ``result.json`` or checkpoint).
+    With ``cmi_bound_samples`` > 0 the section also gets ``"cmi_bound"``
+    (:func:`cmi_bound_section`). Returns the ``"evaluation"`` section. Raises ``ValueError`` when
+    ``run_dir`` is not a finished run (no ``result.json`` or checkpoint).
     """
     from cdl.train import load_run
 
@@ -120,9 +126,74 @@ def evaluate(
         seed=seed,
     )
     evaluation["prediction"] = evaluate_prediction(model, segments, protocol, seed=seed)
+    if cmi_bound_samples:
+        evaluation["cmi_bound"] = cmi_bound_section(run, cmi_bound_samples, seed=seed)
     result["evaluation"] = evaluation
     _atomic_json(result_path, result)
     return evaluation
+
+
+def cmi_bound_section(
+    run_dir: str | os.PathLike[str], samples: int = 4000, replicas: int = 32, seed: int = 0
+) -> dict[str, Any]:
+    """What the run's environment allows at its threshold: :func:`cdl.eval.oracle.cmi_upper_bound`
+    on ``samples`` random transitions of the run's dataset, set against the learned scores.
+
+    Keys: ``bound`` and ``stderr`` (``(d, d + 1)`` lists), ``samples``, ``threshold``,
+    ``undetectable`` (true off-diagonal edges whose bound is below the threshold by more than 3
+    standard errors: no consistent CMI estimator finds them at this threshold),
+    ``max_accuracy`` (the accuracy a learner that finds every other edge and no false one would
+    reach), and ``missed`` (true edges the learned graph lacks, with score and bound). Each edge
+    is ``{"effect", "cause", "score", "bound", "stderr"}``.
+    """
+    from cdl.eval.oracle import cmi_upper_bound
+    from cdl.train import _build_env
+
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
+        raise ValueError(f"samples must be an integer >= 2, got {samples!r}")
+    run = Path(run_dir)
+    result_path = run / "result.json"
+    if not result_path.exists():
+        raise ValueError(f"{run} has no result.json: train it first (cdl train --out {run})")
+    result = json.loads(result_path.read_text())
+    truth = _truth(result)
+    if truth is None:
+        raise ValueError(f"{run}'s environment has no ground truth to bound")
+    config = _train_config(run)
+    env = _build_env(config, run)
+    data_dir = Path(config.data) if config.data else run / "data"
+    data = TransitionDataset.load(data_dir)
+    rows = np.sort(np.random.default_rng(seed).permutation(len(data))[:samples])
+    bound, stderr = cmi_upper_bound(
+        env, data.obs[rows], data.action[rows], replicas=replicas, seed=seed, return_stderr=True
+    )
+    scores = np.asarray(result["scores"], dtype=np.float64)
+    threshold = float(result["threshold"])
+    names = [*result["variables"], "action"]
+    off = off_diagonal_mask(truth.shape[0])
+
+    def edges(mask: npt.NDArray[np.bool_]) -> list[dict[str, Any]]:
+        return [
+            {
+                "effect": names[j],
+                "cause": names[i],
+                "score": float(scores[j, i]),
+                "bound": float(bound[j, i]),
+                "stderr": float(stderr[j, i]),
+            }
+            for j, i in np.argwhere(mask)
+        ]
+
+    undetectable = truth & off & (bound + 3.0 * stderr < threshold)
+    return {
+        "samples": len(rows),
+        "threshold": threshold,
+        "bound": bound.tolist(),
+        "stderr": stderr.tolist(),
+        "undetectable": edges(undetectable),
+        "max_accuracy": float(1.0 - undetectable.sum() / off.sum()),
+        "missed": edges(truth & off & (scores < threshold)),
+    }
 
 
 class CurveLogger:
@@ -222,6 +293,32 @@ def summary_line(evaluation: dict[str, Any]) -> str:
 def main(args: Any) -> int:
     """``cdl eval DIR ...``: evaluate each run and print one summary line per run."""
     for run in args.runs:
-        evaluation = evaluate(run, num_starts=args.num_starts, horizon=args.horizon, seed=args.seed)
+        evaluation = evaluate(
+            run,
+            num_starts=args.num_starts,
+            horizon=args.horizon,
+            seed=args.seed,
+            cmi_bound_samples=args.cmi_bound,
+        )
         print(f"{run}: {summary_line(evaluation)}")
+        if "cmi_bound" in evaluation:
+            print(bound_summary(evaluation["cmi_bound"]))
     return 0
+
+
+def bound_summary(section: dict[str, Any]) -> str:
+    """Lines describing a :func:`cmi_bound_section`."""
+    thr = section["threshold"]
+    lines = [
+        f"  CMI upper bound ({section['samples']} transitions): "
+        f"{len(section['undetectable'])} true edges below epsilon {thr:g} "
+        f"(max accuracy {section['max_accuracy'] * 100:.2f}%)"
+    ]
+    for e in section["undetectable"]:
+        lines.append(f"    undetectable: {e['cause']} -> {e['effect']}: bound {e['bound']:.4f}")
+    for e in section["missed"]:
+        lines.append(
+            f"    missed: {e['cause']} -> {e['effect']}: score {e['score']:.4f}, "
+            f"bound {e['bound']:.4f} +- {e['stderr']:.4f}"
+        )
+    return "\n".join(lines)
