@@ -438,7 +438,8 @@ def test_cmi_bound_section_of_a_run(tmp_path, capsys) -> None:
     run = tmp_path / "cdl"
     config = dict(env="chemical", graph="collider", num_objects=3, steps=10, num_transitions=600)
     train(TrainConfig(**config, num_threads=1, progress=False, out=str(run)))
-    section = cmi_bound_section(run, samples=300, replicas=4)
+    section = cmi_bound_section(run, samples=300, replicas=4, weights="uniform")
+    assert section["weights"] == "uniform"
     truth = np.asarray(json.loads((run / "result.json").read_text())["ground_truth"])
     bound, stderr = np.asarray(section["bound"]), np.asarray(section["stderr"])
     assert bound.shape == truth.shape == stderr.shape and section["samples"] == 300
@@ -463,6 +464,9 @@ def test_cmi_bound_section_of_a_run(tmp_path, capsys) -> None:
         main(["eval", str(high), "--num-starts", "20", "--horizon", "1", "--cmi-bound", "100"]) == 0
     )
     out = capsys.readouterr().out
-    assert "CMI upper bound (100 transitions)" in out and "undetectable: obj0.color" in out
+    assert (
+        "CMI upper bound (100 transitions, fitted weights)" in out
+        and "undetectable: obj0.color" in out
+    )
     with pytest.raises(ValueError, match="samples"):
         cmi_bound_section(run, samples=1)

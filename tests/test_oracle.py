@@ -55,6 +55,44 @@ def test_collider_bound_is_the_closed_form() -> None:
     assert np.all(bound[0:12:3, 0:12:3][~np.eye(4, dtype=bool)] == 0.0)
 
 
+def test_collider_bounds_lie_above_the_exact_cmi_and_fitted_weights_are_tighter() -> None:
+    """The collider's true CMI is known in closed form: the roots are i.i.d. uniform and the
+    collider's current color was drawn from its table given them, unless the last action set it
+    (probability (1/N) (L - 1) / L over the steps of an episode of length L), so
+    p(s) = U(roots) [(1 - pi) CPT(s_j | roots) + pi / C]. Both bounds must lie above the exact
+    value (up to sampling error), and the fitted weights, which see the collider's color, must
+    give a tighter bound than the uniform ones."""
+    n, c, j, length = 5, 4, 4, 50
+    env = ChemicalEnv(num_envs=16, num_objects=n, num_colors=c, graph="collider", seed=3)
+    obs, act = _samples(env, 3000, seed=4)
+    params = env.export_params()
+    colors = obs[:, 0::3].astype(np.int64)
+    k, value = act // c, act % c
+    new = colors.copy()
+    new[np.arange(len(act)), k] = value
+    full = _cpt(params, j, new)
+    pi = (1 / n) * (length - 1) / length
+    uniform, se_u = cmi_upper_bound(env, obs, act, replicas=1, return_stderr=True)
+    fitted, se_f = cmi_upper_bound(env, obs, act, replicas=1, weights="fitted", return_stderr=True)
+    exact = []
+    for i in range(j):
+        options = [np.where(np.arange(n) == i, v, colors) for v in range(c)]
+        now = np.stack([_cpt(params, j, o)[np.arange(len(o)), colors[:, j]] for o in options], 1)
+        w = (1 - pi) * now + pi / c
+        w /= w.sum(1, keepdims=True)
+        nxt = np.stack([_cpt(params, j, np.where(np.arange(n) == i, v, new)) for v in range(c)], 1)
+        kl = _kl(full, (w[:, :, None] * nxt).sum(1))
+        exact.append(np.where((k == i) | (k == j), 0.0, kl).mean())
+    cols = 3 * np.arange(j)
+    exact = np.array(exact)
+    assert np.all(exact > 0.0)
+    assert np.all(exact <= uniform[3 * j, cols] + 3 * se_u[3 * j, cols])
+    assert np.all(exact <= fitted[3 * j, cols] + 3 * se_f[3 * j, cols])
+    assert fitted[3 * j, cols].sum() < uniform[3 * j, cols].sum()
+    # the gap the fitted weights close is most of the gap to the truth
+    assert (fitted[3 * j, cols] - exact).sum() < 0.5 * (uniform[3 * j, cols] - exact).sum()
+
+
 def test_chemical_bound_through_a_random_intermediate_matches_enumeration() -> None:
     """0 -> 2 <- 1, 2 -> 3 <- 1: acting on object 1 resamples 2 (which reads 0) and then 3 (which
     reads 2), so s0 -> s3' passes through a random intermediate. The Monte Carlo bound (R = 128)
@@ -153,6 +191,10 @@ def test_bad_arguments() -> None:
         cmi_upper_bound(env, obs, np.full(len(act), 9))
     with pytest.raises(ValueError, match="replicas"):
         cmi_upper_bound(env, obs, act, replicas=0)
+    with pytest.raises(ValueError, match="weights"):
+        cmi_upper_bound(env, obs, act, weights="learned")
+    with pytest.raises(ValueError, match="at least 4"):
+        cmi_upper_bound(env, obs[:3], act[:3], weights="fitted")
     bad = obs.copy()
     bad[0, 0] = 1.5
     with pytest.raises(ValueError, match="colors"):

@@ -8,9 +8,17 @@ the *mechanism* under a data distribution is
 where ``s_(i<-c)`` is ``s`` with ``s_i`` set to ``c``. The mixture weights are the data's own
 conditional of ``s_i``, which is not known in closed form. But for fixed ``(s_-i, a)`` that
 mixture is the distribution ``m`` minimising ``E_(s_i) KL(p(s_j' | s, a) || m)`` (Gibbs'
-inequality), so *any* other weights give an upper bound. :func:`cmi_upper_bound` uses the uniform
-weights over the values of ``s_i`` that keep the state valid, with the mechanism's exact
-conditionals, on the ``(s, a)`` pairs of a dataset:
+inequality), so *any* other weights ``w(c | s_-i, a)`` give an upper bound. :func:`cmi_upper_bound`
+uses the mechanism's exact conditionals on the ``(s, a)`` pairs of a dataset, with either weights
+
+* ``"uniform"``: uniform over the values of ``s_i`` that keep the state valid; or
+* ``"fitted"``: a multinomial logistic regression of ``s_i`` on the other categorical variables
+  and the action (one-hot), cross-fitted (fit on one half of the pairs, evaluated on the other,
+  and the other way round, so the weights never see the ``s_i`` they are evaluated on), mixed
+  with 1% of the uniform weights to keep every value possible. The closer the weights are to
+  the data's conditional, the tighter the bound; it stays an upper bound whatever they are.
+
+Then:
 
 * an edge whose bound is below epsilon cannot be recovered at that threshold by any consistent
   CMI estimator on this data distribution (a learner is not at fault for missing it);
@@ -48,6 +56,7 @@ def cmi_upper_bound(
     replicas: int = 32,
     seed: int = 0,
     chunk_size: int = 65_536,
+    weights: str = "uniform",
     return_stderr: bool = False,
 ) -> npt.NDArray[np.float64] | tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Upper bound ``(d, d + 1)`` (row = effect, column = cause, last column = the action) on the
@@ -63,6 +72,8 @@ def cmi_upper_bound(
             resampling (ignored for the deterministic physical env).
         seed: seeds the Monte Carlo draws.
         chunk_size: at most this many envs are stepped at once (memory).
+        weights: the mixture weights over the values of a cause, ``"uniform"`` or ``"fitted"``
+            (see the module docstring; fitted needs ``M >= 4``).
         return_stderr: also return the standard error of each entry over the ``M`` pairs (a
             bound of 0.008 +- 0.0005 is below epsilon 0.01 with confidence; one of 0.009 +-
             0.002 is not).
@@ -94,17 +105,22 @@ def cmi_upper_bound(
     for name, value, low in (("replicas", replicas, 1), ("chunk_size", chunk_size, 1)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if weights not in ("uniform", "fitted"):
+        raise ValueError(f"weights must be 'uniform' or 'fitted', got {weights!r}")
+    if weights == "fitted" and states.shape[0] < 4:
+        raise ValueError(f"weights='fitted' needs at least 4 pairs, got {states.shape[0]}")
     states = np.ascontiguousarray(states, dtype=np.float32)
     acts = acts.astype(np.int64)
+    mixing = _Weights(env, states, acts, num_actions, weights, seed)
     if isinstance(env, PhysicalEnv):
         if env.num_random_objects:
             raise ValueError(
                 "cmi_upper_bound needs a deterministic PhysicalEnv (num_random_objects=0), got "
                 f"num_random_objects={env.num_random_objects}"
             )
-        per_sample = _physical_bound(env, states, acts, chunk_size)
+        per_sample = _physical_bound(env, states, acts, chunk_size, mixing)
     else:
-        per_sample = _chemical_bound(env, states, acts, replicas, seed, chunk_size)
+        per_sample = _chemical_bound(env, states, acts, replicas, seed, chunk_size, mixing)
     m = states.shape[0]
     mean = per_sample.mean(0, dtype=np.float64)
     if not return_stderr:
@@ -117,9 +133,71 @@ def cmi_upper_bound(
     return mean, stderr
 
 
+class _Weights:
+    """Mixture weights ``w(c | s_-i, a)`` per cause (a state variable or the action), ``[M, C]``
+    over the cause's values, zero where ``valid`` is False and summing to 1 over each row."""
+
+    def __init__(
+        self,
+        env: Any,
+        states: npt.NDArray[np.float32],
+        acts: npt.NDArray[np.int64],
+        num_actions: int,
+        kind: str,
+        seed: int,
+    ) -> None:
+        self.kind = kind
+        variables = list(env.variables)
+        self.categorical = [i for i, v in enumerate(variables) if v.is_categorical]
+        self.classes = [v.num_classes for v in variables]
+        self.states, self.acts = states, acts
+        self.num_actions = num_actions
+        order = np.random.default_rng(seed).permutation(len(states))
+        self.folds = (np.sort(order[0::2]), np.sort(order[1::2]))
+
+    def _features(self, exclude: int | None) -> npt.NDArray[np.float32]:
+        """One-hot of every categorical state variable but ``exclude``, and of the action
+        (``exclude = None`` leaves the action out instead)."""
+        blocks = [
+            np.eye(self.classes[i], dtype=np.float32)[self.states[:, i].astype(np.int64)]
+            for i in self.categorical
+            if i != exclude
+        ]
+        if exclude is not None:
+            blocks.append(np.eye(self.num_actions, dtype=np.float32)[self.acts])
+        return np.concatenate(blocks, axis=1)
+
+    def __call__(self, cause: int | None, valid: npt.NDArray[np.bool_]) -> npt.NDArray[np.float64]:
+        """Weights for state variable ``cause`` (``None``: the action), given which values are
+        valid per pair (``[M, C]``)."""
+        uniform = valid / valid.sum(1, keepdims=True)
+        if self.kind == "uniform":
+            return uniform
+        from sklearn.linear_model import LogisticRegression
+
+        target = self.acts if cause is None else self.states[:, cause].astype(np.int64)
+        x = self._features(cause)
+        fitted = np.zeros(valid.shape)
+        for fit, apply in (self.folds, self.folds[::-1]):
+            labels = np.unique(target[fit])
+            if len(labels) == 1:
+                fitted[np.ix_(apply, labels)] = 1.0
+                continue
+            clf = LogisticRegression(max_iter=500).fit(x[fit], target[fit])
+            fitted[np.ix_(apply, clf.classes_)] = clf.predict_proba(x[apply])
+        fitted *= valid
+        total = fitted.sum(1, keepdims=True)
+        fitted = np.where(total > 0, fitted / np.where(total > 0, total, 1.0), uniform)
+        return 0.99 * fitted + 0.01 * uniform
+
+
 # --------------------------------------------------------------------------------- physical
 def _physical_bound(
-    env: Any, states: npt.NDArray[np.float32], acts: npt.NDArray[np.int64], chunk_size: int
+    env: Any,
+    states: npt.NDArray[np.float32],
+    acts: npt.NDArray[np.int64],
+    chunk_size: int,
+    mixing: _Weights,
 ) -> npt.NDArray[np.float32]:
     """Per-sample bound ``[M, d, d + 1]``."""
     from cdl.envs import PhysicalEnv
@@ -146,24 +224,36 @@ def _physical_bound(
     bound = np.zeros((m, d, d + 1), dtype=np.float32)
     for v in range(d):
         obj, axis = divmod(v, 2)
-        same = np.zeros((m, d))
-        valid = np.zeros(m)
-        for c in range(int(sizes[v])):
+        values = int(sizes[v])
+        valid = np.zeros((m, values), dtype=bool)
+        agree = np.zeros((m, values, d), dtype=bool)
+        for c in range(values):
             moved = cells[:, obj].copy()
             moved[:, axis] = c
             ok = ~((cells == moved[:, None, :]).all(-1) & (np.arange(n) != obj)).any(1)
             cf = states.copy()
             cf[:, v] = c
-            cf[~ok] = states[~ok]  # stays valid; masked out below
-            out = step(cf, acts)
-            same += ok[:, None] & (out == actual)
-            valid += ok
-        bound[:, :, v] = -np.log(same / valid[:, None])
-    same = np.zeros((m, d))
-    for a in range(5 * n):
-        same += step(states, np.full(m, a, dtype=np.int64)) == actual
-    bound[:, :, d] = -np.log(same / (5 * n))
+            cf[~ok] = states[~ok]  # stays valid; weighted 0 below
+            agree[:, c] = step(cf, acts) == actual
+            valid[:, c] = ok
+        w = mixing(v, valid)
+        bound[:, :, v] = _neg_log_agreement(w, agree)
+    num_actions = 5 * n
+    agree = np.stack(
+        [step(states, np.full(m, a, dtype=np.int64)) == actual for a in range(num_actions)], 1
+    )
+    w = mixing(None, np.ones((m, num_actions), dtype=bool))
+    bound[:, :, d] = _neg_log_agreement(w, agree)
     return bound
+
+
+def _neg_log_agreement(
+    w: npt.NDArray[np.float64], agree: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """``-log sum_c w_c [outcome_c == actual]`` per pair and effect (``w`` ``[M, C]``, ``agree``
+    ``[M, C, d]``), written as ``1 - disagreeing mass`` so that it is exactly 0 when every value
+    agrees."""
+    return -np.log1p(-np.einsum("mc,mcd->md", w, ~agree))
 
 
 def _step_chunks(
@@ -192,6 +282,7 @@ def _chemical_bound(
     replicas: int,
     seed: int,
     chunk_size: int,
+    mixing: _Weights,
 ) -> npt.NDArray[np.float32]:
     """Per-sample bound ``[M, d, d + 1]``."""
     import torch
@@ -250,14 +341,25 @@ def _chemical_bound(
             per_value.append(distributions(cf, acts))
         stacked = torch.stack(per_value, 1)  # [M, C(value), N, C]
         actual = stacked[torch.arange(m), torch.from_numpy(colors[:, i])]
-        bound[:, rows_of, 3 * i] = _kl(actual, stacked.mean(1)).numpy()
+        w = torch.from_numpy(mixing(3 * i, np.ones((m, c), dtype=bool)))
+        bound[:, rows_of, 3 * i] = _kl(actual, _mixture(w, stacked, actual)).numpy()
     per_action = [distributions(states, np.full(m, a, dtype=np.int64)) for a in range(n * c)]
     stacked = torch.stack(per_action, 1)
     actual = stacked[torch.arange(m), torch.from_numpy(acts)]
-    bound[:, rows_of, d] = _kl(actual, stacked.mean(1)).numpy()
+    w = torch.from_numpy(mixing(None, np.ones((m, n * c), dtype=bool)))
+    bound[:, rows_of, d] = _kl(actual, _mixture(w, stacked, actual)).numpy()
     # positions: redrawn i.i.d. every step and read by no mechanism; the diagonal of a position
     # is irrelevant (present by assumption), the rest is exactly 0
     return bound
+
+
+def _mixture(w: Any, stacked: Any, actual: Any) -> Any:
+    """``sum_v w_v stacked_v`` (``[M, V]``, ``[M, V, N, C]``) as ``actual + sum_v w_v (stacked_v -
+    actual)``: exactly ``actual`` when no value changes anything (common random numbers), so a
+    non-edge gets exactly 0."""
+    import torch
+
+    return actual + torch.einsum("mv,mvjc->mjc", w, stacked - actual[:, None])
 
 
 def _kl(p: Any, q: Any) -> Any:

@@ -134,12 +134,17 @@ def evaluate(
 
 
 def cmi_bound_section(
-    run_dir: str | os.PathLike[str], samples: int = 4000, replicas: int = 32, seed: int = 0
+    run_dir: str | os.PathLike[str],
+    samples: int = 4000,
+    replicas: int = 32,
+    seed: int = 0,
+    weights: str = "fitted",
 ) -> dict[str, Any]:
     """What the run's environment allows at its threshold: :func:`cdl.eval.oracle.cmi_upper_bound`
-    on ``samples`` random transitions of the run's dataset, set against the learned scores.
+    (with ``weights``, by default the fitted ones, the tighter bound) on ``samples`` random
+    transitions of the run's dataset, set against the learned scores.
 
-    Keys: ``bound`` and ``stderr`` (``(d, d + 1)`` lists), ``samples``, ``threshold``,
+    Keys: ``bound`` and ``stderr`` (``(d, d + 1)`` lists), ``samples``, ``weights``, ``threshold``,
     ``undetectable`` (true off-diagonal edges whose bound is below the threshold by more than 3
     standard errors: no consistent CMI estimator finds them at this threshold),
     ``max_accuracy`` (the accuracy a learner that finds every other edge and no false one would
@@ -165,7 +170,13 @@ def cmi_bound_section(
     data = TransitionDataset.load(data_dir)
     rows = np.sort(np.random.default_rng(seed).permutation(len(data))[:samples])
     bound, stderr = cmi_upper_bound(
-        env, data.obs[rows], data.action[rows], replicas=replicas, seed=seed, return_stderr=True
+        env,
+        data.obs[rows],
+        data.action[rows],
+        replicas=replicas,
+        seed=seed,
+        weights=weights,
+        return_stderr=True,
     )
     scores = np.asarray(result["scores"], dtype=np.float64)
     threshold = float(result["threshold"])
@@ -187,6 +198,7 @@ def cmi_bound_section(
     undetectable = truth & off & (bound + 3.0 * stderr < threshold)
     return {
         "samples": len(rows),
+        "weights": weights,
         "threshold": threshold,
         "bound": bound.tolist(),
         "stderr": stderr.tolist(),
@@ -310,7 +322,7 @@ def bound_summary(section: dict[str, Any]) -> str:
     """Lines describing a :func:`cmi_bound_section`."""
     thr = section["threshold"]
     lines = [
-        f"  CMI upper bound ({section['samples']} transitions): "
+        f"  CMI upper bound ({section['samples']} transitions, {section['weights']} weights): "
         f"{len(section['undetectable'])} true edges below epsilon {thr:g} "
         f"(max accuracy {section['max_accuracy'] * 100:.2f}%)"
     ]
