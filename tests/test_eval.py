@@ -200,6 +200,33 @@ def test_prediction_bars_print_means(tmp_path) -> None:
     assert (tmp_path / "bars.png").exists()
 
 
+def test_score_vs_bound_sorts_edges(tmp_path) -> None:
+    from cdl.plots import score_vs_bound
+
+    truth = np.zeros((3, 4), dtype=bool)
+    truth[np.arange(3), np.arange(3)] = True
+    truth[1, 0] = truth[2, 0] = truth[2, 1] = truth[0, 3] = True
+    scores = np.zeros((3, 4))
+    bound = np.zeros((3, 4))
+    scores[1, 0], bound[1, 0] = 0.05, 0.06  # found
+    scores[2, 0], bound[2, 0] = 0.001, 0.03  # missed, not ruled out
+    scores[2, 1], bound[2, 1] = 0.002, 0.005  # undetectable
+    scores[0, 3], bound[0, 3] = 0.3, 0.25  # found (the action)
+    scores[0, 1] = 0.5  # a false edge: not a true edge, not drawn
+    fig = score_vs_bound(scores, bound, truth, 0.01, path=tmp_path / "b.png")
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    assert labels == [
+        "found (2)",
+        "missed, bound >= threshold (1)",
+        "undetectable (bound < threshold) (1)",
+    ]
+    assert (tmp_path / "b.png").exists()
+    with pytest.raises(ValueError, match="shape"):
+        score_vs_bound(scores[:, :3], bound, truth, 0.01)
+    with pytest.raises(ValueError, match="threshold"):
+        score_vs_bound(scores, bound, truth, 0.0)
+
+
 def test_kstep_and_learning_curves(tmp_path) -> None:
     from cdl.plots import kstep_curves, learning_curves
 
@@ -452,6 +479,7 @@ def test_cmi_bound_section_of_a_run(tmp_path, capsys) -> None:
         (names[j], names[i]) for j, i in np.argwhere(truth & off_diagonal_mask(9) & (scores < 0.02))
     }
     assert missed == want
+    assert (run / "cmi_bound.png").stat().st_size > 0
 
     high = tmp_path / "high"
     model = {"threshold": 50.0}

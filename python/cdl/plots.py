@@ -12,6 +12,10 @@
 * :func:`kstep_curves` -- k-step prediction (k = 1..K), one panel per condition (ID, then each
   OOD noise scale sigma), one line per method (App. D.2.2).
 * :func:`learning_curves` -- graph F1 and held-out log-likelihood over training steps.
+* :func:`score_vs_bound` -- each true edge's learned CMI against the upper bound on its true CMI
+  (:func:`cdl.eval.cmi_upper_bound`), log-log, with the threshold drawn on both axes: points left
+  of the vertical line are edges no estimator finds at that threshold, points below the
+  horizontal line right of it are the learner's misses.
 
 Every function returns the :class:`matplotlib.figure.Figure` and, given ``path``, also saves it.
 They use the object-oriented API only (no ``pyplot`` state), so they are safe in worker processes
@@ -323,5 +327,71 @@ def learning_curves(
             ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def score_vs_bound(
+    scores: npt.ArrayLike,
+    bound: npt.ArrayLike,
+    truth: npt.ArrayLike,
+    threshold: float,
+    *,
+    stderr: npt.ArrayLike | None = None,
+    title: str | None = None,
+    path: str | Path | None = None,
+) -> Figure:
+    """Learned scores against the CMI upper bound for every true off-diagonal edge.
+
+    All matrices are ``(d, d + 1)``; ``stderr`` (optional) draws horizontal error bars of 3
+    standard errors. Each point is marked by where it falls: found (score >= threshold),
+    missed but not ruled out (bound >= threshold), or undetectable (bound < threshold).
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    b = np.asarray(bound, dtype=np.float64)
+    t = np.asarray(truth, dtype=bool)
+    if s.ndim != 2 or s.shape[1] != s.shape[0] + 1:
+        raise ValueError(f"scores must have shape (d, d + 1), got {s.shape}")
+    if b.shape != s.shape or t.shape != s.shape:
+        raise ValueError(f"bound and truth must have the shape of scores {s.shape}")
+    if not threshold > 0.0:
+        raise ValueError(f"threshold must be > 0, got {threshold}")
+    d = s.shape[0]
+    edges = t & ~np.eye(d, d + 1, dtype=bool)
+    floor = threshold / 100.0
+    x, y = np.maximum(b[edges], floor), np.maximum(s[edges], floor)
+    err = None if stderr is None else 3.0 * np.asarray(stderr, dtype=np.float64)[edges]
+    fig = Figure(figsize=(4.6, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    groups = (
+        ("found", y >= threshold, "#2ca02c", "o"),
+        ("missed, bound >= threshold", (y < threshold) & (x >= threshold), "#d62728", "s"),
+        ("undetectable (bound < threshold)", (x < threshold) & (y < threshold), "#7f7f7f", "x"),
+    )
+    for label, sel, color, marker in groups:
+        if not sel.any():
+            continue
+        ax.errorbar(
+            x[sel],
+            y[sel],
+            xerr=None if err is None else err[sel],
+            fmt=marker,
+            color=color,
+            markersize=4,
+            elinewidth=0.6,
+            label=f"{label} ({int(sel.sum())})",
+        )
+    top = max(float(x.max()), float(y.max()), threshold) * 1.5
+    ax.plot([floor, top], [floor, top], color="black", linewidth=0.6, linestyle=":")
+    ax.axvline(threshold, color="black", linewidth=0.8, linestyle="--")
+    ax.axhline(threshold, color="black", linewidth=0.8, linestyle="--")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(floor, top)
+    ax.set_ylim(floor, top)
+    ax.set_xlabel("upper bound on the true CMI")
+    ax.set_ylabel("learned score")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(title or f"true edges, threshold {threshold:g}", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

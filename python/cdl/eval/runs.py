@@ -149,7 +149,8 @@ def cmi_bound_section(
     standard errors: no consistent CMI estimator finds them at this threshold),
     ``max_accuracy`` (the accuracy a learner that finds every other edge and no false one would
     reach), and ``missed`` (true edges the learned graph lacks, with score and bound). Each edge
-    is ``{"effect", "cause", "score", "bound", "stderr"}``.
+    is ``{"effect", "cause", "score", "bound", "stderr"}``. Also draws
+    :func:`cdl.plots.score_vs_bound` into ``run_dir/cmi_bound.png``.
     """
     from cdl.eval.oracle import cmi_upper_bound
     from cdl.train import _build_env
@@ -196,6 +197,17 @@ def cmi_bound_section(
         ]
 
     undetectable = truth & off & (bound + 3.0 * stderr < threshold)
+    from cdl.plots import score_vs_bound
+
+    score_vs_bound(
+        scores,
+        bound,
+        truth,
+        threshold,
+        stderr=stderr,
+        title=f"{run.name}: learned CMI vs upper bound ({weights} weights)",
+        path=run / "cmi_bound.png",
+    )
     return {
         "samples": len(rows),
         "weights": weights,
