@@ -33,9 +33,11 @@ Supported mechanisms:
   i.i.d. noise that no mechanism reads, so every entry in a position row or column except the
   diagonal is exactly 0.
 * :class:`cdl.envs.PhysicalEnv` without distractors: the step is deterministic, so
-  ``KL = -log(fraction of the valid values c that give the same s_j')``, exact.
+  ``KL = -log(weight of the valid values c that give the same s_j')``, exact.
 
-The action column uses the uniform mixture over all actions.
+The action column mixes over all actions, with the same two choices of weights (the fitted ones
+from the state). The Monte Carlo estimate of a KL is biased upwards (KL is jointly convex), so it
+errs on the side of a larger bound: an edge it puts below epsilon is below it.
 """
 
 from __future__ import annotations
