@@ -174,6 +174,10 @@ def test_physical_bound_is_positive_only_on_edges_and_has_stderr() -> None:
     off = ~np.eye(10, 11, dtype=bool)
     assert np.all(bound[off] > 0.0)
     assert np.median(stderr[off] / bound[off]) < 0.5
+    # the scripted policy makes positions predictable from the others: fitted weights are tighter
+    fitted = cmi_upper_bound(env, obs, act, weights="fitted")
+    assert np.all(fitted[~truth] == 0.0) and np.all(np.isfinite(fitted))
+    assert fitted[off].mean() < 0.8 * bound[off].mean()
 
 
 def test_bad_arguments() -> None:
