@@ -259,20 +259,24 @@ def _neg_log_agreement(
 
 
 def _step_chunks(
-    sim: Any, states: npt.NDArray[np.float32], acts: npt.NDArray[np.int64]
+    sim: Any,
+    states: npt.NDArray[np.float32],
+    acts: npt.NDArray[np.int64],
+    seeds: npt.NDArray[np.int64] | None = None,
 ) -> npt.NDArray[np.float32]:
-    """``states`` stepped once with ``acts`` through ``sim`` (a padded batch per chunk)."""
+    """``states`` stepped once with ``acts`` through ``sim`` (a padded batch per chunk); with
+    ``seeds``, row ``r``'s env is reseeded with ``seeds[r]`` first (common random numbers)."""
     size = sim.num_envs
     out = np.empty_like(states)
     for start in range(0, len(states), size):
         rows = slice(start, start + size)
         k = len(states[rows])
-        batch = np.repeat(states[rows][:1], size, axis=0)
-        batch[:k] = states[rows]
-        act = np.zeros(size, dtype=np.int64)
-        act[:k] = acts[rows]
-        sim.set_state(batch)
-        out[rows] = sim.step(act)[0][:k]
+        pad = np.zeros(size, dtype=np.int64)
+        pad[:k] = np.arange(k)
+        if seeds is not None:
+            sim.reset(seed=[int(x) for x in seeds[rows][pad]])
+        sim.set_state(states[rows][pad])
+        out[rows] = sim.step(acts[rows][pad])[0][:k]
     return out
 
 
@@ -304,32 +308,28 @@ def _chemical_bound(
     sim = ChemicalEnv.from_params(params, num_envs=min(per_chunk, m) * replicas)
     base_seed = np.random.default_rng(seed).integers(0, 2**62, size=m)
 
+    resampled = _descendants(dag)  # [k, j]: acting on k resamples j
+    seeds = (base_seed[:, None] + np.arange(replicas)[None, :]).reshape(-1)
+
     def distributions(s: npt.NDArray[np.float32], a: npt.NDArray[np.int64]) -> torch.Tensor:
-        """``p(color_j' | s, a)`` for every object ``j``: ``[M, N, C]``, float64."""
+        """``p(color_j' | s, a)`` for every object ``j``: ``[M, N, C]``, float64. Replica ``r``
+        of pair ``p`` always uses the same env seed (common random numbers)."""
+        new_all = _step_chunks(sim, np.repeat(s, replicas, axis=0), np.repeat(a, replicas), seeds)[
+            :, 0::3
+        ].astype(np.int64)
         out = torch.empty(m, n, c, dtype=torch.float64)
         for start in range(0, m, per_chunk):
             rows = slice(start, start + per_chunk)
             k = len(s[rows])
-            # common random numbers: replica r of sample i always uses the same env seed
-            seeds = (base_seed[rows][:, None] + np.arange(replicas)[None, :]).reshape(-1)
-            batch = np.repeat(s[rows], replicas, axis=0)
-            act = np.repeat(a[rows], replicas)
-            pad = sim.num_envs - len(batch)
-            if pad:
-                batch = np.concatenate([batch, np.repeat(batch[:1], pad, axis=0)])
-                act = np.concatenate([act, np.repeat(act[:1], pad)])
-                seeds = np.concatenate([seeds, np.repeat(seeds[:1], pad)])
-            sim.reset(seed=[int(x) for x in seeds])
-            sim.set_state(batch)
-            new = sim.step(act)[0][: k * replicas, 0::3].astype(np.int64)
-            onehot = torch.nn.functional.one_hot(torch.from_numpy(new), c).reshape(len(new), n * c)
-            hidden = torch.relu(torch.einsum("bi,jhi->bjh", onehot.float(), w1) + b1)
+            new = torch.from_numpy(new_all[start * replicas : (start + k) * replicas])
+            point = torch.nn.functional.one_hot(new, c)
+            hidden = torch.relu(
+                torch.einsum("bi,jhi->bjh", point.reshape(len(new), n * c).float(), w1) + b1
+            )
             probs = torch.softmax(torch.einsum("bjh,jch->bjc", hidden, w2) + b2, dim=-1).double()
             # an object that is not resampled keeps (or is set to) a known color
-            resampled = _descendants(dag)[a[rows] // c]  # [k, N]
-            point = torch.nn.functional.one_hot(torch.from_numpy(new), c).double()
-            keep = torch.from_numpy(np.repeat(resampled, replicas, axis=0))[:, :, None]
-            probs = torch.where(keep, probs, point)
+            keep = torch.from_numpy(np.repeat(resampled[a[rows] // c], replicas, axis=0))
+            probs = torch.where(keep[:, :, None], probs, point.double())
             out[rows] = probs.reshape(k, replicas, n, c).mean(1)
         return out
 

@@ -63,13 +63,25 @@ def _train_config(run_dir: Path) -> Any:
     return TrainConfig.from_dict(json.loads(path.read_text()))
 
 
+def _run_dataset(run: Path, config: Any) -> TransitionDataset:
+    """The whole dataset a run trained on (``--data``, or the one it collected into DIR/data)."""
+    return TransitionDataset.load(Path(config.data) if config.data else run / "data")
+
+
 def heldout_data(run_dir: str | os.PathLike[str]) -> TransitionDataset:
     """The held-out episodes of a run: its dataset split exactly as training split it."""
     run = Path(run_dir)
     config = _train_config(run)
-    data_dir = Path(config.data) if config.data else run / "data"
-    dataset = TransitionDataset.load(data_dir)
-    return dataset.split(config.heldout_fraction, seed=config.seed)[1]
+    return _run_dataset(run, config).split(config.heldout_fraction, seed=config.seed)[1]
+
+
+def _read_result(run: Path) -> dict[str, Any]:
+    """A finished run's ``result.json``; ValueError when it has none."""
+    path = run / "result.json"
+    if not path.exists():
+        raise ValueError(f"{run} has no result.json: train it first (cdl train --out {run})")
+    result: dict[str, Any] = json.loads(path.read_text())
+    return result
 
 
 def _truth(result: dict[str, Any]) -> npt.NDArray[np.bool_] | None:
@@ -94,10 +106,7 @@ def evaluate(
     from cdl.train import load_run
 
     run = Path(run_dir)
-    result_path = run / "result.json"
-    if not result_path.exists():
-        raise ValueError(f"{run} has no result.json: train it first (cdl train --out {run})")
-    result = json.loads(result_path.read_text())
+    result = _read_result(run)
     config = _train_config(run)
     model = load_run(run)
     model.eval()
@@ -129,7 +138,7 @@ def evaluate(
     if cmi_bound_samples:
         evaluation["cmi_bound"] = cmi_bound_section(run, cmi_bound_samples, seed=seed)
     result["evaluation"] = evaluation
-    _atomic_json(result_path, result)
+    _atomic_json(run / "result.json", result)
     return evaluation
 
 
@@ -158,17 +167,13 @@ def cmi_bound_section(
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
         raise ValueError(f"samples must be an integer >= 2, got {samples!r}")
     run = Path(run_dir)
-    result_path = run / "result.json"
-    if not result_path.exists():
-        raise ValueError(f"{run} has no result.json: train it first (cdl train --out {run})")
-    result = json.loads(result_path.read_text())
+    result = _read_result(run)
     truth = _truth(result)
     if truth is None:
         raise ValueError(f"{run}'s environment has no ground truth to bound")
     config = _train_config(run)
     env = _build_env(config, run)
-    data_dir = Path(config.data) if config.data else run / "data"
-    data = TransitionDataset.load(data_dir)
+    data = _run_dataset(run, config)
     rows = np.sort(np.random.default_rng(seed).permutation(len(data))[:samples])
     bound, stderr = cmi_upper_bound(
         env,
