@@ -212,6 +212,23 @@ def factored_cmi(
     transitions ``states [B, 2, d]`` (``s``, ``s'``), ``actions [B]``: the batch mean of
     ``log p(s_j' | all) - log p(s_j' | all but slot s)``."""
 
+def adam_step(
+    params: list[npt.NDArray[np.float32]],
+    grads: list[npt.NDArray[np.float32]],
+    exp_avgs: list[npt.NDArray[np.float32]],
+    exp_avg_sqs: list[npt.NDArray[np.float32]],
+    step: int,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+) -> None:
+    """One Adam step of every ``params[i]`` in place (the update of ``torch.optim.Adam``
+    without weight decay, AMSGrad or maximisation; Python API: :func:`cdl.optim.adam_step`),
+    with its gradient ``grads[i]`` and the moving averages ``exp_avgs[i]``, ``exp_avg_sqs[i]``
+    (updated in place; all float32, C-contiguous, one shape per ``i``). ``step`` counts from 1.
+    Runs on the Rust thread pool; elementwise, so the result is the same for any thread count."""
+
 # --- cdl-physical ----------------------------------------------------------------------------
 
 PHYSICAL_OUTCOMES: tuple[str, ...]

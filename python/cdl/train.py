@@ -463,9 +463,7 @@ def train(
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         obs, actions = samplers["train"].sample(config.batch_size)
-        optimizer.zero_grad(set_to_none=True)
-        loss, info = model.loss_backward(obs, actions, step)
-        optimizer.step()
+        loss, info = model.update(obs, actions, step, optimizer)
         step += 1
 
         if step % config.eval_every == 0:
@@ -707,14 +705,19 @@ def _updates_per_second(
     count: int,
     eval_every: int = 10,
     eval_batch: int = 32,
+    torch_adam: bool = False,
 ) -> tuple[float, float]:
-    """Updates per wall-clock second and per CPU-second (all threads of the process)."""
+    """Updates per wall-clock second and per CPU-second (all threads of the process); with
+    ``torch_adam`` the step is torch's own ``opt.step()`` rather than :meth:`model.update`'s."""
 
     def update(step: int) -> None:
         obs, actions = train_s.sample(batch)
-        opt.zero_grad(set_to_none=True)
-        model.loss_backward(obs, actions, step)
-        opt.step()
+        if torch_adam:
+            opt.zero_grad(set_to_none=True)
+            model.loss_backward(obs, actions, step)
+            opt.step()
+        else:
+            model.update(obs, actions, step, opt)
         if step % eval_every == 0:
             model.on_eval(*held_s.sample_transitions(eval_batch), step)
 
@@ -743,10 +746,12 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
     train_data, heldout = data.split(0.1)
     paper = "paper: linear extractors, d_f 64, q [64, 32]"
     autograd = "paper sizes, torch autograd (no fused step)"
+    torch_adam = "paper sizes, fused step, torch's Adam (1 thread)"
     # (name, model overrides, batch, H, CMI every, CMI batch)
     settings: list[tuple[str, dict[str, Any], int, int, int, int]] = [
         (autograd, {}, 32, 3, 10, 32),
         (paper, {}, 32, 3, 10, 32),
+        (torch_adam, {}, 32, 3, 10, 32),
         ("paper sizes, release batch 64, H 2", {}, 64, 2, 10, 32),
         ("paper sizes, --fast (CMI on 128 every 5)", {}, 128, 3, 5, 128),
         ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
@@ -771,7 +776,7 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         slow = overrides or not model.use_fused_step
         count = updates if not slow else max(20, updates // 5)
         per_s, per_cpu_s = _updates_per_second(
-            model, opt, train_s, held_s, batch, count, eval_every, eval_batch
+            model, opt, train_s, held_s, batch, count, eval_every, eval_batch, name == torch_adam
         )
         rows.append(
             {

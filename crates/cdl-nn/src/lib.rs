@@ -21,8 +21,10 @@
 use rayon::prelude::*;
 use thiserror::Error;
 
+mod adam;
 mod update;
 
+pub use adam::{Adam, AdamBuffers};
 pub use update::{Dense, FactoredNet, Segments, StepResult, Variable};
 
 /// Errors of the kernels; each message names the argument at fault.
@@ -56,6 +58,8 @@ pub enum NnError {
     },
     #[error("network does not fit: {message}")]
     Network { message: String },
+    #[error("optimizer: {message}")]
+    Optimizer { message: String },
     #[error("arg-max index {value} at flat position {position} is not a slot index (< {slots})")]
     BadArg {
         value: i32,
@@ -437,7 +441,96 @@ mod simd {
         }
     }
 
-    /// The full registers of a row: groups of four, then single ones. Returns how many
+    /// Lanes of an AVX-512 register.
+    const LANES_512: usize = 16;
+
+    /// [`chunk`] in AVX-512: `G` registers of 16 features `c .. c + 16 G`, the same result
+    /// (the comparisons give mask registers, the selections are masked blends).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn chunk_512<const G: usize, const TOP2: bool>(
+        inputs: &RowInputs<'_>,
+        c: usize,
+        out: &mut RowOutputs<'_>,
+    ) {
+        let (buf, layer, active) = (inputs.buf, inputs.layer, inputs.active);
+        // SAFETY: the caller runs on a CPU with AVX-512F; every load and store goes through a
+        // bounds-checked slice of the needed width.
+        unsafe {
+            let width = G * LANES_512;
+            let mut mo = [_mm512_set1_ps(f32::NEG_INFINITY); G];
+            let mut ma = [_mm512_set1_epi32(active[0].0); G];
+            let mut ms = [_mm512_set1_ps(f32::NEG_INFINITY); G];
+            let mut v = [_mm512_setzero_ps(); G];
+            for &(slot, source) in active {
+                let slot_v = _mm512_set1_epi32(slot);
+                match source {
+                    Source::Row(off) => {
+                        let row = &buf[off + c..off + c + width];
+                        for (g, vg) in v.iter_mut().enumerate() {
+                            *vg = _mm512_loadu_ps(row.as_ptr().add(g * LANES_512));
+                        }
+                    }
+                    Source::Affine {
+                        bias,
+                        weight,
+                        value,
+                    } => {
+                        let b = &layer.b[bias + c..bias + c + width];
+                        let w = &layer.w[weight + c..weight + c + width];
+                        let x = _mm512_set1_ps(value);
+                        for (g, vg) in v.iter_mut().enumerate() {
+                            let at = g * LANES_512;
+                            let wx = _mm512_mul_ps(x, _mm512_loadu_ps(w.as_ptr().add(at)));
+                            *vg = _mm512_add_ps(_mm512_loadu_ps(b.as_ptr().add(at)), wx);
+                        }
+                    }
+                }
+                for g in 0..G {
+                    let gt = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v[g], mo[g]);
+                    if TOP2 {
+                        // mask_blend(k, a, b) is `k ? b : a`.
+                        let loser = _mm512_mask_blend_ps(gt, v[g], mo[g]);
+                        let better = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(loser, ms[g]);
+                        ms[g] = _mm512_mask_blend_ps(better, ms[g], loser);
+                    }
+                    mo[g] = _mm512_mask_blend_ps(gt, mo[g], v[g]);
+                    ma[g] = _mm512_mask_blend_epi32(gt, ma[g], slot_v);
+                }
+            }
+            let (o, a) = (&mut out.max[c..c + width], &mut out.arg[c..c + width]);
+            for g in 0..G {
+                _mm512_storeu_ps(o.as_mut_ptr().add(g * LANES_512), mo[g]);
+                _mm512_storeu_si512(a.as_mut_ptr().add(g * LANES_512).cast(), ma[g]);
+            }
+            if TOP2 {
+                let second = &mut out.second[c..c + width];
+                for (g, msg) in ms.iter().enumerate() {
+                    _mm512_storeu_ps(second.as_mut_ptr().add(g * LANES_512), *msg);
+                }
+            }
+        }
+    }
+
+    /// The groups of four AVX-512 registers of a row; returns how many features it pooled.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pool_vectors_512<const TOP2: bool>(
+        inputs: &RowInputs<'_>,
+        f: usize,
+        out: &mut RowOutputs<'_>,
+    ) -> usize {
+        let grouped = f / (GROUP * LANES_512) * (GROUP * LANES_512);
+        // SAFETY: this function's own target feature, which its caller guarantees.
+        unsafe {
+            for c in (0..grouped).step_by(GROUP * LANES_512) {
+                chunk_512::<GROUP, TOP2>(inputs, c, out);
+            }
+        }
+        grouped
+    }
+
+    /// The full registers of a row: groups of four AVX-512 registers where the CPU has
+    /// AVX-512F, then groups of four AVX2 registers, then single ones. Returns how many
     /// features it pooled (`f` rounded down to [`LANES`]); [`super::pool_row`] does the tail.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn pool_vectors<const TOP2: bool>(
@@ -445,11 +538,17 @@ mod simd {
         f: usize,
         out: &mut RowOutputs<'_>,
     ) -> usize {
-        let grouped = f / (GROUP * LANES) * (GROUP * LANES);
+        let start = if f >= GROUP * LANES_512 && std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked just above.
+            unsafe { pool_vectors_512::<TOP2>(inputs, f, out) }
+        } else {
+            0
+        };
+        let grouped = start + (f - start) / (GROUP * LANES) * (GROUP * LANES);
         let vectors = f / LANES * LANES;
         // SAFETY: this function's own target features, which its caller guarantees.
         unsafe {
-            for c in (0..grouped).step_by(GROUP * LANES) {
+            for c in (start..grouped).step_by(GROUP * LANES) {
                 chunk::<GROUP, TOP2>(inputs, c, out);
             }
             for c in (grouped..vectors).step_by(LANES) {

@@ -191,8 +191,9 @@ struct Activations {
     soft: Vec<f32>,
 }
 
-/// One output's rollout state and gradients.
-struct Output {
+/// One output's rollout state and gradients (the gradients are this output's slices of the
+/// [`StepResult`] buffers, so they need no copy at the end).
+struct Output<'g> {
     j: usize,
     steps: Vec<Activations>,
     /// `[N]`: the input fed back for the next step.
@@ -201,9 +202,9 @@ struct Output {
     table: Vec<f32>,
     /// `[N, K]`: this output's share of d loss / d (inputs of the current step).
     dx: Vec<f32>,
-    gw: Vec<f32>,
-    gb: Vec<f32>,
-    layers: Vec<(Vec<f32>, Vec<f32>)>,
+    gw: &'g mut [f32],
+    gb: &'g mut [f32],
+    layers: Vec<(&'g mut [f32], &'g mut [f32])>,
     /// `[H, V]`.
     nll: Vec<f64>,
 }
@@ -225,6 +226,14 @@ struct Dims {
 }
 
 const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
+
+/// `n` zeros, written by the calling thread. (`vec![0.0; n]` may map fresh zero pages that the
+/// worker threads would then fault in concurrently, which costs more than this one pass.)
+fn zeroed(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    v.resize(n, 0.0);
+    v
+}
 
 /// The pooled features `[N, F]` of one output: max, arg-max and with `TOP2` the second
 /// largest over the used slots of each column.
@@ -546,19 +555,43 @@ impl FactoredNet<'_> {
     /// The loss terms of one update and the gradient of their sum (see the module docs).
     pub fn loss_and_gradients(&self, seg: &Segments<'_>) -> Result<StepResult, NnError> {
         let d = self.dims(seg)?;
-        let mut outputs: Vec<Output> = (0..d.j)
-            .map(|j| Output {
+        let mut result = StepResult {
+            nll: vec![0.0; d.h * d.v],
+            features_w: zeroed(d.j * d.k * d.f),
+            features_b: zeroed(d.j * d.s * d.f),
+            layers: self
+                .layers
+                .iter()
+                .map(|l| (zeroed(d.j * l.outputs * l.inputs), zeroed(d.j * l.outputs)))
+                .collect(),
+        };
+        let mut layer_chunks: Vec<_> = result
+            .layers
+            .iter_mut()
+            .zip(&self.layers)
+            .map(|((w, b), l)| (w.chunks_mut(l.outputs * l.inputs), b.chunks_mut(l.outputs)))
+            .collect();
+        let mut outputs: Vec<Output> = result
+            .features_w
+            .chunks_mut(d.k * d.f)
+            .zip(result.features_b.chunks_mut(d.s * d.f))
+            .enumerate()
+            .map(|(j, (gw, gb))| Output {
                 j,
                 steps: Vec::with_capacity(d.h),
                 next: vec![Input::default(); d.n],
                 table: Vec::new(),
                 dx: Vec::new(),
-                gw: vec![0.0; d.k * d.f],
-                gb: vec![0.0; d.s * d.f],
-                layers: self
-                    .layers
-                    .iter()
-                    .map(|l| (vec![0.0; l.outputs * l.inputs], vec![0.0; l.outputs]))
+                gw,
+                gb,
+                layers: layer_chunks
+                    .iter_mut()
+                    .map(|(w, b)| {
+                        (
+                            w.next().expect("one chunk per output"),
+                            b.next().expect("one chunk per output"),
+                        )
+                    })
                     .collect(),
                 nll: vec![0.0; d.h * d.v],
             })
@@ -599,32 +632,11 @@ impl FactoredNet<'_> {
                 dx
             });
         }
-        let mut result = StepResult {
-            nll: vec![0.0; d.h * d.v],
-            features_w: Vec::with_capacity(d.j * d.k * d.f),
-            features_b: Vec::with_capacity(d.j * d.s * d.f),
-            layers: self
-                .layers
-                .iter()
-                .map(|l| {
-                    (
-                        Vec::with_capacity(d.j * l.outputs * l.inputs),
-                        Vec::with_capacity(d.j * l.outputs),
-                    )
-                })
-                .collect(),
-        };
-        for out in &outputs {
-            for (total, &v) in result.nll.iter_mut().zip(&out.nll) {
-                *total += v;
-            }
-            result.features_w.extend_from_slice(&out.gw);
-            result.features_b.extend_from_slice(&out.gb);
-            for ((w, b), (gw, gb)) in result.layers.iter_mut().zip(&out.layers) {
-                w.extend_from_slice(gw);
-                b.extend_from_slice(gb);
-            }
-        }
+        let nll: Vec<f64> = (0..d.h * d.v)
+            .map(|i| outputs.iter().map(|out| out.nll[i]).sum())
+            .collect();
+        drop(outputs);
+        result.nll = nll;
         Ok(result)
     }
 

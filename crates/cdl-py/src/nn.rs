@@ -1,14 +1,16 @@
 //! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
 
-use cdl_nn::{Dense, FactoredNet, NnError, PerInputLinear, Segments, Variable};
+use cdl_nn::{Adam, AdamBuffers, Dense, FactoredNet, NnError, PerInputLinear, Segments, Variable};
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArray3, PyReadonlyArray4, PyUntypedArrayMethods,
+    PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArrayDyn,
+    PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use crate::buffers::{contiguous, contiguous_mut};
 use crate::errors::CoreError;
 
 fn slice<'a, T: numpy::Element>(
@@ -457,7 +459,77 @@ fn factored_cmi<'py>(
         .into_pyarray(py))
 }
 
+/// One Adam step (`cdl_nn::Adam`, the update of `torch.optim.Adam` without weight decay,
+/// AMSGrad or maximisation) of every `params[i]` in place, with its gradient `grads[i]` and the
+/// moving averages `exp_avgs[i]`, `exp_avg_sqs[i]` (updated in place, all float32,
+/// C-contiguous, the same shape). `step` is the step number counted from 1.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn adam_step(
+    py: Python<'_>,
+    mut params: Vec<PyReadwriteArrayDyn<'_, f32>>,
+    grads: Vec<PyReadonlyArrayDyn<'_, f32>>,
+    mut exp_avgs: Vec<PyReadwriteArrayDyn<'_, f32>>,
+    mut exp_avg_sqs: Vec<PyReadwriteArrayDyn<'_, f32>>,
+    step: u64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+) -> PyResult<()> {
+    let n = params.len();
+    if grads.len() != n || exp_avgs.len() != n || exp_avg_sqs.len() != n {
+        return Err(PyValueError::new_err(format!(
+            "params, grads, exp_avgs and exp_avg_sqs must list the same number of arrays, got \
+             {n}, {}, {} and {}",
+            grads.len(),
+            exp_avgs.len(),
+            exp_avg_sqs.len()
+        )));
+    }
+    for (i, ((p, g), (m, v))) in params
+        .iter()
+        .zip(&grads)
+        .zip(exp_avgs.iter().zip(&exp_avg_sqs))
+        .enumerate()
+    {
+        if g.shape() != p.shape() || m.shape() != p.shape() || v.shape() != p.shape() {
+            return Err(PyValueError::new_err(format!(
+                "params[{i}] {:?}: its grad {:?}, exp_avg {:?} and exp_avg_sq {:?} must have \
+                 its shape",
+                p.shape(),
+                g.shape(),
+                m.shape(),
+                v.shape()
+            )));
+        }
+    }
+    let mut buffers = Vec::with_capacity(n);
+    for ((p, g), (m, v)) in params
+        .iter_mut()
+        .zip(&grads)
+        .zip(exp_avgs.iter_mut().zip(exp_avg_sqs.iter_mut()))
+    {
+        buffers.push(AdamBuffers {
+            param: contiguous_mut("params", p.as_slice_mut())?,
+            grad: contiguous("grads", g.as_slice())?,
+            exp_avg: contiguous_mut("exp_avgs", m.as_slice_mut())?,
+            exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
+        });
+    }
+    let adam = Adam {
+        lr,
+        beta1,
+        beta2,
+        eps,
+    };
+    py.detach(|| adam.step(step, buffers))
+        .map_err(CoreError::from)?;
+    Ok(())
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(adam_step, m)?)?;
     m.add_function(wrap_pyfunction!(factored_step, m)?)?;
     m.add_function(wrap_pyfunction!(factored_cmi, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;

@@ -132,6 +132,19 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         loss.backward()
         return float(loss.detach()), info
 
+    def update(
+        self, obs: Tensor, actions: Tensor, step: int, optimizer: torch.optim.Optimizer
+    ) -> tuple[float, dict[str, float]]:
+        """One training update: :meth:`loss_backward` on fresh gradients, then one step of
+        ``optimizer`` (through :func:`cdl.optim.adam_step`: on the Rust thread pool where the
+        optimizer is a plain Adam). Returns what :meth:`loss_backward` returns."""
+        from cdl.optim import adam_step
+
+        optimizer.zero_grad(set_to_none=True)
+        loss, info = self.loss_backward(obs, actions, step)
+        adam_step(optimizer)
+        return loss, info
+
     @abc.abstractmethod
     def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """``[B, d]`` per-variable log-likelihood of ``next_obs`` under the inference-time

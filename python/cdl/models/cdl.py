@@ -307,15 +307,11 @@ class CDL(DynamicsModel):
                 noise[t, idx, :width] = -exponential.log()
         return noise
 
-    def loss_backward(
+    def _fused_gradients(
         self, obs: Tensor, actions: Tensor, step: int
-    ) -> tuple[float, dict[str, float]]:
-        """:meth:`loss` and its gradient. Where :attr:`fused_step_available` (the chemical and
-        physical environments) and :attr:`use_fused_step`, both come from one Rust pass that
-        draws the same randomness from torch's generator and returns the same values as
-        autograd up to float rounding (tested); otherwise autograd on :meth:`loss`."""
-        if not self._fused:
-            return super().loss_backward(obs, actions, step)
+    ) -> tuple[dict[Tensor, npt.NDArray[np.float32]], float, dict[str, float]]:
+        """The fused Rust pass of :meth:`loss_backward`: the gradient of every parameter (as
+        arrays), the loss value and the scalars to log."""
         from cdl import _core
 
         b, horizon = self._check_segments(obs, actions)
@@ -330,21 +326,44 @@ class CDL(DynamicsModel):
             gumbel.numpy(),
             num_variants,
         )
-        params = [features.weight, features.bias]
-        grads = [grad_w, grad_b]
-        for (w, b_), (gw, gb) in zip(
-            zip(predictor.weights, predictor.biases, strict=True), layer_grads, strict=True
-        ):
-            params += [w, b_]
-            grads += [gw, gb]
-        for param, grad in zip(params, grads, strict=True):
+        grads = {features.weight: grad_w, features.bias: grad_b}
+        for w, b_, (gw, gb) in zip(predictor.weights, predictor.biases, layer_grads, strict=True):
+            grads[w], grads[b_] = gw, gb
+        per_variant = nll.sum(axis=0)
+        return grads, float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
+
+    def loss_backward(
+        self, obs: Tensor, actions: Tensor, step: int
+    ) -> tuple[float, dict[str, float]]:
+        """:meth:`loss` and its gradient. Where :attr:`fused_step_available` (the chemical and
+        physical environments) and :attr:`use_fused_step`, both come from one Rust pass that
+        draws the same randomness from torch's generator and returns the same values as
+        autograd up to float rounding (tested); otherwise autograd on :meth:`loss`."""
+        if not self._fused:
+            return super().loss_backward(obs, actions, step)
+        grads, loss, info = self._fused_gradients(obs, actions, step)
+        for param, grad in grads.items():
             g = torch.from_numpy(grad)
             if param.grad is None:
                 param.grad = g
             else:
                 param.grad.add_(g)
-        per_variant = nll.sum(axis=0)
-        return float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
+        return loss, info
+
+    def update(
+        self, obs: Tensor, actions: Tensor, step: int, optimizer: torch.optim.Optimizer
+    ) -> tuple[float, dict[str, float]]:
+        """One training update. On the fused path with a plain Adam the gradients go from the
+        Rust pass straight into the Rust Adam step (:func:`cdl.optim.adam_step`), without
+        ``.grad`` tensors; otherwise as :meth:`DynamicsModel.update`."""
+        from cdl.optim import adam_step, rust_adam_supports
+
+        if not (self._fused and rust_adam_supports(optimizer)):
+            return super().update(obs, actions, step, optimizer)
+        grads, loss, info = self._fused_gradients(obs, actions, step)
+        optimizer.zero_grad(set_to_none=True)
+        adam_step(optimizer, grads)
+        return loss, info
 
     # ------------------------------------------------------------------ CMI
     @torch.no_grad()

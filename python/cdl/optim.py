@@ -1,0 +1,128 @@
+"""Adam steps on the Rust thread pool.
+
+:func:`adam_step` applies one step of a :class:`torch.optim.Adam` with ``cdl._core.adam_step``
+(both cores, the same update as torch's: no weight decay, AMSGrad or maximisation) and keeps the
+state where torch keeps it (``optimizer.state[p]`` with ``step``, ``exp_avg`` and
+``exp_avg_sq``). Checkpoints (``optimizer.state_dict()``) and resuming are therefore unchanged,
+and a run may switch between this path and ``optimizer.step()`` at any update. Where the
+optimizer or its parameters do not fit (another optimizer, weight decay, AMSGrad, a parameter
+that is not a contiguous float32 CPU tensor), it calls ``optimizer.step()``.
+
+On the paper's chemical network (482K parameters, 2 cores) it takes about a third of the time of
+torch's fused CPU Adam on one thread (see ``BENCHMARKS.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+__all__ = ["adam_step", "rust_adam_supports"]
+
+
+def _group_ok(group: Mapping[str, object]) -> bool:
+    lr = group.get("lr")
+    return (
+        not group.get("amsgrad", False)
+        and not group.get("maximize", False)
+        and not group.get("differentiable", False)
+        and not group.get("capturable", False)
+        and group.get("weight_decay", 0) == 0
+        and isinstance(lr, float | int)
+    )
+
+
+def _param_ok(p: torch.Tensor) -> bool:
+    return p.is_cpu and p.dtype == torch.float32 and p.is_contiguous()
+
+
+def rust_adam_supports(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether :func:`adam_step` runs ``optimizer``'s step in Rust (rather than calling
+    ``optimizer.step()``): a plain :class:`torch.optim.Adam` over contiguous float32 CPU
+    parameters."""
+    return type(optimizer) is torch.optim.Adam and all(
+        _group_ok(group) and all(_param_ok(p) for p in group["params"])
+        for group in optimizer.param_groups
+    )
+
+
+def _state(optimizer: torch.optim.Optimizer, p: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``optimizer.state[p]``, created as torch creates it on a first step."""
+    state = optimizer.state[p]
+    if not state:
+        state["step"] = torch.zeros((), dtype=torch.float32)
+        state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+    return state
+
+
+def adam_step(
+    optimizer: torch.optim.Optimizer,
+    grads: Mapping[torch.Tensor, npt.NDArray[np.float32]] | None = None,
+) -> None:
+    """One step of ``optimizer`` (see the module docs).
+
+    ``grads`` maps parameters to their gradients as float32 arrays of the parameter's shape
+    (the fused CDL update hands them over this way without setting ``.grad``); by default each
+    parameter's ``.grad`` is used. Parameters without a gradient are skipped, as torch skips
+    them. Raises ValueError for a gradient of the wrong shape or dtype.
+    """
+    if not rust_adam_supports(optimizer):
+        if grads is not None:
+            for p, g in grads.items():
+                p.grad = torch.from_numpy(np.ascontiguousarray(g, dtype=np.float32))
+        optimizer.step()
+        return
+    from cdl import _core
+
+    for group in optimizer.param_groups:
+        chosen: list[tuple[torch.Tensor, np.ndarray]] = []
+        for p in group["params"]:
+            if grads is None:
+                if p.grad is not None:
+                    chosen.append((p, p.grad.detach().contiguous().numpy()))
+                continue
+            g = grads.get(p)
+            if g is None:
+                continue
+            if not isinstance(g, np.ndarray) or g.dtype != np.float32:
+                raise ValueError(f"grads must be float32 numpy arrays, got {type(g)}")
+            if g.shape != p.shape:
+                raise ValueError(
+                    f"grads: a gradient of shape {g.shape} for a parameter of shape "
+                    f"{tuple(p.shape)}"
+                )
+            chosen.append((p, g))
+        if not chosen:
+            continue
+        states = [_state(optimizer, p) for p, _ in chosen]
+        counters = [state["step"] for state in states]
+        torch._foreach_add_(counters, 1.0)
+        # Buffers by step count: a group's parameters normally share theirs, torch allows not.
+        by_step: dict[int, list[tuple[np.ndarray, ...]]] = {}
+        for (p, g), state, step in zip(chosen, states, torch.stack(counters).tolist(), strict=True):
+            by_step.setdefault(int(step), []).append(
+                (
+                    p.detach().numpy(),
+                    np.ascontiguousarray(g),
+                    state["exp_avg"].numpy(),
+                    state["exp_avg_sq"].numpy(),
+                )
+            )
+        beta1, beta2 = group["betas"]
+        for step, buffers in by_step.items():
+            params, gs, exp_avgs, exp_avg_sqs = (list(x) for x in zip(*buffers, strict=True))
+            _core.adam_step(
+                params,
+                gs,
+                exp_avgs,
+                exp_avg_sqs,
+                step,
+                float(group["lr"]),
+                float(beta1),
+                float(beta2),
+                float(group["eps"]),
+            )
