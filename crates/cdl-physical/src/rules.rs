@@ -242,7 +242,7 @@ impl Board {
 
     /// Number of classes of state variable `v` (`width` for an `x`, `height` for a `y`).
     pub fn num_classes(&self, variable: usize) -> usize {
-        if variable % 2 == 0 {
+        if variable.is_multiple_of(2) {
             self.width()
         } else {
             self.height()
