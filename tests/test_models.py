@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -150,16 +152,20 @@ def test_cmi_batch_equals_explicit_masking(extractor_hidden: tuple[int, ...]) ->
     nxt, _ = random_batch(spec, 20, torch.Generator().manual_seed(3))
     with torch.no_grad():
         cmi = model.cmi_batch(obs, act, nxt)
-        feats = model.features(model.encoder.encode(obs, act))
-        target, current = nxt.T.contiguous(), obs.T.contiguous()
-        lp_full = model.heads.log_prob(model.predictor(masked_max(feats)), target, current)
-        expected = torch.zeros(d, d + 1)
+        # The reference in float64: the Normal heads' std of 0.001 turns float32 rounding of
+        # a mean into ~1e-4 nats, which two float32 paths need not share.
+        ref = copy.deepcopy(model).double()
+        feats = ref.features(ref.encoder.encode(obs.double(), act))
+        target, current = nxt.T.contiguous().double(), obs.T.contiguous().double()
+        lp_full = ref.heads.log_prob(ref.predictor(masked_max(feats)), target, current)
+        expected = torch.zeros(d, d + 1, dtype=torch.float64)
         for i in range(d + 1):  # graph column i = slot slot_of_input[i]
             mask = torch.ones(d + 1, d, dtype=torch.bool)
-            mask[model.encoder._slot_of_input[i]] = False
-            out = model.predictor(masked_max(feats, mask))
-            expected[:, i] = (lp_full - model.heads.log_prob(out, target, current)).mean(dim=1)
-    torch.testing.assert_close(cmi, expected, rtol=1e-4, atol=1e-5)
+            mask[ref.encoder._slot_of_input[i]] = False
+            out = ref.predictor(masked_max(feats, mask))
+            expected[:, i] = (lp_full - ref.heads.log_prob(out, target, current)).mean(dim=1)
+    assert float(expected.abs().max()) > 0.05  # a test of something
+    torch.testing.assert_close(cmi.double(), expected, rtol=1e-3, atol=5e-4)
     before = model.cmi()
     model.on_eval(obs, act, nxt, step=10)
     np.testing.assert_allclose(model.cmi(), 0.999 * before + 0.001 * cmi.numpy(), rtol=1e-5)

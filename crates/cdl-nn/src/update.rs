@@ -517,39 +517,84 @@ impl FactoredNet<'_> {
         let table = self.one_hot_table(j, d);
         let all = vec![true; s];
         let top2 = self.pool::<AVX2, true>(j, &table, inputs, d, b, |_| &all);
-        // Column block 0: nothing dropped; block 1 + slot: that slot dropped.
-        let columns = (s + 1) * b;
-        let mut pooled = Vec::with_capacity(columns * f);
-        pooled.extend_from_slice(&top2.max);
-        for slot in 0..s as i32 {
-            pooled.extend(
-                top2.max
-                    .iter()
-                    .zip(&top2.second)
-                    .zip(&top2.arg)
-                    .map(|((&top, &second), &arg)| if arg == slot { second } else { top }),
-            );
+        // The first layer is linear in the pooled features, and dropping a slot changes only
+        // the features whose max it holds (to their second largest). So a dropped variant's
+        // pre-activation is the full one's plus those changes times their weight columns: all
+        // S + 1 variants of the first layer cost about two passes, and a slot that holds no
+        // max gives the full model itself (its term is exactly 0) and needs no pass at all.
+        let first = &self.layers[0];
+        let o1 = first.outputs;
+        let w1 = &first.w[j * o1 * f..(j + 1) * o1 * f];
+        let b1 = &first.b[j * o1..(j + 1) * o1];
+        // Rows 0 .. B: the full variant; then one row per (column, slot holding a max).
+        let mut z = vec![0.0f32; b * o1];
+        gemm(b, f, o1, &top2.max, (f, 1), w1, (1, f), 0.0, &mut z);
+        for row in z.chunks_mut(o1) {
+            for (v, &bias) in row.iter_mut().zip(b1) {
+                *v += bias;
+            }
         }
-        let layers = self.mlp_forward(j, &pooled, columns);
-        let raw = layers.last().expect("validated: at least one layer");
-        let out_dim = raw.len() / columns;
-        let lp: Vec<f32> = (0..columns)
-            .map(|col| {
-                let target = seg.states[((col % b) * 2 + 1) * d.j + j];
-                self.head_log_prob(j, &raw[col * out_dim..(col + 1) * out_dim], target, None)
+        // `[F, o1]`: the first layer's weight columns, contiguous.
+        let mut w1t = vec![0.0f32; f * o1];
+        for (o, wr) in w1.chunks_exact(f).enumerate() {
+            for (e, &w) in wr.iter().enumerate() {
+                w1t[e * o1 + o] = w;
+            }
+        }
+        let mut pairs: Vec<(usize, usize)> = Vec::new();
+        let mut row_of_slot = vec![usize::MAX; s];
+        for col in 0..b {
+            row_of_slot.fill(usize::MAX);
+            let features = col * f..(col + 1) * f;
+            let (arg, top, second) = (
+                &top2.arg[features.clone()],
+                &top2.max[features.clone()],
+                &top2.second[features],
+            );
+            for e in 0..f {
+                let slot = arg[e] as usize;
+                if row_of_slot[slot] == usize::MAX {
+                    row_of_slot[slot] = b + pairs.len();
+                    pairs.push((col, slot));
+                    z.extend_from_within(col * o1..(col + 1) * o1);
+                }
+                let row = row_of_slot[slot];
+                let delta = second[e] - top[e];
+                for (v, &w) in z[row * o1..(row + 1) * o1]
+                    .iter_mut()
+                    .zip(&w1t[e * o1..(e + 1) * o1])
+                {
+                    *v += delta * w;
+                }
+            }
+        }
+        let rows = b + pairs.len();
+        let last = self.layers.len() - 1;
+        if last > 0 {
+            for v in z.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+        let raw = match last {
+            0 => z,
+            _ => self
+                .mlp_layers(j, 1, &z, rows)
+                .pop()
+                .expect("validated: at least one layer"),
+        };
+        let out_dim = raw.len() / rows;
+        let lp: Vec<f32> = (0..rows)
+            .map(|row| {
+                let col = if row < b { row } else { pairs[row - b].0 };
+                let target = seg.states[(col * 2 + 1) * d.j + j];
+                self.head_log_prob(j, &raw[row * out_dim..(row + 1) * out_dim], target, None)
             })
             .collect();
-        (0..s)
-            .map(|slot| {
-                let dropped = &lp[(slot + 1) * b..(slot + 2) * b];
-                let total: f64 = lp[..b]
-                    .iter()
-                    .zip(dropped)
-                    .map(|(&full, &rest)| f64::from(full) - f64::from(rest))
-                    .sum();
-                total / b as f64
-            })
-            .collect()
+        let mut total = vec![0.0f64; s];
+        for (&(col, slot), &rest) in pairs.iter().zip(&lp[b..]) {
+            total[slot] += f64::from(lp[col]) - f64::from(rest);
+        }
+        total.into_iter().map(|t| t / b as f64).collect()
     }
 
     /// The loss terms of one update and the gradient of their sum (see the module docs).
@@ -717,11 +762,22 @@ impl FactoredNet<'_> {
     /// after the ReLU for hidden layers, the raw outputs for the last.
     #[inline(always)]
     fn mlp_forward(&self, j: usize, pooled: &[f32], n: usize) -> Vec<Vec<f32>> {
+        self.mlp_layers(j, 0, pooled, n)
+    }
+
+    /// [`Self::mlp_forward`] from layer `start` on, `input` (`[n, width]`) being what that
+    /// layer reads; per layer `start ..` its `[n, width]` activations.
+    #[inline(always)]
+    fn mlp_layers(&self, j: usize, start: usize, input: &[f32], n: usize) -> Vec<Vec<f32>> {
         let last = self.layers.len() - 1;
-        let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
-        for (l, layer) in self.layers.iter().enumerate() {
+        let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len() - start);
+        for (l, layer) in self.layers.iter().enumerate().skip(start) {
             let (o, i) = (layer.outputs, layer.inputs);
-            let input = if l == 0 { pooled } else { &layers[l - 1] };
+            let input = if l == start {
+                input
+            } else {
+                &layers[l - start - 1]
+            };
             let wj = &layer.w[j * o * i..(j + 1) * o * i];
             let mut z = vec![0.0f32; n * o];
             // z [n, o] = input [n, i] . W_j^T (W_j is [o, i]).
