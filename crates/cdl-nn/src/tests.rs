@@ -328,15 +328,16 @@ fn register_chunks_and_tails_match_the_reference() {
 }
 
 #[test]
-fn avx2_pooling_is_bitwise_the_portable_pooling() {
+fn simd_pooling_is_bitwise_the_portable_pooling() {
     #[cfg(target_arch = "x86_64")]
     {
         if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
             return;
         }
-        // Groups of 4 registers, single registers and a scalar tail; one-hot, real, several
-        // non-zero and all-zero inputs; a NaN weight; ties from a shared bias.
-        for f in [8, 32, 45, 70] {
+        // Groups of 4 registers (AVX-512 from 64 features where the CPU has it, then AVX2),
+        // single registers and a scalar tail; one-hot, real, several non-zero and all-zero
+        // inputs; a NaN weight; ties from a shared bias.
+        for f in [8, 32, 45, 64, 70, 136, 171] {
             let widths = [4, 1, 1, 3, 6, 1];
             let mut c = case(21 + f as u64, 9, 3, f, &widths);
             let k = *c.slot_start.last().unwrap();
