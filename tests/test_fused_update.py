@@ -248,3 +248,18 @@ def test_fused_cmi_matches_the_tensor_path() -> None:
         bad = obs[:, 0].clone()
         bad[0, 0] = 7.0
         model.cmi_batch(bad, actions[:, 0], obs[:, 1])
+
+
+@pytest.mark.parametrize("step", [0, 1])  # 0: with the parents-only variant
+def test_training_masks_layouts_agree(step: int) -> None:
+    """The fused pass's ``[V * B, J, S]`` masks are the tensor path's ``[S, J, V * B]`` ones,
+    transposed, from the same draws."""
+    model = model_for(mixed_spec())
+    torch.manual_seed(3)
+    slots_first, v1 = model._training_masks(6, step, torch.device("cpu"))
+    torch.manual_seed(3)
+    samples_first, v2 = model._training_masks(6, step, torch.device("cpu"), samples_first=True)
+    assert v1 == v2 == (3 if step == 0 else 2)
+    assert samples_first.is_contiguous()
+    assert torch.equal(samples_first, slots_first.permute(2, 1, 0))
+    assert not bool(slots_first.all())  # some input is dropped

@@ -190,20 +190,29 @@ class CDL(DynamicsModel):
             )
         return b, horizon
 
-    def _training_masks(self, b: int, step: int, device: torch.device) -> tuple[Tensor, int]:
+    def _training_masks(
+        self, b: int, step: int, device: torch.device, samples_first: bool = False
+    ) -> tuple[Tensor, int]:
         """The variants' masks ``[S, J, V * B]`` (slot order; full, one input dropped per
-        output and sample, and at causal updates the parents) and ``V``. Draws the dropped
-        inputs from torch's generator."""
+        output and sample, and at causal updates the parents) and ``V``; with
+        ``samples_first`` the same masks laid out ``[V * B, J, S]`` (the fused pass's layout).
+        Draws the dropped inputs from torch's generator."""
         d, slots = len(self.spec), self.encoder.num_slots
         use_causal = step % self.config.causal_every == 0
-        dropped = torch.randint(slots, (d, b), device=device)
-        slot_ids = torch.arange(slots, device=device)[:, None, None]
-        mask_drop = slot_ids != self.encoder._slot_of_input[dropped][None]
+        dropped = self.encoder._slot_of_input[torch.randint(slots, (d, b), device=device)]
+        slot_ids = torch.arange(slots, device=device)
+        if samples_first:
+            mask_drop = slot_ids != dropped.T[:, :, None]  # [B, J, S]
+        else:
+            mask_drop = slot_ids[:, None, None] != dropped[None]  # [S, J, B]
         variant_masks = [torch.ones_like(mask_drop), mask_drop]
         if use_causal:
             parents = self.encoder.to_slots(self.parents())  # [S, J]
-            variant_masks.append(parents[:, :, None].expand(-1, -1, b))
-        return torch.cat(variant_masks, dim=2), len(variant_masks)
+            if samples_first:
+                variant_masks.append(parents.T[None].expand(b, -1, -1))
+            else:
+                variant_masks.append(parents[:, :, None].expand(-1, -1, b))
+        return torch.cat(variant_masks, dim=0 if samples_first else 2), len(variant_masks)
 
     @staticmethod
     def _nll_info(nll: Sequence[float], horizon: int) -> dict[str, float]:
@@ -315,14 +324,14 @@ class CDL(DynamicsModel):
         from cdl import _core
 
         b, horizon = self._check_segments(obs, actions)
-        masks, num_variants = self._training_masks(b, step, obs.device)
+        masks, num_variants = self._training_masks(b, step, obs.device, samples_first=True)
         gumbel = self._gumbel_noise(horizon, num_variants * b)
         features, predictor = self.features, self.predictor
         nll, grad_w, grad_b, layer_grads = _core.factored_step(
             *self._fused_network(),
             obs.detach().to(torch.float32).contiguous().numpy(),
             actions.detach().to(torch.int32).contiguous().numpy(),
-            masks.permute(2, 1, 0).contiguous().numpy(),
+            masks.numpy(),
             gumbel.numpy(),
             num_variants,
         )
