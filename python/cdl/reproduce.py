@@ -879,10 +879,7 @@ def benchmark_methods(args: Any) -> None:
         opt = torch.optim.Adam(model.parameters(), lr=3e-4, fused=True)  # as cdl.train
 
         def update(model: Any = model, opt: Any = opt) -> None:
-            loss, _ = model.loss(obs, actions, 1)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+            model.update(obs, actions, 1, opt)
 
         model.train()
         t_update = best_time(update, repeats=3)
