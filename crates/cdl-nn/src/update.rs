@@ -601,7 +601,7 @@ impl FactoredNet<'_> {
     pub fn loss_and_gradients(&self, seg: &Segments<'_>) -> Result<StepResult, NnError> {
         let d = self.dims(seg)?;
         let mut result = StepResult {
-            nll: vec![0.0; d.h * d.v],
+            nll: Vec::new(), // summed over the outputs at the end
             features_w: zeroed(d.j * d.k * d.f),
             features_b: zeroed(d.j * d.s * d.f),
             layers: self

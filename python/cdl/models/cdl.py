@@ -362,12 +362,13 @@ class CDL(DynamicsModel):
     def update(
         self, obs: Tensor, actions: Tensor, step: int, optimizer: torch.optim.Optimizer
     ) -> tuple[float, dict[str, float]]:
-        """One training update. On the fused path with a plain Adam the gradients go from the
-        Rust pass straight into the Rust Adam step (:func:`cdl.optim.adam_step`), without
-        ``.grad`` tensors; otherwise as :meth:`DynamicsModel.update`."""
-        from cdl.optim import adam_step, rust_adam_supports
+        """One training update. On the fused path the gradients go from the Rust pass straight
+        to :func:`cdl.optim.adam_step` (the Rust Adam for a plain Adam, without ``.grad``
+        tensors; ``.grad`` and ``optimizer.step()`` otherwise); else as
+        :meth:`DynamicsModel.update`."""
+        from cdl.optim import adam_step
 
-        if not (self._fused and rust_adam_supports(optimizer)):
+        if not self._fused:
             return super().update(obs, actions, step, optimizer)
         grads, loss, info = self._fused_gradients(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
