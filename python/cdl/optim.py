@@ -8,7 +8,7 @@ and a run may switch between this path and ``optimizer.step()`` at any update. W
 optimizer or its parameters do not fit (another optimizer, weight decay, AMSGrad, a parameter
 that is not a contiguous float32 CPU tensor), it calls ``optimizer.step()``.
 
-On the paper's chemical network (482K parameters, 2 cores) it takes about a third of the time of
+On the paper's chemical network (482K parameters, 2 cores) it takes about half the time of
 torch's fused CPU Adam on one thread (see ``BENCHMARKS.md``).
 """
 
