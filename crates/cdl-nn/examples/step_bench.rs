@@ -5,7 +5,25 @@ use std::time::Instant;
 
 use cdl_nn::{Dense, FactoredNet, PerInputLinear, Segments, Variable};
 
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+unsafe extern "C" {
+    fn mallopt(param: i32, value: i32) -> i32;
+}
+
+/// The allocator settings of a training process (`cdl._alloc.keep_freed_memory`): freed blocks
+/// are reused instead of being unmapped and faulted in again.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only changes glibc's allocator parameters (M_MMAP_THRESHOLD = -3,
+    // M_TRIM_THRESHOLD = -1), before any thread starts.
+    unsafe {
+        mallopt(-3, 32 * 1024 * 1024);
+        mallopt(-1, i32::MAX);
+    }
+}
+
 fn main() {
+    keep_freed_memory();
     let (objects, colors, actions, f, b, h, v) = (10usize, 5usize, 50usize, 64usize, 32, 3, 2);
     let mut variables = Vec::new();
     for _ in 0..objects {
@@ -96,11 +114,19 @@ fn main() {
     for _ in 0..5 {
         net.loss_and_gradients(&seg).unwrap();
     }
-    let reps = 200;
-    let start = Instant::now();
-    for _ in 0..reps {
-        std::hint::black_box(net.loss_and_gradients(&seg).unwrap());
-    }
-    let per = start.elapsed().as_secs_f64() / reps as f64;
-    println!("d = {d}, N = {n}, H = {h}: {:.3} ms per update", per * 1e3);
+    // Rounds of 20 updates; the fastest and the median round (this machine's speed drifts).
+    let mut rounds: Vec<f64> = (0..15)
+        .map(|_| {
+            let start = Instant::now();
+            for _ in 0..20 {
+                std::hint::black_box(net.loss_and_gradients(&seg).unwrap());
+            }
+            start.elapsed().as_secs_f64() / 20.0 * 1e3
+        })
+        .collect();
+    rounds.sort_by(f64::total_cmp);
+    println!(
+        "d = {d}, N = {n}, H = {h}: {:.3} ms per update (fastest round), {:.3} ms (median)",
+        rounds[0], rounds[7]
+    );
 }

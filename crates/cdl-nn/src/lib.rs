@@ -22,6 +22,7 @@ use rayon::prelude::*;
 use thiserror::Error;
 
 mod adam;
+mod gemm;
 mod update;
 
 pub use adam::{Adam, AdamBuffers};

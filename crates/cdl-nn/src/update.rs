@@ -29,10 +29,11 @@
 //!
 //! Work is split over outputs `j`: each output's rollout, MLP and gradients are one thread's, in
 //! a fixed order; the input gradient of a step is summed over outputs in index order. So results
-//! are identical for any number of threads. The small matrix products use `matrixmultiply`.
+//! are identical for any number of threads. The small matrix products are [`crate::gemm`]'s.
 
 use rayon::prelude::*;
 
+use crate::gemm::gemm;
 use crate::{NnError, PerInputLinear, RowInputs, RowOutputs, Source, check, pool_row};
 
 /// One per-variable dense layer: `w` is `[J, outputs, inputs]`, `b` is `[J, outputs]`.
@@ -126,51 +127,6 @@ pub struct StepResult {
     pub layers: Vec<(Vec<f32>, Vec<f32>)>,
 }
 
-/// `C[m, n] = beta * C + A[m, k] B[k, n]` with explicit (row, column) strides of `A` and `B`;
-/// `C` is row-major.
-#[allow(clippy::too_many_arguments)]
-fn gemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    a_strides: (usize, usize),
-    b: &[f32],
-    b_strides: (usize, usize),
-    beta: f32,
-    c: &mut [f32],
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let end =
-        |rows: usize, cols: usize, (rs, cs): (usize, usize)| (rows - 1) * rs + (cols - 1) * cs + 1;
-    if k > 0 {
-        assert!(a.len() >= end(m, k, a_strides) && b.len() >= end(k, n, b_strides));
-    }
-    assert!(c.len() >= m * n);
-    // SAFETY: the asserts keep every element `matrixmultiply` reads (A, B) or writes (C,
-    // row-major `m x n`) inside its slice; `c` is a unique borrow, so nothing aliases it.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            a_strides.0 as isize,
-            a_strides.1 as isize,
-            b.as_ptr(),
-            b_strides.0 as isize,
-            b_strides.1 as isize,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
-}
-
 /// One slot's input in one column: the weight row it selects and the value it is scaled by.
 #[derive(Debug, Clone, Copy, Default)]
 struct Input {
@@ -200,6 +156,8 @@ struct Output<'g> {
     next: Vec<Input>,
     /// `[K, F]`: the feature of every one-hot input row (bias included); other rows unused.
     table: Vec<f32>,
+    /// Per layer `[inputs, outputs]`: this output's weights, transposed.
+    wt: Vec<Vec<f32>>,
     /// `[N, K]`: this output's share of d loss / d (inputs of the current step).
     dx: Vec<f32>,
     gw: &'g mut [f32],
@@ -233,6 +191,17 @@ fn zeroed(n: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(n);
     v.resize(n, 0.0);
     v
+}
+
+/// `[cols, rows]`: the transpose of the row-major `[rows, cols]` matrix `m`.
+fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; rows * cols];
+    for (r, row) in m.chunks_exact(cols).take(rows).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            t[c * rows + r] = v;
+        }
+    }
+    t
 }
 
 /// The pooled features `[N, F]` of one output: max, arg-max and with `TOP2` the second
@@ -526,19 +495,14 @@ impl FactoredNet<'_> {
         let o1 = first.outputs;
         let w1 = &first.w[j * o1 * f..(j + 1) * o1 * f];
         let b1 = &first.b[j * o1..(j + 1) * o1];
+        // `[F, o1]`: the first layer's weight columns, contiguous.
+        let w1t = transpose(w1, o1, f);
         // Rows 0 .. B: the full variant; then one row per (column, slot holding a max).
         let mut z = vec![0.0f32; b * o1];
-        gemm(b, f, o1, &top2.max, (f, 1), w1, (1, f), 0.0, &mut z);
+        gemm(b, f, o1, &top2.max, (f, 1), &w1t, o1, 0.0, &mut z);
         for row in z.chunks_mut(o1) {
             for (v, &bias) in row.iter_mut().zip(b1) {
                 *v += bias;
-            }
-        }
-        // `[F, o1]`: the first layer's weight columns, contiguous.
-        let mut w1t = vec![0.0f32; f * o1];
-        for (o, wr) in w1.chunks_exact(f).enumerate() {
-            for (e, &w) in wr.iter().enumerate() {
-                w1t[e * o1 + o] = w;
             }
         }
         let mut pairs: Vec<(usize, usize)> = Vec::new();
@@ -578,7 +542,7 @@ impl FactoredNet<'_> {
         let raw = match last {
             0 => z,
             _ => self
-                .mlp_layers(j, 1, &z, rows)
+                .mlp_layers(j, 1, &self.transposed_layers(j), &z, rows)
                 .pop()
                 .expect("validated: at least one layer"),
         };
@@ -626,6 +590,7 @@ impl FactoredNet<'_> {
                 steps: Vec::with_capacity(d.h),
                 next: vec![Input::default(); d.n],
                 table: Vec::new(),
+                wt: Vec::new(),
                 dx: Vec::new(),
                 gw,
                 gb,
@@ -683,6 +648,17 @@ impl FactoredNet<'_> {
         drop(outputs);
         result.nll = nll;
         Ok(result)
+    }
+
+    /// Output `j`'s weights of every layer, transposed: per layer `[inputs, outputs]`.
+    fn transposed_layers(&self, j: usize) -> Vec<Vec<f32>> {
+        self.layers
+            .iter()
+            .map(|l| {
+                let (o, i) = (l.outputs, l.inputs);
+                transpose(&l.w[j * o * i..(j + 1) * o * i], o, i)
+            })
+            .collect()
     }
 
     /// `[K, F]`: the feature `b[j, slot(row)] + W[j, row]` of every one-hot input row of output
@@ -761,14 +737,22 @@ impl FactoredNet<'_> {
     /// The activations of output `j`'s MLP on pooled features `[n, F]`: per layer `[n, width]`,
     /// after the ReLU for hidden layers, the raw outputs for the last.
     #[inline(always)]
-    fn mlp_forward(&self, j: usize, pooled: &[f32], n: usize) -> Vec<Vec<f32>> {
-        self.mlp_layers(j, 0, pooled, n)
+    fn mlp_forward(&self, j: usize, wt: &[Vec<f32>], pooled: &[f32], n: usize) -> Vec<Vec<f32>> {
+        self.mlp_layers(j, 0, wt, pooled, n)
     }
 
     /// [`Self::mlp_forward`] from layer `start` on, `input` (`[n, width]`) being what that
-    /// layer reads; per layer `start ..` its `[n, width]` activations.
+    /// layer reads; per layer `start ..` its `[n, width]` activations. `wt` holds output `j`'s
+    /// weights transposed ([`Self::transposed_layers`]).
     #[inline(always)]
-    fn mlp_layers(&self, j: usize, start: usize, input: &[f32], n: usize) -> Vec<Vec<f32>> {
+    fn mlp_layers(
+        &self,
+        j: usize,
+        start: usize,
+        wt: &[Vec<f32>],
+        input: &[f32],
+        n: usize,
+    ) -> Vec<Vec<f32>> {
         let last = self.layers.len() - 1;
         let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len() - start);
         for (l, layer) in self.layers.iter().enumerate().skip(start) {
@@ -778,10 +762,9 @@ impl FactoredNet<'_> {
             } else {
                 &layers[l - start - 1]
             };
-            let wj = &layer.w[j * o * i..(j + 1) * o * i];
             let mut z = vec![0.0f32; n * o];
-            // z [n, o] = input [n, i] . W_j^T (W_j is [o, i]).
-            gemm(n, i, o, input, (i, 1), wj, (1, i), 0.0, &mut z);
+            // z [n, o] = input [n, i] . W_j^T (W_j is [o, i], so W_j^T is `wt[l]`).
+            gemm(n, i, o, input, (i, 1), &wt[l], o, 0.0, &mut z);
             let bj = &layer.b[j * o..(j + 1) * o];
             for row in z.chunks_mut(o) {
                 for (v, &b) in row.iter_mut().zip(bj) {
@@ -917,6 +900,7 @@ impl FactoredNet<'_> {
         let (j, s, n) = (out.j, d.s, d.n);
         if t == 0 {
             out.table = self.one_hot_table(j, d);
+            out.wt = self.transposed_layers(j);
         }
         let mask = &seg.mask;
         let Pooled {
@@ -924,7 +908,7 @@ impl FactoredNet<'_> {
         } = self.pool::<AVX2, false>(j, &out.table, inputs, d, n, |col| {
             &mask[(col * d.j + j) * s..(col * d.j + j + 1) * s]
         });
-        let layers = self.mlp_forward(j, &pooled, n);
+        let layers = self.mlp_forward(j, &out.wt, &pooled, n);
         let last = self.layers.len() - 1;
         let out_dim = self.layers[last].outputs;
         let raw = &layers[last];
@@ -1062,7 +1046,7 @@ impl FactoredNet<'_> {
             };
             let (gw, gb) = &mut out.layers[l];
             // dW [o, i] += g^T [o, N] . input [N, i].
-            gemm(o, n, i, &g, (1, o), input, (i, 1), 1.0, gw);
+            gemm(o, n, i, &g, (1, o), input, i, 1.0, gw);
             for row in g.chunks(o) {
                 for (b, &v) in gb.iter_mut().zip(row) {
                     *b += v;
@@ -1071,7 +1055,7 @@ impl FactoredNet<'_> {
             let wj = &layer.w[j * o * i..(j + 1) * o * i];
             let mut prev = vec![0.0f32; n * i];
             // d input [N, i] = g [N, o] . W_j [o, i].
-            gemm(n, o, i, &g, (o, 1), wj, (i, 1), 0.0, &mut prev);
+            gemm(n, o, i, &g, (o, 1), wj, i, 0.0, &mut prev);
             g = prev;
         }
         // `g` is d loss / d pooled [N, F]: route it to the arg-max slot's bias and weight row,
