@@ -493,13 +493,14 @@ impl FactoredNet<'_> {
         // max gives the full model itself (its term is exactly 0) and needs no pass at all.
         let first = &self.layers[0];
         let o1 = first.outputs;
-        let w1 = &first.w[j * o1 * f..(j + 1) * o1 * f];
         let b1 = &first.b[j * o1..(j + 1) * o1];
-        // `[F, o1]`: the first layer's weight columns, contiguous.
-        let w1t = transpose(w1, o1, f);
+        // Per layer `[inputs, outputs]`; the first layer's `[F, o1]` has its weight columns
+        // contiguous.
+        let wt = self.transposed_layers(j);
+        let w1t = &wt[0];
         // Rows 0 .. B: the full variant; then one row per (column, slot holding a max).
         let mut z = vec![0.0f32; b * o1];
-        gemm(b, f, o1, &top2.max, (f, 1), &w1t, o1, 0.0, &mut z);
+        gemm(b, f, o1, &top2.max, (f, 1), w1t, o1, 0.0, &mut z);
         for row in z.chunks_mut(o1) {
             for (v, &bias) in row.iter_mut().zip(b1) {
                 *v += bias;
@@ -542,7 +543,7 @@ impl FactoredNet<'_> {
         let raw = match last {
             0 => z,
             _ => self
-                .mlp_layers(j, 1, &self.transposed_layers(j), &z, rows)
+                .mlp_layers(j, 1, &wt, &z, rows)
                 .pop()
                 .expect("validated: at least one layer"),
         };
