@@ -191,17 +191,18 @@ def _bench_train(args: argparse.Namespace) -> None:
 
     load = os.getloadavg()[0]
     print(f"CDL training updates/s on chemical collider10 (--steps updates; load {load:.2f})")
+    rows = bench_updates(args.steps or 200)
+    width = max(len("setting"), *(len(row["setting"]) for row in rows))
+    autograd = next(r["updates_per_s"] for r in rows if r["autograd_baseline"])
     print(
-        f"{'setting':<46} {'batch':>5} {'H':>2} {'upd/s':>8} {'samples/s':>10} {'vs 3.1':>8} "
+        f"{'setting':<{width}} {'batch':>5} {'H':>2} {'upd/s':>8} {'samples/s':>10} {'vs 3.1':>8} "
         f"{'vs autograd':>11} {'upd/CPU-s':>10}"
     )
-    rows = bench_updates(args.steps or 200)
-    autograd = next(r["updates_per_s"] for r in rows if r["autograd_baseline"])
     for row in rows:
         same_sizes = row["batch"] == 32 and row["horizon"] == 3
         ratio = f"{row['updates_per_s'] / autograd:>10.2f}x" if same_sizes else f"{'-':>11}"
         print(
-            f"{row['setting']:<46} {row['batch']:>5} {row['horizon']:>2} "
+            f"{row['setting']:<{width}} {row['batch']:>5} {row['horizon']:>2} "
             f"{row['updates_per_s']:>8.1f} {row['samples_per_s']:>10.0f} "
             f"{row['vs_release']:>7.1f}x {ratio} {row['updates_per_cpu_s']:>10.1f}"
         )
