@@ -700,15 +700,19 @@ impl FactoredNet<'_> {
         let mut max = vec![f32::NEG_INFINITY; n * f];
         let mut arg = vec![0i32; n * f];
         let mut second = vec![f32::NEG_INFINITY; if TOP2 { n * f } else { 0 }];
-        let mut active: Vec<(i32, Source)> = Vec::with_capacity(s);
+        let mut active: Vec<(i32, Source)> = vec![(0, Source::Row(0)); s];
         for col in 0..n {
-            active.clear();
-            for (slot, _) in used(col).iter().enumerate().filter(|(_, u)| **u) {
-                let Input { row, value } = inputs[col * s + slot];
+            // Every slot's entry is written, and the count advances only past used ones (no
+            // branch on the mask).
+            let mut len = 0;
+            let col_inputs = &inputs[col * s..(col + 1) * s];
+            for (slot, ((&used, &Input { row, value }), &one_hot)) in
+                used(col).iter().zip(col_inputs).zip(&d.one_hot).enumerate()
+            {
                 let row = row as usize;
-                active.push((
+                active[len] = (
                     slot as i32,
-                    if d.one_hot[slot] {
+                    if one_hot {
                         Source::Row(row * f)
                     } else {
                         Source::Affine {
@@ -717,12 +721,13 @@ impl FactoredNet<'_> {
                             value,
                         }
                     },
-                ));
+                );
+                len += usize::from(used);
             }
             let row_inputs = RowInputs {
                 buf: table,
                 layer: &self.features,
-                active: &active,
+                active: &active[..len],
             };
             let rows = col * f..(col + 1) * f;
             let mut out = RowOutputs {
