@@ -58,14 +58,16 @@ pub(crate) fn gemm(
         unsafe {
             avx512::gemm(
                 m,
-                k,
-                n,
-                a.as_ptr(),
-                a_strides,
-                b.as_ptr(),
-                ldb,
-                beta == 1.0,
-                c.as_mut_ptr(),
+                avx512::Operands {
+                    k,
+                    n,
+                    a: a.as_ptr(),
+                    a_strides,
+                    b: b.as_ptr(),
+                    ldb,
+                    accumulate: beta == 1.0,
+                    c: c.as_mut_ptr(),
+                },
             )
         };
         return;
@@ -97,47 +99,28 @@ mod avx512 {
 
     const LANES: usize = 16;
 
-    /// The operands of one product (raw parts of the slices [`super::gemm`] checked).
+    /// The operands of one `m`-row product: the raw parts of the slices [`super::gemm`]
+    /// checked; `accumulate` is `beta == 1`.
     #[derive(Clone, Copy)]
-    struct Operands {
-        k: usize,
-        n: usize,
-        a: *const f32,
-        a_strides: (usize, usize),
-        b: *const f32,
-        ldb: usize,
-        accumulate: bool,
-        c: *mut f32,
+    pub(super) struct Operands {
+        pub(super) k: usize,
+        pub(super) n: usize,
+        pub(super) a: *const f32,
+        pub(super) a_strides: (usize, usize),
+        pub(super) b: *const f32,
+        pub(super) ldb: usize,
+        pub(super) accumulate: bool,
+        pub(super) c: *mut f32,
     }
 
-    /// See [`super::gemm`]; `accumulate` is `beta == 1`.
+    /// See [`super::gemm`].
     ///
     /// # Safety
-    /// The CPU must have AVX-512F, and the pointers must cover the shapes as
+    /// The CPU must have AVX-512F, and the pointers must cover `m` rows of the shapes as
     /// [`super::gemm`] checks.
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: *const f32,
-        a_strides: (usize, usize),
-        b: *const f32,
-        ldb: usize,
-        accumulate: bool,
-        c: *mut f32,
-    ) {
-        let ops = Operands {
-            k,
-            n,
-            a,
-            a_strides,
-            b,
-            ldb,
-            accumulate,
-            c,
-        };
+    pub(super) unsafe fn gemm(m: usize, ops: Operands) {
+        let n = ops.n;
         // SAFETY: this function's own target feature; the column blocks and row tiles below
         // stay inside `m x n`.
         unsafe {
