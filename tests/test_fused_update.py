@@ -131,8 +131,12 @@ def test_fused_update_does_not_depend_on_the_thread_count(tmp_path) -> None:
         obs, actions = segments(spec, 40, 3, seed=5)
         torch.manual_seed(0)
         loss, _ = model.loss_backward(obs, actions, 0)
-        np.savez(sys.argv[1], loss=loss,
-                 **{n: p.grad.numpy() for n, p in model.named_parameters()})
+        grads = {n: p.grad.numpy().copy() for n, p in model.named_parameters()}
+        # Then three updates with the Adam step fused into the pass.
+        opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+        losses = [model.update(obs, actions, step, opt)[0] for step in range(3)]
+        np.savez(sys.argv[1], loss=loss, losses=losses, **grads,
+                 **{"param." + n: p.detach().numpy() for n, p in model.named_parameters()})
         """
     )
     results = []

@@ -195,3 +195,91 @@ def test_fallback_takes_gradients_from_the_mapping() -> None:
     ref.step()
     for p, q in zip(params, ref_params, strict=True):
         assert torch.equal(p, q)
+
+
+def test_fused_update_equals_step_then_adam_bitwise() -> None:
+    """``_core.factored_update`` is ``factored_step`` followed by ``adam_step`` on its
+    gradients, bit for bit (the same Rust Adam on the same gradients)."""
+    from test_fused_update import _step_args
+
+    spec = mixed_spec()
+    results = []
+    for fused in (True, False):
+        model = model_for(spec, seed=3)
+        obs, actions = segments(spec, 12, 2, seed=1)
+        torch.manual_seed(5)
+        args = _step_args(model, obs, actions)
+        params = model._fused_parameters()
+        moments = [
+            (np.full(p.shape, 0.01, np.float32), np.full(p.shape, 0.02, np.float32)) for p in params
+        ]
+        m, v = [a for a, _ in moments], [b for _, b in moments]
+        if fused:
+            nll = _core.factored_update(*args, m, v, 3, 1e-2, 0.9, 0.99, 1e-8)
+        else:
+            nll, gw, gb, layer_grads = _core.factored_step(*args)
+            grads = [gw, gb, *(g for pair in layer_grads for g in pair)]
+            _core.adam_step(
+                [p.detach().numpy() for p in params], grads, m, v, 3, 1e-2, 0.9, 0.99, 1e-8
+            )
+        results.append((nll, [p.detach().clone() for p in params], m, v))
+    (nll_a, p_a, m_a, v_a), (nll_b, p_b, m_b, v_b) = results
+    assert np.array_equal(nll_a, nll_b)
+    for a, b in zip(p_a, p_b, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(m_a + v_a, m_b + v_b, strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_fused_update_rejects_bad_moments() -> None:
+    from test_fused_update import _step_args
+
+    spec = mixed_spec()
+    model = model_for(spec, seed=3)
+    obs, actions = segments(spec, 4, 2, seed=1)
+    args = _step_args(model, obs, actions)
+    params = model._fused_parameters()
+    before = [p.detach().clone() for p in params]
+    m = [np.zeros(p.shape, np.float32) for p in params]
+    v = [np.zeros(p.shape, np.float32) for p in params]
+    with pytest.raises(ValueError, match="one array per parameter"):
+        _core.factored_update(*args, m[:-1], v[:-1], 1, 1e-3, 0.9, 0.999, 1e-8)
+    bad = [*m[:2], np.zeros((1, 2, 3), np.float32), *m[3:]]
+    with pytest.raises(ValueError, match=r"exp_avgs\[2\]"):
+        _core.factored_update(*args, bad, v, 1, 1e-3, 0.9, 0.999, 1e-8)
+    frozen = [a.copy() for a in args[3]]
+    frozen[0].flags.writeable = False
+    with pytest.raises(ValueError, match="layer_w must be a writeable array"):
+        _core.factored_update(*args[:3], frozen, *args[4:], m, v, 1, 1e-3, 0.9, 0.999, 1e-8)
+    with pytest.raises(ValueError, match="step"):
+        _core.factored_update(*args, m, v, 0, 1e-3, 0.9, 0.999, 1e-8)
+    for p, q in zip(params, before, strict=True):
+        assert torch.equal(p.detach(), q)  # nothing changed by the rejected calls
+    assert all(np.all(a == 0) for a in m + v)
+
+
+def test_cdl_update_falls_back_when_the_parameters_span_groups() -> None:
+    """Parameters in two groups (different learning rates) take the gradients-then-Adam path,
+    which applies each group's own learning rate, like torch's Adam."""
+    spec = mixed_spec()
+    results = []
+    for rust in (True, False):
+        model = model_for(spec, seed=8)
+        model.use_fused_step = True
+        feats = [model.features.weight, model.features.bias]
+        rest = [p for p in model.parameters() if all(p is not q for q in feats)]
+        opt = torch.optim.Adam(
+            [{"params": feats, "lr": 1e-2}, {"params": rest, "lr": 1e-3}], fused=True
+        )
+        torch.manual_seed(3)
+        for step in range(3):
+            obs, actions = segments(spec, 8, 2, seed=step)
+            if rust:
+                model.update(obs, actions, step, opt)
+            else:
+                opt.zero_grad(set_to_none=True)
+                model.loss_backward(obs, actions, step)
+                opt.step()
+        results.append([p.detach().clone() for p in model.parameters()])
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

@@ -15,12 +15,13 @@ torch's fused CPU Adam on one thread (see ``BENCHMARKS.md``).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-__all__ = ["adam_step", "rust_adam_supports"]
+__all__ = ["FusedAdamStep", "adam_step", "fused_adam_step", "rust_adam_supports"]
 
 
 def _group_ok(group: Mapping[str, object]) -> bool:
@@ -126,3 +127,57 @@ def adam_step(
                 float(beta2),
                 float(group["eps"]),
             )
+
+
+@dataclass
+class FusedAdamStep:
+    """What a fused update (``cdl._core.factored_update``) needs to apply one Adam step itself:
+    the moving averages of the parameters (float32 views of ``optimizer.state``, in the
+    parameters' order), the step number this update takes and the group's hyper-parameters.
+    Call :meth:`commit` once the step has been applied, to advance ``optimizer.state``'s step
+    counters as ``optimizer.step()`` would."""
+
+    exp_avgs: list[npt.NDArray[np.float32]]
+    exp_avg_sqs: list[npt.NDArray[np.float32]]
+    step: int
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+    counters: list[torch.Tensor]
+
+    def commit(self) -> None:
+        """Advance the step counters of the parameters by one."""
+        torch._foreach_add_(self.counters, 1.0)
+
+
+def fused_adam_step(
+    optimizer: torch.optim.Optimizer, params: list[torch.Tensor]
+) -> FusedAdamStep | None:
+    """The Adam step of ``params`` for a fused update, or None where :func:`adam_step` would
+    not run it in Rust or ``params`` are not one parameter group with one step count (then
+    the caller hands gradients to :func:`adam_step`). The state is created as torch creates it
+    on a first step; nothing else changes until :meth:`FusedAdamStep.commit`."""
+    if not rust_adam_supports(optimizer):
+        return None
+    ids = {id(p) for p in params}
+    groups = [g for g in optimizer.param_groups if any(id(p) in ids for p in g["params"])]
+    if len(groups) != 1 or not ids <= {id(p) for p in groups[0]["params"]}:
+        return None
+    group = groups[0]
+    states = [_state(optimizer, p) for p in params]
+    counters = [state["step"] for state in states]
+    steps = {float(c) for c in counters}
+    if len(steps) != 1:
+        return None
+    beta1, beta2 = group["betas"]
+    return FusedAdamStep(
+        exp_avgs=[state["exp_avg"].numpy() for state in states],
+        exp_avg_sqs=[state["exp_avg_sq"].numpy() for state in states],
+        step=int(steps.pop()) + 1,
+        lr=float(group["lr"]),
+        beta1=float(beta1),
+        beta2=float(beta2),
+        eps=float(group["eps"]),
+        counters=counters,
+    )

@@ -12,7 +12,7 @@
 //! Every element is updated on its own, so the result does not depend on how the buffers are
 //! split over threads.
 
-use rayon::prelude::*;
+use cdl_parallel::Team;
 
 use crate::NnError;
 
@@ -97,9 +97,8 @@ impl Adam {
                     .map(|(((p, g), m), v)| (p, g, m, v)),
             );
         }
-        tasks
-            .into_par_iter()
-            .for_each(|(p, g, m, v)| coefficients.apply(p, g, m, v));
+        // The team the fused update uses: its workers are already awake after an update.
+        Team::current().for_each_mut(&mut tasks, |(p, g, m, v)| coefficients.apply(p, g, m, v));
         Ok(())
     }
 }

@@ -31,7 +31,7 @@
 //! a fixed order; the input gradient of a step is summed over outputs in index order. So results
 //! are identical for any number of threads. The small matrix products are [`crate::gemm`]'s.
 
-use rayon::prelude::*;
+use cdl_parallel::Team;
 
 use crate::gemm::gemm;
 use crate::{NnError, PerInputLinear, RowInputs, RowOutputs, Source, check, pool_row};
@@ -444,11 +444,11 @@ impl FactoredNet<'_> {
         let d = self.dims(&seg)?;
         let mut inputs = self.initial_inputs(&seg, &d);
         self.set_actions(&mut inputs, &seg, &d, 0);
-        let rows: Vec<Vec<f64>> = (0..d.j)
-            .into_par_iter()
-            .map(|j| self.cmi_output(j, &inputs, &seg, &d))
-            .collect();
-        Ok(rows.concat())
+        let mut rows: Vec<(usize, Vec<f64>)> = (0..d.j).map(|j| (j, Vec::new())).collect();
+        Team::current().for_each_mut(&mut rows, |(j, row)| {
+            *row = self.cmi_output(*j, &inputs, &seg, &d)
+        });
+        Ok(rows.into_iter().flat_map(|(_, row)| row).collect())
     }
 
     /// [`Self::cmi_impl`], compiled for AVX2 + FMA where the CPU has them.
@@ -608,13 +608,14 @@ impl FactoredNet<'_> {
             })
             .collect();
         // `[N, S]`: every slot's input, per step (the action's slot from the segments).
+        let team = Team::current();
         let mut inputs = self.initial_inputs(seg, &d);
         let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
         for t in 0..d.h {
             self.set_actions(&mut inputs, seg, &d, t);
-            outputs
-                .par_iter_mut()
-                .for_each(|out| self.forward_step(out, t, &inputs, seg, &d));
+            team.for_each_mut(&mut outputs, |out| {
+                self.forward_step(out, t, &inputs, seg, &d)
+            });
             steps.push(inputs.clone());
             if t + 1 < d.h {
                 for out in &outputs {
@@ -628,12 +629,12 @@ impl FactoredNet<'_> {
         let mut dx_next: Option<Vec<f32>> = None;
         for t in (0..d.h).rev() {
             let needs_dx = t > 0;
-            outputs.par_iter_mut().for_each(|out| {
+            team.for_each_mut(&mut outputs, |out| {
                 self.backward_step(out, t, &steps[t], dx_next.as_deref(), needs_dx, &d)
             });
             dx_next = needs_dx.then(|| {
                 let mut dx = vec![0.0f32; d.n * d.k];
-                dx.par_chunks_mut(d.k).enumerate().for_each(|(n, row)| {
+                team.for_each_chunk_mut(&mut dx, d.k, |n, row| {
                     for out in &outputs {
                         for (a, &g) in row.iter_mut().zip(&out.dx[n * d.k..(n + 1) * d.k]) {
                             *a += g;

@@ -11,6 +11,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
+pub mod team;
+pub use team::Team;
+
 /// Set in the child of a `fork()` (once [`install_fork_guard`] has run in the parent).
 static FORKED: AtomicBool = AtomicBool::new(false);
 

@@ -1,10 +1,12 @@
 //! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
 
-use cdl_nn::{Adam, AdamBuffers, Dense, FactoredNet, NnError, PerInputLinear, Segments, Variable};
+use cdl_nn::{
+    Adam, AdamBuffers, Dense, FactoredNet, NnError, PerInputLinear, Segments, StepResult, Variable,
+};
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
-    IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArrayDyn,
+    IntoPyArray, PyArray2, PyArray3, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArray3, PyReadwriteArrayDyn,
     PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
@@ -357,58 +359,257 @@ fn factored_step<'py>(
     gumbel: PyReadonlyArray4<'py, f32>,
     variants: usize,
 ) -> PyResult<StepOut<'py>> {
-    let parts = net_parts(
-        &w,
-        &b,
-        &slot_start,
-        &layer_w,
-        &layer_b,
-        &state_slot,
-        &classes,
-        &norm,
-        log_std,
-    )?;
-    let (batch, steps, _) = states.as_array().dim();
-    if steps < 2 {
-        return Err(PyValueError::new_err(format!(
-            "states must have shape [B, H + 1, d] with H >= 1, got {:?}",
-            states.shape()
-        )));
-    }
-    let net = parts.net();
-    let seg = Segments {
-        batch,
-        horizon: steps - 1,
-        variants,
-        states: slice("states", &states)?,
-        actions: slice("actions", &actions)?,
-        mask: slice("mask", &mask)?,
-        gumbel: slice("gumbel", &gumbel)?,
+    let params = NetParams {
+        w: &w,
+        b: &b,
+        layer_w: &layer_w,
+        layer_b: &layer_b,
     };
-    let result = py
-        .detach(|| net.loss_and_gradients(&seg))
-        .map_err(CoreError::from)?;
+    let batch = StepBatch {
+        states: &states,
+        actions: &actions,
+        mask: &mask,
+        gumbel: &gumbel,
+        variants,
+    };
+    let shared = SharedArgs {
+        slot_start: &slot_start,
+        state_slot: &state_slot,
+        classes: &classes,
+        norm: &norm,
+        log_std,
+    };
+    let result = step_pass(py, &params, &shared, &batch)?;
     let (j, k, f) = w.as_array().dim();
-    let s = parts.starts.len() - 1;
+    let s = b.as_array().dim().1;
     let grads = result
         .layers
         .into_iter()
-        .zip(&net.layers)
-        .map(|((gw, gb), l)| {
+        .zip(&layer_w)
+        .map(|((gw, gb), lw)| {
+            let (_, outputs, inputs) = lw.as_array().dim();
             (
-                array3(py, (j, l.outputs, l.inputs), gw),
-                array3(py, (j, l.outputs, 1), gb),
+                array3(py, (j, outputs, inputs), gw),
+                array3(py, (j, outputs, 1), gb),
             )
         })
         .collect();
     Ok((
-        Array2::from_shape_vec((seg.horizon, variants), result.nll)
-            .expect("H * V loss terms")
-            .into_pyarray(py),
+        nll_array(py, result.nll, &states, variants),
         array3(py, (j, k, f), result.features_w),
         array3(py, (j, s, f), result.features_b),
         grads,
     ))
+}
+
+/// The parameters of a factored network, borrowed for reading.
+struct NetParams<'a, 'py> {
+    w: &'a PyReadonlyArray3<'py, f32>,
+    b: &'a PyReadonlyArray3<'py, f32>,
+    layer_w: &'a [PyReadonlyArray3<'py, f32>],
+    layer_b: &'a [PyReadonlyArray3<'py, f32>],
+}
+
+/// The arguments of a factored network that are not parameters.
+struct SharedArgs<'a, 'py> {
+    slot_start: &'a PyReadonlyArray1<'py, i64>,
+    state_slot: &'a PyReadonlyArray1<'py, i64>,
+    classes: &'a PyReadonlyArray1<'py, i64>,
+    norm: &'a PyReadonlyArray2<'py, f32>,
+    log_std: (f32, f32),
+}
+
+/// One update's segments, masks and noise.
+struct StepBatch<'a, 'py> {
+    states: &'a PyReadonlyArray3<'py, f32>,
+    actions: &'a PyReadonlyArray2<'py, i32>,
+    mask: &'a PyReadonlyArray3<'py, bool>,
+    gumbel: &'a PyReadonlyArray4<'py, f32>,
+    variants: usize,
+}
+
+/// The fused pass shared by `factored_step` and `factored_update` (GIL released).
+fn step_pass(
+    py: Python<'_>,
+    params: &NetParams<'_, '_>,
+    shared: &SharedArgs<'_, '_>,
+    batch: &StepBatch<'_, '_>,
+) -> PyResult<StepResult> {
+    let parts = net_parts(
+        params.w,
+        params.b,
+        shared.slot_start,
+        params.layer_w,
+        params.layer_b,
+        shared.state_slot,
+        shared.classes,
+        shared.norm,
+        shared.log_std,
+    )?;
+    let (size, steps, _) = batch.states.as_array().dim();
+    if steps < 2 {
+        return Err(PyValueError::new_err(format!(
+            "states must have shape [B, H + 1, d] with H >= 1, got {:?}",
+            batch.states.shape()
+        )));
+    }
+    let net = parts.net();
+    let seg = Segments {
+        batch: size,
+        horizon: steps - 1,
+        variants: batch.variants,
+        states: slice("states", batch.states)?,
+        actions: slice("actions", batch.actions)?,
+        mask: slice("mask", batch.mask)?,
+        gumbel: slice("gumbel", batch.gumbel)?,
+    };
+    Ok(py
+        .detach(|| net.loss_and_gradients(&seg))
+        .map_err(CoreError::from)?)
+}
+
+/// The loss terms `[H, V]` of a pass over `states [B, H + 1, d]`.
+fn nll_array<'py>(
+    py: Python<'py>,
+    nll: Vec<f64>,
+    states: &PyReadonlyArray3<'py, f32>,
+    variants: usize,
+) -> Bound<'py, PyArray2<f64>> {
+    let horizon = states.shape()[1] - 1;
+    Array2::from_shape_vec((horizon, variants), nll)
+        .expect("H * V loss terms")
+        .into_pyarray(py)
+}
+
+fn read<'py>(
+    name: &str,
+    array: &Bound<'py, PyArray3<f32>>,
+) -> PyResult<PyReadonlyArray3<'py, f32>> {
+    array
+        .try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
+}
+
+fn write<'py>(
+    name: &str,
+    array: &Bound<'py, PyArray3<f32>>,
+) -> PyResult<PyReadwriteArray3<'py, f32>> {
+    array
+        .try_readwrite()
+        .map_err(|e| PyValueError::new_err(format!("{name} must be a writeable array: {e}")))
+}
+
+/// `factored_step` followed by an Adam step (`adam_step`) of every parameter with its
+/// gradient, in one call: the parameters `w`, `b`, `layer_w`, `layer_b` are updated in place,
+/// and so are their moving averages `exp_avgs` and `exp_avg_sqs`, listed in the order `w`,
+/// `b`, `layer_w[0]`, `layer_b[0]`, `layer_w[1]`, ... Returns the loss terms `[H, V]`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn factored_update<'py>(
+    py: Python<'py>,
+    w: Bound<'py, PyArray3<f32>>,
+    b: Bound<'py, PyArray3<f32>>,
+    slot_start: PyReadonlyArray1<'py, i64>,
+    layer_w: Vec<Bound<'py, PyArray3<f32>>>,
+    layer_b: Vec<Bound<'py, PyArray3<f32>>>,
+    state_slot: PyReadonlyArray1<'py, i64>,
+    classes: PyReadonlyArray1<'py, i64>,
+    norm: PyReadonlyArray2<'py, f32>,
+    log_std: (f32, f32),
+    states: PyReadonlyArray3<'py, f32>,
+    actions: PyReadonlyArray2<'py, i32>,
+    mask: PyReadonlyArray3<'py, bool>,
+    gumbel: PyReadonlyArray4<'py, f32>,
+    variants: usize,
+    mut exp_avgs: Vec<PyReadwriteArrayDyn<'py, f32>>,
+    mut exp_avg_sqs: Vec<PyReadwriteArrayDyn<'py, f32>>,
+    step: u64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let count = 2 + layer_w.len() + layer_b.len();
+    if exp_avgs.len() != count || exp_avg_sqs.len() != count {
+        return Err(PyValueError::new_err(format!(
+            "exp_avgs and exp_avg_sqs must list one array per parameter (w, b, then each \
+             layer's weight and bias: {count}), got {} and {}",
+            exp_avgs.len(),
+            exp_avg_sqs.len()
+        )));
+    }
+    let result = {
+        let (w_r, b_r) = (read("w", &w)?, read("b", &b)?);
+        let lw = layer_w
+            .iter()
+            .map(|a| read("layer_w", a))
+            .collect::<PyResult<Vec<_>>>()?;
+        let lb = layer_b
+            .iter()
+            .map(|a| read("layer_b", a))
+            .collect::<PyResult<Vec<_>>>()?;
+        let params = NetParams {
+            w: &w_r,
+            b: &b_r,
+            layer_w: &lw,
+            layer_b: &lb,
+        };
+        let shared = SharedArgs {
+            slot_start: &slot_start,
+            state_slot: &state_slot,
+            classes: &classes,
+            norm: &norm,
+            log_std,
+        };
+        let batch = StepBatch {
+            states: &states,
+            actions: &actions,
+            mask: &mask,
+            gumbel: &gumbel,
+            variants,
+        };
+        step_pass(py, &params, &shared, &batch)?
+    };
+    let mut params = vec![write("w", &w)?, write("b", &b)?];
+    let mut grads: Vec<&[f32]> = vec![&result.features_w, &result.features_b];
+    for (i, (lw, lb)) in layer_w.iter().zip(&layer_b).enumerate() {
+        params.push(write("layer_w", lw)?);
+        params.push(write("layer_b", lb)?);
+        grads.push(&result.layers[i].0);
+        grads.push(&result.layers[i].1);
+    }
+    let mut buffers = Vec::with_capacity(count);
+    for (i, ((p, g), (m, v))) in params
+        .iter_mut()
+        .zip(grads)
+        .zip(exp_avgs.iter_mut().zip(exp_avg_sqs.iter_mut()))
+        .enumerate()
+    {
+        if m.shape() != p.shape() || v.shape() != p.shape() {
+            return Err(PyValueError::new_err(format!(
+                "exp_avgs[{i}] {:?} and exp_avg_sqs[{i}] {:?} must have their parameter's \
+                 shape {:?}",
+                m.shape(),
+                v.shape(),
+                p.shape()
+            )));
+        }
+        buffers.push(AdamBuffers {
+            param: contiguous_mut("params", p.as_slice_mut())?,
+            grad: g,
+            exp_avg: contiguous_mut("exp_avgs", m.as_slice_mut())?,
+            exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
+        });
+    }
+    let adam = Adam {
+        lr,
+        beta1,
+        beta2,
+        eps,
+    };
+    py.detach(|| adam.step(step, buffers))
+        .map_err(CoreError::from)?;
+    Ok(nll_array(py, result.nll, &states, variants))
 }
 
 /// CMI estimates `[J, S]` (slot order) of the network of `factored_step` on one batch of
@@ -531,6 +732,7 @@ fn adam_step(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(adam_step, m)?)?;
     m.add_function(wrap_pyfunction!(factored_step, m)?)?;
+    m.add_function(wrap_pyfunction!(factored_update, m)?)?;
     m.add_function(wrap_pyfunction!(factored_cmi, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;

@@ -316,6 +316,32 @@ class CDL(DynamicsModel):
                 noise[t, idx, :width] = -exponential.log()
         return noise
 
+    def _fused_inputs(
+        self, obs: Tensor, actions: Tensor, step: int
+    ) -> tuple[tuple[object, ...], int, int]:
+        """The batch arguments of ``_core.factored_step`` / ``factored_update`` (segments,
+        masks, Gumbel noise, number of variants), drawn from torch's generator as :meth:`loss`
+        draws them, with the horizon."""
+        b, horizon = self._check_segments(obs, actions)
+        masks, num_variants = self._training_masks(b, step, obs.device, samples_first=True)
+        gumbel = self._gumbel_noise(horizon, num_variants * b)
+        batch = (
+            obs.detach().to(torch.float32).contiguous().numpy(),
+            actions.detach().to(torch.int32).contiguous().numpy(),
+            masks.numpy(),
+            gumbel.numpy(),
+            num_variants,
+        )
+        return batch, horizon, num_variants
+
+    def _fused_parameters(self) -> list[Tensor]:
+        """The parameters of the fused passes in their order there: extractor weight and bias,
+        then each layer's weight and bias."""
+        params = [self.features.weight, self.features.bias]
+        for w, b in zip(self.predictor.weights, self.predictor.biases, strict=True):
+            params += [w, b]
+        return params
+
     def _fused_gradients(
         self, obs: Tensor, actions: Tensor, step: int
     ) -> tuple[dict[Tensor, npt.NDArray[np.float32]], float, dict[str, float]]:
@@ -323,21 +349,10 @@ class CDL(DynamicsModel):
         arrays), the loss value and the scalars to log."""
         from cdl import _core
 
-        b, horizon = self._check_segments(obs, actions)
-        masks, num_variants = self._training_masks(b, step, obs.device, samples_first=True)
-        gumbel = self._gumbel_noise(horizon, num_variants * b)
-        features, predictor = self.features, self.predictor
-        nll, grad_w, grad_b, layer_grads = _core.factored_step(
-            *self._fused_network(),
-            obs.detach().to(torch.float32).contiguous().numpy(),
-            actions.detach().to(torch.int32).contiguous().numpy(),
-            masks.numpy(),
-            gumbel.numpy(),
-            num_variants,
-        )
-        grads = {features.weight: grad_w, features.bias: grad_b}
-        for w, b_, (gw, gb) in zip(predictor.weights, predictor.biases, layer_grads, strict=True):
-            grads[w], grads[b_] = gw, gb
+        batch, horizon, _ = self._fused_inputs(obs, actions, step)
+        nll, grad_w, grad_b, layer_grads = _core.factored_step(*self._fused_network(), *batch)
+        flat = [grad_w, grad_b, *(g for pair in layer_grads for g in pair)]
+        grads = dict(zip(self._fused_parameters(), flat, strict=True))
         per_variant = nll.sum(axis=0)
         return grads, float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
 
@@ -366,14 +381,34 @@ class CDL(DynamicsModel):
         to :func:`cdl.optim.adam_step` (the Rust Adam for a plain Adam, without ``.grad``
         tensors; ``.grad`` and ``optimizer.step()`` otherwise); else as
         :meth:`DynamicsModel.update`."""
-        from cdl.optim import adam_step
+        from cdl.optim import adam_step, fused_adam_step
 
         if not self._fused:
             return super().update(obs, actions, step, optimizer)
-        grads, loss, info = self._fused_gradients(obs, actions, step)
+        plan = fused_adam_step(optimizer, self._fused_parameters())
+        if plan is None:
+            grads, loss, info = self._fused_gradients(obs, actions, step)
+            optimizer.zero_grad(set_to_none=True)
+            adam_step(optimizer, grads)
+            return loss, info
+        from cdl import _core
+
+        batch, horizon, _ = self._fused_inputs(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
-        adam_step(optimizer, grads)
-        return loss, info
+        nll = _core.factored_update(
+            *self._fused_network(),
+            *batch,
+            plan.exp_avgs,
+            plan.exp_avg_sqs,
+            plan.step,
+            plan.lr,
+            plan.beta1,
+            plan.beta2,
+            plan.eps,
+        )
+        plan.commit()
+        per_variant = nll.sum(axis=0)
+        return float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
 
     # ------------------------------------------------------------------ CMI
     @torch.no_grad()
