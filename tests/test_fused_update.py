@@ -267,3 +267,34 @@ def test_training_masks_layouts_agree(step: int) -> None:
     assert samples_first.is_contiguous()
     assert torch.equal(samples_first, slots_first.permute(2, 1, 0))
     assert not bool(slots_first.all())  # some input is dropped
+
+
+def test_fused_network_follows_parameter_and_normalisation_changes() -> None:
+    """The fused passes' cached views of the network see in-place parameter updates, new
+    normalisation buffers and replaced parameter tensors (a stale cache would use old
+    values)."""
+    import copy
+
+    spec = mixed_spec()
+    model = model_for(spec)
+    obs, actions = segments(spec, 24, 1, seed=3)
+    batch = (obs[:, 0], actions[:, 0], obs[:, 1])
+    model.cmi_batch(*batch)  # fills the cache
+
+    def fresh() -> torch.Tensor:
+        twin = copy.deepcopy(model)
+        twin.__dict__.pop("_network_cache", None)
+        return twin.cmi_batch(*batch)
+
+    d = len(spec)
+    with torch.no_grad():
+        model.features.weight.mul_(1.5)  # in place: the views follow
+    torch.testing.assert_close(model.cmi_batch(*batch), fresh(), rtol=0, atol=0)
+    model.encoder.set_normalization(torch.full((d,), 0.3), torch.full((d,), 2.0))
+    model.heads.set_normalization(torch.full((d,), -0.2), torch.full((d,), 0.7))
+    torch.testing.assert_close(model.cmi_batch(*batch), fresh(), rtol=0, atol=0)
+    before = model.cmi_batch(*batch).clone()
+    model.predictor.weights[0].data = model.predictor.weights[0].data * 0.5  # a new tensor
+    after = model.cmi_batch(*batch)
+    torch.testing.assert_close(after, fresh(), rtol=0, atol=0)
+    assert not torch.equal(before, after)

@@ -47,6 +47,7 @@ from cdl.models.layers import (
     PerInputFeatures,
     PerVariableMLP,
     VariableHeads,
+    gumbel_noise,
 )
 from cdl.spec import VariableSpec
 
@@ -199,7 +200,18 @@ class CDL(DynamicsModel):
         Draws the dropped inputs from torch's generator."""
         d, slots = len(self.spec), self.encoder.num_slots
         use_causal = step % self.config.causal_every == 0
-        dropped = self.encoder._slot_of_input[torch.randint(slots, (d, b), device=device)]
+        drawn = torch.randint(slots, (d, b), device=device)
+        if samples_first and device.type == "cpu":
+            # The fused pass's layout, built in numpy (a few microseconds, not a dozen torch
+            # dispatches): full, dropped, then the parents.
+            num_variants = 3 if use_causal else 2
+            dropped = self.encoder._slot_of_input.numpy()[drawn.numpy()]  # [J, B]
+            masks = np.ones((num_variants * b, d, slots), dtype=bool)
+            masks[np.arange(b, 2 * b), np.arange(d)[:, None], dropped] = False
+            if use_causal:
+                masks[2 * b :] = self.encoder.to_slots(self.parents()).T.numpy()
+            return torch.from_numpy(masks), num_variants
+        dropped = self.encoder._slot_of_input[drawn]
         slot_ids = torch.arange(slots, device=device)
         if samples_first:
             mask_drop = slot_ids != dropped.T[:, :, None]  # [B, J, S]
@@ -268,23 +280,28 @@ class CDL(DynamicsModel):
 
     def _fused_network(self) -> tuple[object, ...]:
         """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
-        the parameters and normalisation buffers, no copies)."""
+        the parameters and normalisation buffers, no copies). Kept between calls while the
+        tensors are the same objects over the same memory and the normalisation buffers are
+        unchanged (their in-place version counters), since views follow in-place updates."""
         features, predictor, encoder, heads = (
             self.features,
             self.predictor,
             self.encoder,
             self.heads,
         )
-        norm = torch.stack(
-            [
-                encoder.input_loc,
-                encoder.input_scale,
-                heads.target_loc[:, 0],
-                heads.target_scale[:, 0],
-            ],
-            dim=1,
+        params = self._fused_parameters()
+        buffers = (encoder.input_loc, encoder.input_scale, heads.target_loc, heads.target_scale)
+        key = (
+            tuple((id(t), t.data_ptr()) for t in params),
+            tuple((id(t), t.data_ptr(), t._version) for t in buffers),
+            heads.log_std_min,
+            heads.log_std_span,
         )
-        return (
+        cached = getattr(self, "_network_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        norm = torch.stack([t if t.ndim == 1 else t[:, 0] for t in buffers], dim=1)
+        network = (
             features.weight.detach().numpy(),
             features.bias.detach().numpy(),
             features._slot_start.numpy(),
@@ -295,6 +312,8 @@ class CDL(DynamicsModel):
             norm.numpy(),
             (heads.log_std_min, heads.log_std_span),
         )
+        self._network_cache = (key, network)
+        return network
 
     def _gumbel_noise(self, horizon: int, n: int) -> Tensor:
         """``[H - 1, J, C, N]`` Gumbel noise of the fed-back samples, drawn from torch's
@@ -306,14 +325,12 @@ class CDL(DynamicsModel):
         if len(groups) == 1:  # e.g. chemical colours: one draw gives the same stream
             index, width = groups[0]
             idx = self.encoder.state_index(index)
-            exponential = torch.empty(steps, len(idx), width, n).exponential_()
-            noise[:, idx, :width] = -exponential.log_()
+            noise[:, idx, :width] = gumbel_noise(steps, len(idx), width, n)
             return noise
         for t in range(horizon - 1):
             for index, width in groups:
                 idx = self.encoder.state_index(index)
-                exponential = torch.empty(len(idx), width, n).exponential_()
-                noise[t, idx, :width] = -exponential.log()
+                noise[t, idx, :width] = gumbel_noise(len(idx), width, n)
         return noise
 
     def _fused_inputs(
