@@ -195,6 +195,36 @@ def factored_step(
     V * B]`` (``C`` = the most classes, at least 1), ``log_std = (min, span)`` of the Normal
     heads. Invalid shapes or values raise ValueError naming the argument."""
 
+def factored_update(
+    w: npt.NDArray[np.float32],
+    b: npt.NDArray[np.float32],
+    slot_start: npt.NDArray[np.int64],
+    layer_w: list[npt.NDArray[np.float32]],
+    layer_b: list[npt.NDArray[np.float32]],
+    state_slot: npt.NDArray[np.int64],
+    classes: npt.NDArray[np.int64],
+    norm: npt.NDArray[np.float32],
+    log_std: tuple[float, float],
+    states: npt.NDArray[np.float32],
+    actions: npt.NDArray[np.int32],
+    mask: npt.NDArray[np.bool_],
+    gumbel: npt.NDArray[np.float32],
+    variants: int,
+    exp_avgs: list[npt.NDArray[np.float32]],
+    exp_avg_sqs: list[npt.NDArray[np.float32]],
+    step: int,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+) -> npt.NDArray[np.float64]:
+    """:func:`factored_step` followed by :func:`adam_step` on its gradients, in one call
+    (``cdl.models.CDL.update``; the same values bit for bit). The parameters ``w``, ``b``,
+    ``layer_w``, ``layer_b`` (writeable) are updated in place, and so are their moving averages
+    ``exp_avgs`` and ``exp_avg_sqs``, listed in the order ``w``, ``b``, ``layer_w[0]``,
+    ``layer_b[0]``, ``layer_w[1]``, ... Returns the negative log-likelihood ``[H, V]``. Invalid
+    arguments raise ValueError before anything is changed."""
+
 def factored_cmi(
     w: npt.NDArray[np.float32],
     b: npt.NDArray[np.float32],

@@ -158,9 +158,15 @@ impl Team {
     }
 
     /// The team as large as rayon's current pool (the global one, or the pool this thread is
-    /// running in), so that `RAYON_NUM_THREADS` and `ThreadPool::install` size it too.
+    /// running in), so that `RAYON_NUM_THREADS` and `ThreadPool::install` size it too, but no
+    /// larger than the CPUs this process may use: spinning threads beyond those would take
+    /// turns on a core for whole scheduler time slices.
     pub fn current() -> &'static Team {
-        Team::shared(rayon::current_num_threads())
+        static CPUS: OnceLock<usize> = OnceLock::new();
+        let cpus = *CPUS.get_or_init(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        });
+        Team::shared(rayon::current_num_threads().min(cpus))
     }
 
     /// Threads that run items: the workers and the caller.
@@ -199,8 +205,9 @@ impl Team {
         }
         let mine_panicked = shared.run_items(generation);
         // Items the workers claimed may still run.
+        let mut spins = 0u32;
         while shared.finished.load(Ordering::Acquire) < items {
-            std::hint::spin_loop();
+            pause(&mut spins);
         }
         shared.job.store(std::ptr::null_mut(), Ordering::Release);
         let panicked = mine_panicked || shared.panicked.load(Ordering::Acquire);
@@ -278,6 +285,17 @@ fn worker(shared: &Shared) {
     }
 }
 
+/// One round of a spin-wait: a pause instruction at first, then a yield of the CPU, so that a
+/// thread the wait depends on gets the core if it shares this one.
+fn pause(spins: &mut u32) {
+    *spins = spins.wrapping_add(1);
+    if *spins < 1 << 14 {
+        std::hint::spin_loop();
+    } else {
+        std::thread::yield_now();
+    }
+}
+
 /// Spins (then parks) until a region newer than `seen` is published; returns its generation.
 fn wait_for_region(shared: &Shared, seen: u64) -> u64 {
     let start = Instant::now();
@@ -287,11 +305,10 @@ fn wait_for_region(shared: &Shared, seen: u64) -> u64 {
         if generation != seen {
             return generation;
         }
-        spins = spins.wrapping_add(1);
         if spins.is_multiple_of(256) && start.elapsed() >= SPIN {
             break;
         }
-        std::hint::spin_loop();
+        pause(&mut spins);
     }
     let mut lock = shared.lock.lock().unwrap_or_else(|e| e.into_inner());
     shared.sleeping.fetch_add(1, Ordering::SeqCst);
