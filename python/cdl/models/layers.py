@@ -38,8 +38,8 @@ __all__ = [
     "PerInputFeatures",
     "PerVariableMLP",
     "VariableHeads",
-    "masked_max",
     "gumbel_noise",
+    "masked_max",
     "straight_through_gumbel",
 ]
 
