@@ -298,3 +298,47 @@ def test_fused_network_follows_parameter_and_normalisation_changes() -> None:
     after = model.cmi_batch(*batch)
     torch.testing.assert_close(after, fresh(), rtol=0, atol=0)
     assert not torch.equal(before, after)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_fused_update_after_fork(fresh_process: bool) -> None:
+    """The fused passes' worker threads do not exist in a forked child: the child must run the
+    passes without waiting for them, and get the parent's results."""
+    import select
+    import signal
+
+    if not fresh_process:
+        return
+    spec = mixed_spec()
+    model = model_for(spec)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    obs, actions = segments(spec, 40, 3, seed=2)
+    for step in range(3):  # the team is up and its workers spinning
+        model.update(obs, actions, step, opt)
+
+    def gradients() -> np.ndarray:
+        torch.manual_seed(4)
+        model.zero_grad(set_to_none=True)
+        loss, _ = model.loss_backward(obs, actions, 1)
+        grads = [p.grad.numpy().ravel() for p in model.parameters() if p.grad is not None]
+        cmi = model.cmi_batch(obs[:, 0], actions[:, 0], obs[:, 1]).numpy().ravel()
+        return np.concatenate([[loss], *grads, cmi]).astype(np.float64)
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            with os.fdopen(write, "wb") as f:
+                f.write(gradients().tobytes())
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
+    if not ready:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung in a fused pass")
+    with os.fdopen(read, "rb") as f:
+        child = np.frombuffer(f.read(), dtype=np.float64)
+    os.waitpid(pid, 0)
+    np.testing.assert_array_equal(child, gradients())

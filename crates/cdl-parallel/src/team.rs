@@ -10,10 +10,13 @@
 //! wake-ups.
 //!
 //! Items are handed out one at a time from a shared counter, so which thread runs an item
-//! varies; callers must make every item's result independent of that (the engines do).
+//! varies; callers must make every item's result independent of that (the engines do). The
+//! caller claims items too and only waits for items a worker has claimed, never for a worker
+//! to start, so a region completes even when the workers are asleep, busy or gone.
 //! [`Team::for_each`] runs the items on the calling thread when the team has no workers, when
 //! another thread is using the team (so nested and concurrent calls cannot deadlock), and in
-//! the child of a `fork()`, where the workers do not exist.
+//! the child of a `fork()`, where the workers do not exist (and the wake-up lock may have been
+//! copied while held).
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
