@@ -185,12 +185,33 @@ struct Dims {
 
 const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
 
-/// `n` zeros, written by the calling thread. (`vec![0.0; n]` may map fresh zero pages that the
-/// worker threads would then fault in concurrently, which costs more than this one pass.)
-fn zeroed(n: usize) -> Vec<f32> {
-    let mut v = Vec::with_capacity(n);
-    v.resize(n, 0.0);
-    v
+/// Buffers of `outputs * size` zeros for each of `sizes`, output `j`'s piece of every buffer
+/// zeroed by one task on `team` (so both cores share the pass, and a piece is likely in the
+/// cache of a thread that goes on to write it).
+fn zeroed_per_output(team: &Team, outputs: usize, sizes: &[usize]) -> Vec<Vec<f32>> {
+    let mut buffers: Vec<Vec<f32>> = sizes
+        .iter()
+        .map(|&size| Vec::with_capacity(outputs * size))
+        .collect();
+    let mut pieces: Vec<Vec<&mut [std::mem::MaybeUninit<f32>]>> =
+        (0..outputs).map(|_| Vec::with_capacity(sizes.len())).collect();
+    for (buffer, &size) in buffers.iter_mut().zip(sizes) {
+        let spare = &mut buffer.spare_capacity_mut()[..outputs * size];
+        for (list, piece) in pieces.iter_mut().zip(spare.chunks_mut(size.max(1))) {
+            list.push(piece);
+        }
+    }
+    team.for_each_mut(&mut pieces, |list| {
+        for piece in list.iter_mut() {
+            piece.fill(std::mem::MaybeUninit::new(0.0));
+        }
+    });
+    drop(pieces);
+    for (buffer, &size) in buffers.iter_mut().zip(sizes) {
+        // SAFETY: the first `outputs * size` elements were all written just above.
+        unsafe { buffer.set_len(outputs * size) };
+    }
+    buffers
 }
 
 /// `[cols, rows]`: the transpose of the row-major `[rows, cols]` matrix `m`.
@@ -565,15 +586,20 @@ impl FactoredNet<'_> {
     /// The loss terms of one update and the gradient of their sum (see the module docs).
     pub fn loss_and_gradients(&self, seg: &Segments<'_>) -> Result<StepResult, NnError> {
         let d = self.dims(seg)?;
+        let team = Team::current();
+        let mut sizes = vec![d.k * d.f, d.s * d.f];
+        for l in &self.layers {
+            sizes.extend([l.outputs * l.inputs, l.outputs]);
+        }
+        let mut buffers = zeroed_per_output(team, d.j, &sizes).into_iter();
+        let mut next = || buffers.next().expect("one buffer per size");
+        let (features_w, features_b) = (next(), next());
+        let layers = self.layers.iter().map(|_| (next(), next())).collect();
         let mut result = StepResult {
             nll: Vec::new(), // summed over the outputs at the end
-            features_w: zeroed(d.j * d.k * d.f),
-            features_b: zeroed(d.j * d.s * d.f),
-            layers: self
-                .layers
-                .iter()
-                .map(|l| (zeroed(d.j * l.outputs * l.inputs), zeroed(d.j * l.outputs)))
-                .collect(),
+            features_w,
+            features_b,
+            layers,
         };
         let mut layer_chunks: Vec<_> = result
             .layers
@@ -608,7 +634,6 @@ impl FactoredNet<'_> {
             })
             .collect();
         // `[N, S]`: every slot's input, per step (the action's slot from the segments).
-        let team = Team::current();
         let mut inputs = self.initial_inputs(seg, &d);
         let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
         for t in 0..d.h {
