@@ -193,8 +193,9 @@ fn zeroed_per_output(team: &Team, outputs: usize, sizes: &[usize]) -> Vec<Vec<f3
         .iter()
         .map(|&size| Vec::with_capacity(outputs * size))
         .collect();
-    let mut pieces: Vec<Vec<&mut [std::mem::MaybeUninit<f32>]>> =
-        (0..outputs).map(|_| Vec::with_capacity(sizes.len())).collect();
+    let mut pieces: Vec<Vec<&mut [std::mem::MaybeUninit<f32>]>> = (0..outputs)
+        .map(|_| Vec::with_capacity(sizes.len()))
+        .collect();
     for (buffer, &size) in buffers.iter_mut().zip(sizes) {
         let spare = &mut buffer.spare_capacity_mut()[..outputs * size];
         for (list, piece) in pieces.iter_mut().zip(spare.chunks_mut(size.max(1))) {
