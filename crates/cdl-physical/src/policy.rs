@@ -228,7 +228,10 @@ mod tests {
             let got = count as f64 / trials as f64;
             assert!((got - p).abs() < 4.0 * sd, "{got}, expected {p} +- {sd}");
         };
-        within(repeated, (1.0 - RANDOM_ACTION_PROB) * BLOCKED_PUSH_REPEAT_PROB);
+        within(
+            repeated,
+            (1.0 - RANDOM_ACTION_PROB) * BLOCKED_PUSH_REPEAT_PROB,
+        );
         within(random, RANDOM_ACTION_PROB);
     }
 }
