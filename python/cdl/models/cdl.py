@@ -394,9 +394,12 @@ class CDL(DynamicsModel):
     def update(
         self, obs: Tensor, actions: Tensor, step: int, optimizer: torch.optim.Optimizer
     ) -> tuple[float, dict[str, float]]:
-        """One training update. On the fused path the gradients go from the Rust pass straight
-        to :func:`cdl.optim.adam_step` (the Rust Adam for a plain Adam, without ``.grad``
-        tensors; ``.grad`` and ``optimizer.step()`` otherwise); else as
+        """One training update. On the fused path with a plain Adam over the network's
+        parameters in one group (:func:`cdl.optim.fused_adam_step`), the Rust pass applies the
+        Adam step itself (``_core.factored_update``: no gradient reaches Python, and
+        ``optimizer.state`` is updated as ``optimizer.step()`` would update it). On the fused
+        path otherwise the gradients go from the Rust pass to :func:`cdl.optim.adam_step`
+        (``.grad`` and ``optimizer.step()`` for other optimizers); else as
         :meth:`DynamicsModel.update`."""
         from cdl.optim import adam_step, fused_adam_step
 
