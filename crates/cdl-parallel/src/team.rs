@@ -48,7 +48,7 @@ struct Shared {
     job: AtomicPtr<&'static Job>,
     /// Items finished in the current region.
     finished: AtomicUsize,
-    /// Whether an item of the current region panicked on a worker.
+    /// Whether an item of the current region panicked (on any thread).
     panicked: AtomicBool,
     /// Set when the team is dropped: workers exit at the next region.
     shutdown: AtomicBool,
@@ -86,17 +86,18 @@ impl Shared {
         }
     }
 
-    /// Runs items of region `generation` until none is left; returns whether one panicked.
-    fn run_items(&self, generation: u64) -> bool {
-        let mut panicked = false;
+    /// Runs items of region `generation` until none is left. A panicking item sets
+    /// `panicked` before it counts as finished, so the caller sees the flag.
+    fn run_items(&self, generation: u64) {
         while let Some(i) = self.next_item(generation) {
             // SAFETY: the caller keeps the job alive until every claimed item is finished,
             // and this item is claimed and not yet counted as finished.
             let job: &Job = unsafe { *self.job.load(Ordering::Acquire) };
-            panicked |= catch_unwind(AssertUnwindSafe(|| job(i))).is_err();
+            if catch_unwind(AssertUnwindSafe(|| job(i))).is_err() {
+                self.panicked.store(true, Ordering::Relaxed);
+            }
             self.finished.fetch_add(1, Ordering::Release);
         }
-        panicked
     }
 }
 
@@ -206,14 +207,14 @@ impl Team {
             let _lock = shared.lock.lock().unwrap_or_else(|e| e.into_inner());
             shared.wake.notify_all();
         }
-        let mine_panicked = shared.run_items(generation);
+        shared.run_items(generation);
         // Items the workers claimed may still run.
         let mut spins = 0u32;
         while shared.finished.load(Ordering::Acquire) < items {
             pause(&mut spins);
         }
         shared.job.store(std::ptr::null_mut(), Ordering::Release);
-        let panicked = mine_panicked || shared.panicked.load(Ordering::Acquire);
+        let panicked = shared.panicked.load(Ordering::Relaxed);
         drop(guard);
         if panicked {
             panic!("an item of a parallel region panicked (its message is printed above)");
@@ -282,9 +283,7 @@ fn worker(shared: &Shared) {
         if shared.shutdown.load(Ordering::Acquire) {
             return;
         }
-        if shared.run_items(seen) {
-            shared.panicked.store(true, Ordering::Release);
-        }
+        shared.run_items(seen);
     }
 }
 
