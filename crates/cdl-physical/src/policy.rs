@@ -8,15 +8,9 @@
 //!   [`LIGHTER_TARGET_PROB`] an object lighter than the mover, else any other object, distractors
 //!   included); walk the mover towards the target, along x or y at random while both differ and
 //!   along the other axis after a blocked step, for at most `2 * (width + height)` steps; once
-//!   adjacent, push towards the target up to `max(width, height)` times. A blocked push is tried
-//!   again with probability [`BLOCKED_PUSH_REPEAT_PROB`] (while the push budget lasts); the
-//!   script ends at the first blocked step that it does not repeat and that has no other axis to
-//!   try. This produces successful pushes, pushes blocked by a heavier target, double pushes
-//!   (the target against another object) and pushes off the grid (target at a wall). Blocked
-//!   pushes are the only transitions in which a lighter object's position decides where a
-//!   heavier one goes, and without the repeats the CMI of those edges was below the paper's
-//!   threshold 0.01 for 13 - 16 of the 90 edges between objects, whatever the learner
-//!   (`cdl.eval.cmi_upper_bound`; with the repeats the smallest bound is 0.0105).
+//!   adjacent, push towards the target up to `max(width, height)` times. The script ends at the
+//!   first blocked step that has no other axis to try (a blocked push included). This produces successful pushes, pushes blocked by a heavier target,
+//!   double pushes (the target against another object) and pushes off the grid (target at a wall).
 //! * **wall** (probability [`WALL_PROB`]): move one object `1 ..= max(width, height)` times in one
 //!   direction, which runs into walls.
 //! * with probability [`RANDOM_ACTION_PROB`] a step takes a uniformly random action instead.
@@ -34,8 +28,6 @@ pub const RANDOM_ACTION_PROB: f64 = 0.1;
 pub const WALL_PROB: f64 = 0.2;
 /// Probability that a push script's target is lighter than its mover (when one is).
 pub const LIGHTER_TARGET_PROB: f64 = 0.7;
-/// Probability that a blocked push is tried again (while the push budget lasts).
-pub const BLOCKED_PUSH_REPEAT_PROB: f64 = 0.75;
 /// Marks "no previous step" in a push script.
 const NO_CELL: u16 = u16::MAX;
 
@@ -147,8 +139,7 @@ pub(crate) fn scripted_action(
                 let adjacent = dx.abs() + dy.abs() == 1;
                 let aligned = dx == 0 || dy == 0;
                 let budget = if adjacent { pushes } else { approach };
-                let repeat = adjacent && rng.random_bool(BLOCKED_PUSH_REPEAT_PROB);
-                if *budget == 0 || (aligned && blocked && !repeat) {
+                if *budget == 0 || (aligned && blocked) {
                     *script = Script::Idle;
                     continue;
                 }
@@ -170,68 +161,5 @@ pub(crate) fn scripted_action(
                 return *mover as usize * NUM_DIRECTIONS + direction as usize;
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::rules::{Board, pack};
-    use rand::SeedableRng;
-
-    /// A push that is blocked (the target against the wall) is the next action with probability
-    /// `(1 - RANDOM_ACTION_PROB) * BLOCKED_PUSH_REPEAT_PROB`, spending the push budget; a random
-    /// step (probability `RANDOM_ACTION_PROB`) keeps the script; otherwise a new one starts.
-    #[test]
-    fn blocked_pushes_are_repeated_at_the_stated_rate() {
-        let board = Board::new(5, 5, 3, 0, None).unwrap();
-        // Mover 2 at (3, 0), target 0 at (4, 0) against the +x wall, object 1 out of the way.
-        let cells = [pack(4, 0), pack(0, 4), pack(3, 0)];
-        let blocked = Script::Push {
-            mover: 2,
-            target: 0,
-            approach: 10,
-            pushes: 4,
-            last: cells[2], // the previous push did not move the mover
-            along_x: true,
-        };
-        let mut rng = Pcg64Mcg::seed_from_u64(11);
-        let trials = 20_000;
-        let (mut random, mut repeated) = (0, 0);
-        for _ in 0..trials {
-            let mut script = blocked;
-            let action = scripted_action(&board, &cells, &mut script, &mut rng);
-            match script {
-                // The same script, one push spent: the blocked push again.
-                Script::Push {
-                    mover: 2,
-                    target: 0,
-                    approach: 10,
-                    pushes: 3,
-                    ..
-                } => {
-                    repeated += 1;
-                    assert_eq!(action, 2 * NUM_DIRECTIONS + PLUS_X as usize);
-                }
-                // A random step keeps the script and forgets the previous cell.
-                Script::Push {
-                    approach: 10,
-                    pushes: 4,
-                    last: NO_CELL,
-                    ..
-                } => random += 1,
-                _ => {} // a new script
-            }
-        }
-        let within = |count: usize, p: f64| {
-            let sd = (p * (1.0 - p) / trials as f64).sqrt();
-            let got = count as f64 / trials as f64;
-            assert!((got - p).abs() < 4.0 * sd, "{got}, expected {p} +- {sd}");
-        };
-        within(
-            repeated,
-            (1.0 - RANDOM_ACTION_PROB) * BLOCKED_PUSH_REPEAT_PROB,
-        );
-        within(random, RANDOM_ACTION_PROB);
     }
 }
