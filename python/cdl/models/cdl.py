@@ -278,18 +278,19 @@ class CDL(DynamicsModel):
         """Whether updates and CMI estimates take the fused Rust passes now."""
         return self.use_fused_step and self.fused_step_available
 
-    def _fused_network(self) -> tuple[object, ...]:
+    def _fused_network(self, params: list[Tensor] | None = None) -> tuple[object, ...]:
         """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
         the parameters and normalisation buffers, no copies). Kept between calls while the
         tensors are the same objects over the same memory and the normalisation buffers are
-        unchanged (their in-place version counters), since views follow in-place updates."""
+        unchanged (their in-place version counters), since views follow in-place updates.
+        ``params`` is :meth:`_fused_parameters` where the caller has it already."""
         features, predictor, encoder, heads = (
             self.features,
             self.predictor,
             self.encoder,
             self.heads,
         )
-        params = self._fused_parameters()
+        params = self._fused_parameters() if params is None else params
         buffers = (encoder.input_loc, encoder.input_scale, heads.target_loc, heads.target_scale)
         key = (
             tuple((id(t), t.data_ptr()) for t in params),
@@ -405,7 +406,8 @@ class CDL(DynamicsModel):
 
         if not self._fused:
             return super().update(obs, actions, step, optimizer)
-        plan = fused_adam_step(optimizer, self._fused_parameters())
+        params = self._fused_parameters()
+        plan = fused_adam_step(optimizer, params)
         if plan is None:
             grads, loss, info = self._fused_gradients(obs, actions, step)
             optimizer.zero_grad(set_to_none=True)
@@ -416,7 +418,7 @@ class CDL(DynamicsModel):
         batch, horizon, _ = self._fused_inputs(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
         nll = _core.factored_update(
-            *self._fused_network(),
+            *self._fused_network(params),
             *batch,
             plan.exp_avgs,
             plan.exp_avg_sqs,
