@@ -201,6 +201,23 @@ def test_tiny_grid_on_a_local_ray_instance(tmp_path, capsys) -> None:
     assert "Evaluated runs: 1 of 1." in path.read_text()
 
 
+def test_grid_jobs_run_with_one_rust_thread() -> None:
+    """Each grid job gets one CPU from Ray, and one thread for the Rust engines."""
+    ray = pytest.importorskip("ray")
+    from cdl.reproduce import RAY_JOB_OPTIONS
+
+    def threads() -> str | None:
+        import os
+
+        return os.environ.get("RAYON_NUM_THREADS")
+
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        assert ray.get(ray.remote(**RAY_JOB_OPTIONS)(threads).remote()) == "1"
+    finally:
+        ray.shutdown()
+
+
 def test_a_failing_run_does_not_stop_the_others(tmp_path, monkeypatch, capsys) -> None:
     import cdl.reproduce as rep
 

@@ -321,6 +321,16 @@ def collect_data(job: Job) -> None:
     )
 
 
+RAY_JOB_OPTIONS: dict[str, Any] = {
+    "num_cpus": 1,
+    "max_retries": 0,
+    # One CPU per job, so one Rust thread too: rayon's pool and the fused passes' spinning
+    # team would otherwise take every core in each worker process and contend.
+    "runtime_env": {"env_vars": {"RAYON_NUM_THREADS": "1"}},
+}
+"""``ray.remote`` options of a grid job."""
+
+
 def run_job(job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns a short summary. Safe to call again."""
     import torch
@@ -396,7 +406,7 @@ def _run_all(
             log_to_driver=False,
         )
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        remote = ray.remote(**RAY_JOB_OPTIONS)(run_job)
         pending = {remote.remote(job): job for job in jobs}
         count = 0
         while pending:
