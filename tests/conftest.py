@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
+import select
+import signal
 import subprocess
 import sys
+from collections.abc import Callable
 
 import pytest
 
@@ -32,3 +35,27 @@ def fresh_process(request: pytest.FixtureRequest) -> bool:
     )
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
     return False
+
+
+def run_in_fork(child: Callable[[], bytes], what: str) -> bytes:
+    """``child()`` run in a forked child process; returns the bytes it produced. Fails the
+    test (naming ``what``) if the child has sent nothing after 300 s: a hang, not a speed
+    limit."""
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            with os.fdopen(write, "wb") as f:
+                f.write(child())
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 300)
+    if not ready:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail(f"the forked child hung {what}")
+    with os.fdopen(read, "rb") as f:
+        data = f.read()
+    os.waitpid(pid, 0)
+    return data

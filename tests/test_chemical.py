@@ -7,8 +7,6 @@ correct implementation passes with overwhelming probability for any seed.
 from __future__ import annotations
 
 import os
-import select
-import signal
 
 import gymnasium
 import numpy as np
@@ -18,6 +16,7 @@ from scipy import stats
 
 import cdl.envs  # noqa: F401  (registers cdl/Chemical-v0)
 from cdl.envs import ChemicalEnv
+from conftest import run_in_fork
 
 NAMED = ("chain", "collider", "full", "tree", "jungle", "bidiag", "fork")
 
@@ -515,26 +514,13 @@ def test_batched_step_after_fork(fresh_process: bool) -> None:
     env = ChemicalEnv(num_envs=300, **kwargs)
     _trajectory(env, 3, 0)  # the global pool is up
     env.reset(seed=5)
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child: step the inherited env and a new one, send both trajectories
-        try:
-            fresh = ChemicalEnv(num_envs=300, **kwargs)
-            fresh.reset(seed=5)
-            out = np.stack([_trajectory(env, 20, 1), _trajectory(fresh, 20, 1)])
-            with os.fdopen(write, "wb") as f:
-                f.write(out.tobytes())
-        finally:
-            os._exit(0)
-    os.close(write)
-    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
-    if not ready:
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
-        pytest.fail("the forked child hung stepping a batched env")
-    with os.fdopen(read, "rb") as f:
-        data = f.read()
-    os.waitpid(pid, 0)
+
+    def child() -> bytes:  # step the inherited env and a new one
+        fresh = ChemicalEnv(num_envs=300, **kwargs)
+        fresh.reset(seed=5)
+        return np.stack([_trajectory(env, 20, 1), _trajectory(fresh, 20, 1)]).tobytes()
+
+    data = run_in_fork(child, "stepping a batched env")
     expected = _trajectory(env, 20, 1)
     child = np.frombuffer(data, dtype=expected.dtype).reshape(2, *expected.shape)
     np.testing.assert_array_equal(child[0], expected)

@@ -304,8 +304,7 @@ def test_fused_network_follows_parameter_and_normalisation_changes() -> None:
 def test_fused_update_after_fork(fresh_process: bool) -> None:
     """The fused passes' worker threads do not exist in a forked child: the child must run the
     passes without waiting for them, and get the parent's results."""
-    import select
-    import signal
+    from conftest import run_in_fork
 
     if not fresh_process:
         return
@@ -324,21 +323,6 @@ def test_fused_update_after_fork(fresh_process: bool) -> None:
         cmi = model.cmi_batch(obs[:, 0], actions[:, 0], obs[:, 1]).numpy().ravel()
         return np.concatenate([[loss], *grads, cmi]).astype(np.float64)
 
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        try:
-            with os.fdopen(write, "wb") as f:
-                f.write(gradients().tobytes())
-        finally:
-            os._exit(0)
-    os.close(write)
-    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
-    if not ready:
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
-        pytest.fail("the forked child hung in a fused pass")
-    with os.fdopen(read, "rb") as f:
-        child = np.frombuffer(f.read(), dtype=np.float64)
-    os.waitpid(pid, 0)
+    data = run_in_fork(lambda: gradients().tobytes(), "in a fused pass")
+    child = np.frombuffer(data, dtype=np.float64)
     np.testing.assert_array_equal(child, gradients())

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import select
-import signal
 
 import gymnasium
 import numpy as np
@@ -15,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import cdl.envs
 from cdl.envs import PhysicalEnv
 from cdl.envs.physical import OUTCOMES, ground_truth, physical_variables
+from conftest import run_in_fork
 
 STAY, MINUS_X, PLUS_Y, PLUS_X, MINUS_Y = range(5)
 
@@ -324,25 +323,13 @@ def test_batched_step_and_ground_truth_after_fork(fresh_process: bool):
     scripted_run(private, 3)
     env.reset(seed=5)
     private.reset(seed=5)
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child: step both inherited envs, enumerate a small board, send the results
-        try:
-            runs = [np.stack([o for _, o, _ in scripted_run(e, 20)]) for e in (env, private)]
-            graph = ground_truth(3, 3, 2, 1, method="exact", cache=False).graph
-            with os.fdopen(write, "wb") as f:
-                f.write(np.stack(runs).tobytes() + graph.tobytes())
-        finally:
-            os._exit(0)
-    os.close(write)
-    ready, _, _ = select.select([read], [], [], 300)  # a hang, not a speed limit
-    if not ready:
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
-        pytest.fail("the forked child hung stepping a batched env")
-    with os.fdopen(read, "rb") as f:
-        data = f.read()
-    os.waitpid(pid, 0)
+
+    def child() -> bytes:  # step both inherited envs, enumerate a small board
+        runs = [np.stack([o for _, o, _ in scripted_run(e, 20)]) for e in (env, private)]
+        graph = ground_truth(3, 3, 2, 1, method="exact", cache=False).graph
+        return np.stack(runs).tobytes() + graph.tobytes()
+
+    data = run_in_fork(child, "stepping a batched env")
     expected = np.stack([o for _, o, _ in scripted_run(env, 20)])
     runs_bytes = 2 * expected.nbytes
     child = np.frombuffer(data[:runs_bytes], dtype=expected.dtype).reshape(2, *expected.shape)

@@ -601,14 +601,7 @@ fn factored_update<'py>(
             exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
         });
     }
-    let adam = Adam {
-        lr,
-        beta1,
-        beta2,
-        eps,
-    };
-    py.detach(|| adam.step(step, buffers))
-        .map_err(CoreError::from)?;
+    adam_run(py, buffers, step, (lr, beta1, beta2, eps))?;
     Ok(nll_array(py, result.nll, &states, variants))
 }
 
@@ -718,6 +711,16 @@ fn adam_step(
             exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
         });
     }
+    adam_run(py, buffers, step, (lr, beta1, beta2, eps))
+}
+
+/// One Adam step (`lr, beta1, beta2, eps`) of `buffers`, with the GIL released.
+fn adam_run(
+    py: Python<'_>,
+    buffers: Vec<AdamBuffers<'_>>,
+    step: u64,
+    (lr, beta1, beta2, eps): (f64, f64, f64, f64),
+) -> PyResult<()> {
     let adam = Adam {
         lr,
         beta1,
