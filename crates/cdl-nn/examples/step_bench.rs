@@ -114,6 +114,16 @@ fn main() {
     for _ in 0..5 {
         net.loss_and_gradients(&seg).unwrap();
     }
+    // A digest of every bit of the loss and the gradients, to compare builds exactly.
+    let r = net.loss_and_gradients(&seg).unwrap();
+    let mut digest = 0xcbf2_9ce4_8422_2325u64;
+    let mut mix = |bits: u64| digest = (digest ^ bits).wrapping_mul(0x0100_0000_01b3);
+    r.nll.iter().for_each(|v| mix(v.to_bits()));
+    let grads = [&r.features_w, &r.features_b]
+        .into_iter()
+        .chain(r.layers.iter().flat_map(|(w, b)| [w, b]));
+    grads.flatten().for_each(|v| mix(u64::from(v.to_bits())));
+    println!("digest of the loss and gradients: {digest:016x}");
     // Rounds of 20 updates; the fastest and the median round (this machine's speed drifts).
     let mut rounds: Vec<f64> = (0..15)
         .map(|_| {

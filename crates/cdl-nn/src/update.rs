@@ -160,6 +160,9 @@ struct Output<'g> {
     wt: Vec<Vec<f32>>,
     /// `[N, K]`: this output's share of d loss / d (inputs of the current step).
     dx: Vec<f32>,
+    /// `[F, K + DX_LANES]`: this output's feature weights transposed, for the vector
+    /// input-gradient loop (built at its first use in an update).
+    wf: Vec<f32>,
     gw: &'g mut [f32],
     gb: &'g mut [f32],
     layers: Vec<(&'g mut [f32], &'g mut [f32])>,
@@ -181,7 +184,14 @@ struct Dims {
     action_slot: usize,
     /// `[S]`: whether the slot's input is one-hot (a categorical variable or the action).
     one_hot: Vec<bool>,
+    /// `[S]`: the slot's input-gradient width (its columns for a state slot, 0 for the action
+    /// slot), where every state slot has at most [`DX_LANES`] columns; else empty, and the
+    /// input gradients take the scalar loop.
+    dx_width: Vec<usize>,
 }
+
+/// Lanes of the vector input-gradient loop: a state slot's columns, padded.
+const DX_LANES: usize = 8;
 
 const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
 
@@ -381,7 +391,15 @@ impl FactoredNet<'_> {
                 });
             }
         }
+        let mut dx_width: Vec<usize> = (0..s)
+            .map(|slot| feat.slot_start[slot + 1] - feat.slot_start[slot])
+            .collect();
+        dx_width[action_slot] = 0;
+        if dx_width.iter().any(|&w| w > DX_LANES) {
+            dx_width.clear();
+        }
         Ok(Dims {
+            dx_width,
             j,
             s,
             k,
@@ -620,6 +638,7 @@ impl FactoredNet<'_> {
                 table: Vec::new(),
                 wt: Vec::new(),
                 dx: Vec::new(),
+                wf: Vec::new(),
                 gw,
                 gb,
                 layers: layer_chunks
@@ -902,7 +921,7 @@ impl FactoredNet<'_> {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { self.backward_avx2(out, t, inputs, dx_next, needs_dx, d) };
         }
-        self.backward_impl(out, t, inputs, dx_next, needs_dx, d)
+        self.backward_impl::<false>(out, t, inputs, dx_next, needs_dx, d)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -916,7 +935,7 @@ impl FactoredNet<'_> {
         needs_dx: bool,
         d: &Dims,
     ) {
-        self.backward_impl(out, t, inputs, dx_next, needs_dx, d)
+        self.backward_impl::<true>(out, t, inputs, dx_next, needs_dx, d)
     }
 
     /// Step `t` of output `out`: pooled features, the MLP, the loss term and its gradient with
@@ -1023,7 +1042,7 @@ impl FactoredNet<'_> {
     /// The gradients of step `t` of output `out` (given the next step's input gradient), and
     /// with `needs_dx` this output's share of the gradient of step `t`'s inputs.
     #[inline(always)]
-    fn backward_impl(
+    fn backward_impl<const AVX2: bool>(
         &self,
         out: &mut Output,
         t: usize,
@@ -1094,11 +1113,22 @@ impl FactoredNet<'_> {
         // `g` is d loss / d pooled [N, F]: route it to the arg-max slot's bias and weight row,
         // and (for fed-back steps) to the slot's input through its weight rows.
         let w = self.features.w;
+        let vector_dx = cfg!(target_arch = "x86_64") && AVX2 && !d.dx_width.is_empty();
         if needs_dx {
             out.dx.clear();
             out.dx.resize(n * k, 0.0);
+            if vector_dx && out.wf.is_empty() {
+                out.wf = self.transposed_state_rows(j, d);
+            }
         }
-        let (gw, gb, dx_all) = (&mut out.gw, &mut out.gb, &mut out.dx);
+        let (gw, gb, dx_all, wf) = (&mut out.gw, &mut out.gb, &mut out.dx, &out.wf);
+        let mut lanes = vec![0.0f32; if vector_dx { s * DX_LANES } else { 0 }];
+        #[cfg(target_arch = "x86_64")]
+        let masks = if vector_dx {
+            dx_masks(&d.dx_width)
+        } else {
+            Vec::new()
+        };
         for col in 0..n {
             let (gr, ar) = (
                 &g[col * f..(col + 1) * f],
@@ -1116,23 +1146,110 @@ impl FactoredNet<'_> {
                     *gw.get_unchecked_mut(wi) += gr[e] * value;
                 }
             }
-            if needs_dx {
-                let dx = &mut dx_all[col * k..(col + 1) * k];
-                let wj = &w[j * k * f..(j + 1) * k * f];
-                for e in 0..f {
-                    let slot = ar[e] as usize;
-                    if slot == d.action_slot {
-                        continue;
-                    }
-                    let (c0, c1) = (
-                        self.features.slot_start[slot],
-                        self.features.slot_start[slot + 1],
-                    );
-                    for (c, dxc) in dx[c0..c1].iter_mut().enumerate() {
-                        *dxc += gr[e] * wj[(c0 + c) * f + e];
-                    }
+            if !needs_dx {
+                continue;
+            }
+            let dx = &mut dx_all[col * k..(col + 1) * k];
+            #[cfg(target_arch = "x86_64")]
+            if vector_dx {
+                let starts = &self.features.slot_start[..s];
+                // SAFETY: `vector_dx` implies that the CPU has AVX2 and FMA (`AVX2` is only set
+                // on such CPUs); the shapes are those `dx_column_avx2` documents.
+                unsafe { dx_column_avx2(gr, ar, wf, starts, &masks, &mut lanes, dx) };
+                continue;
+            }
+            let wj = &w[j * k * f..(j + 1) * k * f];
+            for e in 0..f {
+                let slot = ar[e] as usize;
+                if slot == d.action_slot {
+                    continue;
+                }
+                let (c0, c1) = (
+                    self.features.slot_start[slot],
+                    self.features.slot_start[slot + 1],
+                );
+                for (c, dxc) in dx[c0..c1].iter_mut().enumerate() {
+                    *dxc += gr[e] * wj[(c0 + c) * f + e];
                 }
             }
+        }
+    }
+
+    /// `[F, K + DX_LANES]`: the transpose of output `j`'s feature weights (`[K, F]`), the rows
+    /// of state slots only (the action's columns and the padding left 0).
+    fn transposed_state_rows(&self, j: usize, d: &Dims) -> Vec<f32> {
+        let (f, k) = (d.f, d.k);
+        let kp = k + DX_LANES;
+        let wj = &self.features.w[j * k * f..(j + 1) * k * f];
+        let starts = self.features.slot_start;
+        let mut t = vec![0.0f32; f * kp];
+        for slot in (0..d.s).filter(|&slot| slot != d.action_slot) {
+            for row in starts[slot]..starts[slot + 1] {
+                for (e, &v) in wj[row * f..(row + 1) * f].iter().enumerate() {
+                    t[e * kp + row] = v;
+                }
+            }
+        }
+        t
+    }
+}
+
+/// The lane masks of the vector input-gradient loop: per slot, its first `width` lanes.
+#[cfg(target_arch = "x86_64")]
+fn dx_masks(widths: &[usize]) -> Vec<[i32; DX_LANES]> {
+    widths
+        .iter()
+        .map(|&w| std::array::from_fn(|l| if l < w { -1 } else { 0 }))
+        .collect()
+}
+
+/// One column's input gradient: `dx[c] = sum_e gr[e] * wf[e, c]` over the features `e` whose
+/// arg-max slot `ar[e]` holds column `c`, summed in feature order (as the scalar loop does, so
+/// the result is the same to the bit). Each slot's sum runs in its own `DX_LANES`-wide
+/// accumulator in `lanes` (`[S * DX_LANES]`), whose loads read the lanes `masks[slot]` sets
+/// ([`dx_masks`]) from column `starts[slot]` (`wf` is `[F, K + DX_LANES]`, `dx` is `[K]`; the
+/// action slot's mask is empty). A fixed-width masked step per feature replaces the scalar
+/// loop's inner loop of 1 to 5 columns, whose length the branch predictor cannot know.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dx_column_avx2(
+    gr: &[f32],
+    ar: &[i32],
+    wf: &[f32],
+    starts: &[usize],
+    masks: &[[i32; DX_LANES]],
+    lanes: &mut [f32],
+    dx: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let s = masks.len();
+    let k = dx.len();
+    let kp = k + DX_LANES;
+    assert!(lanes.len() == s * DX_LANES && starts.len() == s && ar.len() == gr.len());
+    assert!(wf.len() == gr.len() * kp);
+    // SAFETY (all blocks): accumulators lie within `lanes` (`slot < s` is asserted); a masked
+    // load or store touches only the slot's own columns, `starts[slot] .. starts[slot] +
+    // width` with `width <= DX_LANES` columns within the slot (and `wf`'s rows have
+    // `DX_LANES` floats of padding).
+    unsafe {
+        let zero = _mm256_setzero_ps();
+        for slot in 0..s {
+            _mm256_storeu_ps(lanes.as_mut_ptr().add(slot * DX_LANES), zero);
+        }
+        for (e, (&g, &slot)) in gr.iter().zip(ar).enumerate() {
+            let slot = slot as usize;
+            assert!(slot < s);
+            let acc = lanes.as_mut_ptr().add(slot * DX_LANES);
+            let mask = _mm256_loadu_si256(masks[slot].as_ptr().cast());
+            let w = _mm256_maskload_ps(wf.as_ptr().add(e * kp + starts[slot]), mask);
+            let sum = _mm256_add_ps(_mm256_loadu_ps(acc), _mm256_mul_ps(_mm256_set1_ps(g), w));
+            _mm256_storeu_ps(acc, sum);
+        }
+        for (slot, (&start, mask)) in starts.iter().zip(masks).enumerate() {
+            assert!(start <= k);
+            let mask = _mm256_loadu_si256(mask.as_ptr().cast());
+            let acc = _mm256_loadu_ps(lanes.as_ptr().add(slot * DX_LANES));
+            _mm256_maskstore_ps(dx.as_mut_ptr().add(start), mask, acc);
         }
     }
 }

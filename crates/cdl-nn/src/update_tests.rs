@@ -365,3 +365,49 @@ fn cmi_equals_the_loss_with_each_slot_masked() {
         "the masked losses should differ from the full one"
     );
 }
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
+    if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+        return;
+    }
+    let mut rng = Pcg64Mcg::seed_from_u64(11);
+    // Slot widths 1 to 8 and the action (width 0 for the input gradient) at slot 3.
+    let widths = [5usize, 1, 8, 0, 1, 3, 5, 2];
+    let columns = [5usize, 1, 8, 6, 1, 3, 5, 2];
+    let mut starts = vec![0usize];
+    for c in columns {
+        starts.push(starts.last().unwrap() + c);
+    }
+    let (s, k, f) = (widths.len(), *starts.last().unwrap(), 48usize);
+    let wj: Vec<f32> = (0..k * f).map(|_| rng.random::<f32>() - 0.5).collect();
+    let mut wf = vec![0.0f32; f * (k + DX_LANES)];
+    for slot in (0..s).filter(|&slot| widths[slot] > 0) {
+        for row in starts[slot]..starts[slot + 1] {
+            for e in 0..f {
+                wf[e * (k + DX_LANES) + row] = wj[row * f + e];
+            }
+        }
+    }
+    let masks = dx_masks(&widths);
+    let mut lanes = vec![0.0f32; s * DX_LANES];
+    for _ in 0..20 {
+        let gr: Vec<f32> = (0..f).map(|_| rng.random::<f32>() - 0.5).collect();
+        let ar: Vec<i32> = (0..f).map(|_| rng.random_range(0..s) as i32).collect();
+        let mut expected = vec![0.0f32; k];
+        for e in 0..f {
+            let slot = ar[e] as usize;
+            for c in starts[slot]..starts[slot] + widths[slot] {
+                expected[c] += gr[e] * wj[c * f + e];
+            }
+        }
+        let mut dx = vec![0.0f32; k];
+        // SAFETY: the test checked the CPU features; the shapes are the documented ones.
+        unsafe { dx_column_avx2(&gr, &ar, &wf, &starts[..s], &masks, &mut lanes, &mut dx) };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&dx), bits(&expected));
+        // The action's columns are not written.
+        assert!(dx[starts[3]..starts[4]].iter().all(|&v| v == 0.0));
+    }
+}
