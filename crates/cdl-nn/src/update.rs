@@ -677,12 +677,19 @@ impl FactoredNet<'_> {
             team.for_each_mut(&mut outputs, |out| {
                 self.backward_step(out, t, &steps[t], dx_next.as_deref(), needs_dx, &d)
             });
+            // The sum over outputs, of the state slots' columns only: nothing reads the
+            // action's (they stay 0).
+            let action = &self.features.slot_start[d.action_slot..d.action_slot + 2];
+            let state_columns = [0..action[0], action[1]..d.k];
             dx_next = needs_dx.then(|| {
                 let mut dx = vec![0.0f32; d.n * d.k];
                 team.for_each_chunk_mut(&mut dx, d.k, |n, row| {
                     for out in &outputs {
-                        for (a, &g) in row.iter_mut().zip(&out.dx[n * d.k..(n + 1) * d.k]) {
-                            *a += g;
+                        let share = &out.dx[n * d.k..(n + 1) * d.k];
+                        for columns in state_columns.clone() {
+                            for (a, &g) in row[columns.clone()].iter_mut().zip(&share[columns]) {
+                                *a += g;
+                            }
                         }
                     }
                 });
