@@ -41,6 +41,57 @@ pub(crate) fn gemm(
     beta: f32,
     c: &mut [f32],
 ) {
+    assert!(c.len() >= m * n);
+    assert!(beta == 0.0 || beta == 1.0, "beta must be 0 or 1");
+    // SAFETY: `c` holds the `m x n` elements the product reads (with beta 1) and writes.
+    unsafe { product(m, k, n, a, a_strides, b, ldb, beta == 1.0, c.as_mut_ptr()) }
+}
+
+/// `A[m, k] B[k, n]` (operands as in [`gemm`]) in a new row-major `[m, n]` buffer, written
+/// once: no zero-fill before the product.
+///
+/// # Panics
+/// If a slice is too short for its shape.
+pub(crate) fn gemm_new(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    ldb: usize,
+) -> Vec<f32> {
+    if k == 0 {
+        return vec![0.0; m * n];
+    }
+    let mut c = Vec::with_capacity(m * n);
+    // SAFETY: the buffer has room for `m x n` elements; with `accumulate` false the product
+    // only writes them (both kernels write every element of `C` when `k > 0` and never read
+    // it: the tiled kernel stores its accumulators, `matrixmultiply` documents that C need not
+    // be initialised when beta is 0), so all are initialised before `set_len`.
+    unsafe {
+        product(m, k, n, a, a_strides, b, ldb, false, c.as_mut_ptr());
+        c.set_len(m * n);
+    }
+    c
+}
+
+/// [`gemm`] into `c`, accumulating into it or not.
+///
+/// # Safety
+/// `c` must be valid for writes of `m * n` elements (and for reads if `accumulate`).
+#[allow(clippy::too_many_arguments)]
+unsafe fn product(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    ldb: usize,
+    accumulate: bool,
+    c: *mut f32,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -49,12 +100,10 @@ pub(crate) fn gemm(
     if k > 0 {
         assert!(a.len() >= end(m, k, a_strides) && b.len() >= end(k, n, (ldb, 1)));
     }
-    assert!(c.len() >= m * n);
-    assert!(beta == 0.0 || beta == 1.0, "beta must be 0 or 1");
     #[cfg(target_arch = "x86_64")]
     if tiled_kernel() {
-        // SAFETY: the CPU has AVX-512F (checked just above); the asserts keep every element
-        // the kernel reads (A, B) or writes (C, row-major `m x n`) inside its slice.
+        // SAFETY: the CPU has AVX-512F (checked just above); the assert keeps every element
+        // the kernel reads of A and B inside its slice, and the caller vouches for `c`.
         unsafe {
             avx512::gemm(
                 m,
@@ -65,14 +114,14 @@ pub(crate) fn gemm(
                     a_strides,
                     b: b.as_ptr(),
                     ldb,
-                    accumulate: beta == 1.0,
-                    c: c.as_mut_ptr(),
+                    accumulate,
+                    c,
                 },
             )
         };
         return;
     }
-    // SAFETY: as above; `c` is a unique borrow, so nothing aliases it.
+    // SAFETY: as above; `c` is the caller's unique buffer, so nothing aliases it.
     unsafe {
         matrixmultiply::sgemm(
             m,
@@ -85,8 +134,8 @@ pub(crate) fn gemm(
             b.as_ptr(),
             ldb as isize,
             1,
-            beta,
-            c.as_mut_ptr(),
+            if accumulate { 1.0 } else { 0.0 },
+            c,
             n as isize,
             1,
         );

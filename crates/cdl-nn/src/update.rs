@@ -33,7 +33,7 @@
 
 use cdl_parallel::Team;
 
-use crate::gemm::gemm;
+use crate::gemm::{gemm, gemm_new};
 use crate::{NnError, PerInputLinear, RowInputs, RowOutputs, Source, check, pool_row};
 
 /// One per-variable dense layer: `w` is `[J, outputs, inputs]`, `b` is `[J, outputs]`.
@@ -821,9 +821,8 @@ impl FactoredNet<'_> {
             } else {
                 &layers[l - start - 1]
             };
-            let mut z = vec![0.0f32; n * o];
             // z [n, o] = input [n, i] . W_j^T (W_j is [o, i], so W_j^T is `wt[l]`).
-            gemm(n, i, o, input, (i, 1), &wt[l], o, 0.0, &mut z);
+            let mut z = gemm_new(n, i, o, input, (i, 1), &wt[l], o);
             let bj = &layer.b[j * o..(j + 1) * o];
             for row in z.chunks_mut(o) {
                 for (v, &b) in row.iter_mut().zip(bj) {
@@ -1112,10 +1111,8 @@ impl FactoredNet<'_> {
                 }
             }
             let wj = &layer.w[j * o * i..(j + 1) * o * i];
-            let mut prev = vec![0.0f32; n * i];
             // d input [N, i] = g [N, o] . W_j [o, i].
-            gemm(n, o, i, &g, (o, 1), wj, i, 0.0, &mut prev);
-            g = prev;
+            g = gemm_new(n, o, i, &g, (o, 1), wj, i);
         }
         // `g` is d loss / d pooled [N, F]: route it to the arg-max slot's bias and weight row,
         // and (for fed-back steps) to the slot's input through its weight rows.
