@@ -272,7 +272,7 @@ mod avx512 {
 
 #[cfg(test)]
 mod tests {
-    use super::gemm;
+    use super::{gemm, gemm_new};
 
     /// `C = beta * C + A B` in f64, the plain way.
     #[allow(clippy::too_many_arguments)]
@@ -356,6 +356,22 @@ mod tests {
         gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut clean);
         gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut dirty);
         assert_eq!(clean, dirty);
+    }
+
+    #[test]
+    fn a_new_product_equals_the_product_into_zeros() {
+        // Shapes that take every tile height and a masked last vector, and k = 0.
+        for (m, k, n) in [(13, 64, 64), (7, 5, 21), (3, 0, 5), (1, 9, 70)] {
+            let a = values(m * k, 5);
+            let b = values(k * n, 6);
+            let mut into = vec![0.0f32; m * n];
+            gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut into);
+            assert_eq!(
+                gemm_new(m, k, n, &a, (k, 1), &b, n),
+                into,
+                "{m} x {k} x {n}"
+            );
+        }
     }
 
     #[test]
