@@ -1230,7 +1230,7 @@ unsafe fn dx_column_avx2(
     let k = dx.len();
     let kp = k + DX_LANES;
     assert!(lanes.len() == s * DX_LANES && starts.len() == s && ar.len() == gr.len());
-    assert!(wf.len() == gr.len() * kp);
+    assert!(wf.len() == gr.len() * kp && starts.iter().all(|&start| start <= k));
     // SAFETY (all blocks): accumulators lie within `lanes` (`slot < s` is asserted); a masked
     // load or store touches only the slot's own columns, `starts[slot] .. starts[slot] +
     // width` with `width <= DX_LANES` columns within the slot (and `wf`'s rows have
@@ -1250,7 +1250,6 @@ unsafe fn dx_column_avx2(
             _mm256_storeu_ps(acc, sum);
         }
         for (slot, (&start, mask)) in starts.iter().zip(masks).enumerate() {
-            assert!(start <= k);
             let mask = _mm256_loadu_si256(mask.as_ptr().cast());
             let acc = _mm256_loadu_ps(lanes.as_ptr().add(slot * DX_LANES));
             _mm256_maskstore_ps(dx.as_mut_ptr().add(start), mask, acc);
