@@ -1119,7 +1119,11 @@ impl FactoredNet<'_> {
         let w = self.features.w;
         let vector_dx = cfg!(target_arch = "x86_64") && AVX2 && !d.dx_width.is_empty();
         if needs_dx {
-            out.dx.clear();
+            // The vector loop stores every state column of every row (the action's columns
+            // are never read), so only the scalar loop, which adds, needs zeros.
+            if !vector_dx {
+                out.dx.clear();
+            }
             out.dx.resize(n * k, 0.0);
             if vector_dx && out.wf.is_empty() {
                 out.wf = self.transposed_state_rows(j, d);
