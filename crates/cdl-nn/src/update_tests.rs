@@ -402,12 +402,15 @@ fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
                 expected[c] += gr[e] * wj[c * f + e];
             }
         }
-        let mut dx = vec![0.0f32; k];
+        // Stale values everywhere (the pass reuses the buffer between steps unzeroed): every
+        // state column must be stored, the action's left alone.
+        let mut dx = vec![f32::NAN; k];
         // SAFETY: the test checked the CPU features; the shapes are the documented ones.
         unsafe { dx_column_avx2(&gr, &ar, &wf, &starts[..s], &masks, &mut lanes, &mut dx) };
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&dx), bits(&expected));
-        // The action's columns are not written.
-        assert!(dx[starts[3]..starts[4]].iter().all(|&v| v == 0.0));
+        let action = starts[3]..starts[4];
+        let state = |v: &[f32]| [&v[..action.start], &v[action.end..]].concat();
+        assert_eq!(bits(&state(&dx)), bits(&state(&expected)));
+        assert!(dx[action].iter().all(|v| v.is_nan()));
     }
 }
