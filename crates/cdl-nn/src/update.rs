@@ -188,6 +188,52 @@ struct Dims {
     /// slot), where every state slot has at most [`DX_LANES`] columns; else empty, and the
     /// input gradients take the scalar loop.
     dx_width: Vec<usize>,
+    /// Whether the pooled gradient is routed to the feature weights by [`route_avx512`] (and
+    /// input gradients take [`dx_column_avx512`]): the CPU has AVX-512F and VL, and every slot fits one 32-entry permute table (`S <= 32`, `K * F`
+    /// indexable by `i32`).
+    route512: bool,
+}
+
+/// Slots of one [`RouteTables`] column: the most [`route_avx512`] handles.
+const ROUTE_SLOTS: usize = 32;
+
+/// Per column of one step's inputs `[N, S]`: each slot's weight row times `F` and its value,
+/// padded to [`ROUTE_SLOTS`] entries (the tables [`route_avx512`] permutes from).
+struct RouteTables {
+    /// `[N, ROUTE_SLOTS]`, each a multiple of `F` below `limit`.
+    rows: Vec<i32>,
+    /// `K * F`: the length of the weight gradient these rows index.
+    limit: usize,
+    /// `F`.
+    features: usize,
+    /// `[N, ROUTE_SLOTS]`.
+    values: Vec<f32>,
+}
+
+impl RouteTables {
+    /// The tables of `inputs` (`[N, S]`, `S <= ROUTE_SLOTS`) for `K` weight rows of `F`
+    /// features (`K * F` indexable by `i32`).
+    fn new(inputs: &[Input], s: usize, k: usize, f: usize) -> Self {
+        assert!(s <= ROUTE_SLOTS && inputs.len().is_multiple_of(s.max(1)));
+        assert!(k.checked_mul(f).is_some_and(|x| x <= i32::MAX as usize));
+        let n = inputs.len() / s.max(1);
+        let mut rows = vec![0i32; n * ROUTE_SLOTS];
+        let mut values = vec![0.0f32; n * ROUTE_SLOTS];
+        for (col, col_inputs) in inputs.chunks_exact(s).enumerate() {
+            for (slot, &Input { row, value }) in col_inputs.iter().enumerate() {
+                // A row outside the weights would route outside the gradient buffer.
+                assert!((row as usize) < k);
+                rows[col * ROUTE_SLOTS + slot] = (row as usize * f) as i32;
+                values[col * ROUTE_SLOTS + slot] = value;
+            }
+        }
+        Self {
+            rows,
+            values,
+            limit: k * f,
+            features: f,
+        }
+    }
 }
 
 /// Lanes of the vector input-gradient loop: a state slot's columns, padded.
@@ -398,8 +444,19 @@ impl FactoredNet<'_> {
         if dx_width.iter().any(|&w| w > DX_LANES) {
             dx_width.clear();
         }
+        #[cfg(target_arch = "x86_64")]
+        let avx512 =
+            std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx512 = false;
+        let route512 = avx512
+            && s <= ROUTE_SLOTS
+            && k.max(s)
+                .checked_mul(f)
+                .is_some_and(|x| x <= i32::MAX as usize);
         Ok(Dims {
             dx_width,
+            route512,
             j,
             s,
             k,
@@ -656,12 +713,14 @@ impl FactoredNet<'_> {
         // `[N, S]`: every slot's input, per step (the action's slot from the segments).
         let mut inputs = self.initial_inputs(seg, &d);
         let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
+        let mut routes: Vec<Option<RouteTables>> = Vec::with_capacity(d.h);
         for t in 0..d.h {
             self.set_actions(&mut inputs, seg, &d, t);
             team.for_each_mut(&mut outputs, |out| {
                 self.forward_step(out, t, &inputs, seg, &d)
             });
             steps.push(inputs.clone());
+            routes.push(d.route512.then(|| RouteTables::new(&inputs, d.s, d.k, d.f)));
             if t + 1 < d.h {
                 for out in &outputs {
                     let slot = self.state_slot[out.j];
@@ -675,7 +734,8 @@ impl FactoredNet<'_> {
         for t in (0..d.h).rev() {
             let needs_dx = t > 0;
             team.for_each_mut(&mut outputs, |out| {
-                self.backward_step(out, t, &steps[t], dx_next.as_deref(), needs_dx, &d)
+                let route = routes[t].as_ref();
+                self.backward_step(out, t, &steps[t], route, dx_next.as_deref(), needs_dx, &d)
             });
             // The sum over outputs, of the state slots' columns only: nothing reads the
             // action's (they stay 0).
@@ -913,11 +973,13 @@ impl FactoredNet<'_> {
     }
 
     /// [`Self::backward_impl`], compiled for AVX2 + FMA where the CPU has them.
+    #[allow(clippy::too_many_arguments)]
     fn backward_step(
         &self,
         out: &mut Output,
         t: usize,
         inputs: &[Input],
+        route: Option<&RouteTables>,
         dx_next: Option<&[f32]>,
         needs_dx: bool,
         d: &Dims,
@@ -925,23 +987,25 @@ impl FactoredNet<'_> {
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            return unsafe { self.backward_avx2(out, t, inputs, dx_next, needs_dx, d) };
+            return unsafe { self.backward_avx2(out, t, inputs, route, dx_next, needs_dx, d) };
         }
-        self.backward_impl::<false>(out, t, inputs, dx_next, needs_dx, d)
+        self.backward_impl::<false>(out, t, inputs, route, dx_next, needs_dx, d)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn backward_avx2(
         &self,
         out: &mut Output,
         t: usize,
         inputs: &[Input],
+        route: Option<&RouteTables>,
         dx_next: Option<&[f32]>,
         needs_dx: bool,
         d: &Dims,
     ) {
-        self.backward_impl::<true>(out, t, inputs, dx_next, needs_dx, d)
+        self.backward_impl::<true>(out, t, inputs, route, dx_next, needs_dx, d)
     }
 
     /// Step `t` of output `out`: pooled features, the MLP, the loss term and its gradient with
@@ -1046,13 +1110,16 @@ impl FactoredNet<'_> {
     }
 
     /// The gradients of step `t` of output `out` (given the next step's input gradient), and
-    /// with `needs_dx` this output's share of the gradient of step `t`'s inputs.
+    /// with `needs_dx` this output's share of the gradient of step `t`'s inputs. `route` is
+    /// step `t`'s [`RouteTables`] where `d.route512`.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn backward_impl<const AVX2: bool>(
         &self,
         out: &mut Output,
         t: usize,
         inputs: &[Input],
+        route: Option<&RouteTables>,
         dx_next: Option<&[f32]>,
         needs_dx: bool,
         d: &Dims,
@@ -1137,13 +1204,54 @@ impl FactoredNet<'_> {
         } else {
             Vec::new()
         };
+        #[cfg(target_arch = "x86_64")]
+        let lane_masks: Vec<u8> = d
+            .dx_width
+            .iter()
+            .map(|&w| ((1u16 << w) - 1) as u8)
+            .collect();
+        #[cfg(target_arch = "x86_64")]
+        let routed = match route {
+            // SAFETY: `route` is only built where `d.route512`, which needs AVX-512F.
+            Some(tables) => unsafe {
+                route_avx512(&g, &acts.arg, tables, s, f, gw, gb);
+                true
+            },
+            None => false,
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let routed = false;
+        #[cfg(target_arch = "x86_64")]
+        let dx_done = needs_dx && vector_dx && d.route512 && {
+            let starts = &self.features.slot_start[..s];
+            // SAFETY: `d.route512` means the CPU has AVX-512F and VL; the shapes are those
+            // `dx_columns_avx512` documents.
+            unsafe {
+                dx_columns_avx512(
+                    &g,
+                    &acts.arg,
+                    f,
+                    wf,
+                    starts,
+                    &lane_masks,
+                    &mut lanes,
+                    dx_all,
+                )
+            };
+            true
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let dx_done = false;
+        if routed && (dx_done || !needs_dx) {
+            return;
+        }
         for col in 0..n {
             let (gr, ar) = (
                 &g[col * f..(col + 1) * f],
                 &acts.arg[col * f..(col + 1) * f],
             );
             let col_inputs = &inputs[col * s..(col + 1) * s];
-            for e in 0..f {
+            for e in (0..f).filter(|_| !routed) {
                 let slot = ar[e] as usize;
                 let Input { row, value } = col_inputs[slot];
                 let (bi, wi) = (slot * f + e, row as usize * f + e);
@@ -1154,7 +1262,7 @@ impl FactoredNet<'_> {
                     *gw.get_unchecked_mut(wi) += gr[e] * value;
                 }
             }
-            if !needs_dx {
+            if !needs_dx || dx_done {
                 continue;
             }
             let dx = &mut dx_all[col * k..(col + 1) * k];
@@ -1199,6 +1307,141 @@ impl FactoredNet<'_> {
             }
         }
         t
+    }
+}
+
+/// Routes the pooled gradient `g` (`[N, F]`) of every column to its arg-max slots (`arg`,
+/// `[N, F]`): `gb[slot, e] += g[n, e]` and `gw[row, e] += g[n, e] * value` for the slot's input
+/// `(row, value)` in column `n` of `tables`, columns in order, as the scalar loop does (so
+/// the sums are the same to the bit). The features `e` of one column go to distinct entries,
+/// so 16 of them are one gather, add and scatter; the slot's row and value come from the
+/// column's 32-entry tables by a register permute.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn route_avx512(
+    g: &[f32],
+    arg: &[i32],
+    tables: &RouteTables,
+    s: usize,
+    f: usize,
+    gw: &mut [f32],
+    gb: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let n = tables.rows.len() / ROUTE_SLOTS;
+    assert!(g.len() == n * f && arg.len() == n * f && tables.values.len() == n * ROUTE_SLOTS);
+    assert!(s <= ROUTE_SLOTS && gb.len() == s * f && gw.len().is_multiple_of(f.max(1)));
+    // `RouteTables::new` checked every row (a multiple of `F`) to be below `limit`.
+    assert!(gw.len() == tables.limit && tables.features == f);
+    // SAFETY (all blocks): loads and stores of `g`, `arg` and the tables stay in the rows
+    // asserted above (the tail's are masked); a lane's slot is checked `< s` before use, so its
+    // bias entry `slot * F + e < S * F` and its weight entry `row * F + e < K * F`.
+    unsafe {
+        let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let (fv, sv) = (_mm512_set1_epi32(f as i32), _mm512_set1_epi32(s as i32));
+        for col in 0..n {
+            let rows = tables.rows.as_ptr().add(col * ROUTE_SLOTS);
+            let values = tables.values.as_ptr().add(col * ROUTE_SLOTS);
+            let (rows_lo, rows_hi) = (
+                _mm512_loadu_si512(rows.cast()),
+                _mm512_loadu_si512(rows.add(16).cast()),
+            );
+            let (values_lo, values_hi) = (_mm512_loadu_ps(values), _mm512_loadu_ps(values.add(16)));
+            for e in (0..f).step_by(16) {
+                let lanes: __mmask16 = if f - e >= 16 {
+                    0xffff
+                } else {
+                    (1u16 << (f - e)) - 1
+                };
+                let gr = _mm512_maskz_loadu_ps(lanes, g.as_ptr().add(col * f + e));
+                let slot = _mm512_maskz_loadu_epi32(lanes, arg.as_ptr().add(col * f + e));
+                assert!(
+                    _mm512_mask_cmpge_epu32_mask(lanes, slot, sv) == 0,
+                    "arg-max slot out of range"
+                );
+                let feature = _mm512_add_epi32(iota, _mm512_set1_epi32(e as i32));
+                let bias_at = _mm512_add_epi32(_mm512_mullo_epi32(slot, fv), feature);
+                let bias =
+                    _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), lanes, bias_at, gb.as_ptr());
+                _mm512_mask_i32scatter_ps::<4>(
+                    gb.as_mut_ptr(),
+                    lanes,
+                    bias_at,
+                    _mm512_add_ps(bias, gr),
+                );
+                let row = _mm512_permutex2var_epi32(rows_lo, slot, rows_hi);
+                let value = _mm512_permutex2var_ps(values_lo, slot, values_hi);
+                let weight_at = _mm512_add_epi32(row, feature);
+                let weight = _mm512_mask_i32gather_ps::<4>(
+                    _mm512_setzero_ps(),
+                    lanes,
+                    weight_at,
+                    gw.as_ptr(),
+                );
+                let sum = _mm512_add_ps(weight, _mm512_mul_ps(gr, value));
+                _mm512_mask_i32scatter_ps::<4>(gw.as_mut_ptr(), lanes, weight_at, sum);
+            }
+        }
+    }
+}
+
+/// [`dx_column_avx2`] over every column, with AVX-512VL mask registers: `g` and `arg` are
+/// `[N, F]`, `wf` is `[F, K + DX_LANES]`, `dx` is `[N, K]`, and `masks[slot]` has the slot's first `width` bits set. The
+/// weights are read unmasked (each row of `wf` has `DX_LANES` floats of padding), so the lanes
+/// past a slot's width add up values that are never stored.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn dx_columns_avx512(
+    g: &[f32],
+    arg: &[i32],
+    f: usize,
+    wf: &[f32],
+    starts: &[usize],
+    masks: &[u8],
+    lanes: &mut [f32],
+    dx: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let s = masks.len();
+    assert!(f > 0 && g.len().is_multiple_of(f) && arg.len() == g.len());
+    let cols = g.len() / f;
+    assert!(cols > 0 && dx.len().is_multiple_of(cols));
+    let k = dx.len() / cols;
+    let kp = k + DX_LANES;
+    assert!(lanes.len() == s * DX_LANES && starts.len() == s && wf.len() == f * kp);
+    let width = |m: u8| m.count_ones() as usize;
+    assert!(
+        masks
+            .iter()
+            .zip(starts)
+            .all(|(&m, &start)| start + width(m) <= k)
+    );
+    // SAFETY (all blocks): accumulators lie within `lanes` (`slot < s` is asserted); a weight
+    // load reads `DX_LANES` floats from column `starts[slot] <= K` of a row of `K + DX_LANES`;
+    // a masked store writes only the slot's own `width` columns of its row of `dx` (asserted
+    // above).
+    unsafe {
+        let zero = _mm256_setzero_ps();
+        for col in 0..cols {
+            for slot in 0..s {
+                _mm256_storeu_ps(lanes.as_mut_ptr().add(slot * DX_LANES), zero);
+            }
+            let (gr, ar) = (&g[col * f..(col + 1) * f], &arg[col * f..(col + 1) * f]);
+            for (e, (&g, &slot)) in gr.iter().zip(ar).enumerate() {
+                let slot = slot as usize;
+                assert!(slot < s);
+                let acc = lanes.as_mut_ptr().add(slot * DX_LANES);
+                let w = _mm256_loadu_ps(wf.as_ptr().add(e * kp + *starts.get_unchecked(slot)));
+                let sum = _mm256_add_ps(_mm256_loadu_ps(acc), _mm256_mul_ps(_mm256_set1_ps(g), w));
+                _mm256_storeu_ps(acc, sum);
+            }
+            let row = dx.as_mut_ptr().add(col * k);
+            for (slot, (&start, &mask)) in starts.iter().zip(masks).enumerate() {
+                let acc = _mm256_loadu_ps(lanes.as_ptr().add(slot * DX_LANES));
+                _mm256_mask_storeu_ps(row.add(start), mask, acc);
+            }
+        }
     }
 }
 

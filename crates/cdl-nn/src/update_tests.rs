@@ -392,6 +392,10 @@ fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
     }
     let masks = dx_masks(&widths);
     let mut lanes = vec![0.0f32; s * DX_LANES];
+    let (mut all_g, mut all_arg, mut all_expected) = (Vec::new(), Vec::new(), Vec::new());
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let action = starts[3]..starts[4];
+    let state = |v: &[f32]| [&v[..action.start], &v[action.end..]].concat();
     for _ in 0..20 {
         let gr: Vec<f32> = (0..f).map(|_| rng.random::<f32>() - 0.5).collect();
         let ar: Vec<i32> = (0..f).map(|_| rng.random_range(0..s) as i32).collect();
@@ -407,10 +411,82 @@ fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
         let mut dx = vec![f32::NAN; k];
         // SAFETY: the test checked the CPU features; the shapes are the documented ones.
         unsafe { dx_column_avx2(&gr, &ar, &wf, &starts[..s], &masks, &mut lanes, &mut dx) };
-        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        let action = starts[3]..starts[4];
-        let state = |v: &[f32]| [&v[..action.start], &v[action.end..]].concat();
         assert_eq!(bits(&state(&dx)), bits(&state(&expected)));
-        assert!(dx[action].iter().all(|v| v.is_nan()));
+        assert!(dx[action.clone()].iter().all(|v| v.is_nan()));
+        all_g.extend(&gr);
+        all_arg.extend(&ar);
+        all_expected.extend(expected);
     }
+    // The AVX-512 loop over all 20 columns at once gives the same bits.
+    if !(std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl")) {
+        return;
+    }
+    let lane_masks: Vec<u8> = widths.iter().map(|&w| ((1u16 << w) - 1) as u8).collect();
+    let mut dx = vec![f32::NAN; 20 * k];
+    // SAFETY: the CPU features were checked just above; the shapes are the documented ones.
+    unsafe {
+        dx_columns_avx512(
+            &all_g,
+            &all_arg,
+            f,
+            &wf,
+            &starts[..s],
+            &lane_masks,
+            &mut lanes,
+            &mut dx,
+        )
+    };
+    for (got, want) in dx.chunks(k).zip(all_expected.chunks(k)) {
+        assert_eq!(bits(&state(got)), bits(&state(want)));
+        assert!(got[action.clone()].iter().all(|v| v.is_nan()));
+    }
+}
+
+#[test]
+fn vector_weight_routing_equals_the_scalar_loop_bitwise() {
+    if !std::is_x86_feature_detected!("avx512f") {
+        return;
+    }
+    let mut rng = Pcg64Mcg::seed_from_u64(12);
+    // 7 slots over 20 rows; 40 features (two full registers and a masked tail of 8).
+    let starts = [0usize, 5, 6, 9, 10, 15, 16, 20];
+    let (s, k, f, n) = (starts.len() - 1, 20usize, 40usize, 12usize);
+    let mut inputs = Vec::new();
+    for _ in 0..n {
+        for slot in 0..s {
+            let (lo, hi) = (starts[slot], starts[slot + 1]);
+            inputs.push(if hi - lo == 1 {
+                Input {
+                    row: lo as u32,
+                    value: rng.random::<f32>() * 4.0 - 2.0,
+                }
+            } else {
+                Input {
+                    row: rng.random_range(lo..hi) as u32,
+                    value: 1.0,
+                }
+            });
+        }
+    }
+    // Three slots (one of them continuous), so columns often add into the same entries.
+    let g: Vec<f32> = (0..n * f).map(|_| rng.random::<f32>() - 0.5).collect();
+    let arg: Vec<i32> = (0..n * f).map(|_| rng.random_range(0..3)).collect();
+    let gw0: Vec<f32> = (0..k * f).map(|_| rng.random::<f32>()).collect();
+    let gb0: Vec<f32> = (0..s * f).map(|_| rng.random::<f32>()).collect();
+    let (mut gw, mut gb) = (gw0.clone(), gb0.clone());
+    for col in 0..n {
+        for e in 0..f {
+            let slot = arg[col * f + e] as usize;
+            let Input { row, value } = inputs[col * s + slot];
+            gb[slot * f + e] += g[col * f + e];
+            gw[row as usize * f + e] += g[col * f + e] * value;
+        }
+    }
+    let tables = RouteTables::new(&inputs, s, k, f);
+    let (mut vw, mut vb) = (gw0, gb0);
+    // SAFETY: the CPU has AVX-512F, checked above.
+    unsafe { route_avx512(&g, &arg, &tables, s, f, &mut vw, &mut vb) };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&vw), bits(&gw));
+    assert_eq!(bits(&vb), bits(&gb));
 }
