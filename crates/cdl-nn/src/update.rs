@@ -449,6 +449,8 @@ impl FactoredNet<'_> {
             std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl");
         #[cfg(not(target_arch = "x86_64"))]
         let avx512 = false;
+        #[cfg(test)]
+        let avx512 = avx512 && !tests::PORTABLE_ROUTING.with(|p| p.get());
         let route512 = avx512
             && s <= ROUTE_SLOTS
             && k.max(s)

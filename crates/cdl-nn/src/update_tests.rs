@@ -250,6 +250,43 @@ fn results_do_not_depend_on_thread_count() {
     assert_eq!(run(1), run(3));
 }
 
+thread_local! {
+    /// Set by a test to make [`FactoredNet::loss_and_gradients`] on this thread take the
+    /// routing and input-gradient loops of CPUs without AVX-512.
+    pub(super) static PORTABLE_ROUTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[test]
+fn avx512_routing_gives_the_portable_results_bitwise() {
+    if !(std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl")) {
+        return;
+    }
+    let vars = vec![
+        Variable::Categorical { classes: 3 },
+        continuous(2.0, 0.5),
+        Variable::Categorical { classes: 5 },
+        continuous(-1.0, 2.0),
+    ];
+    let p = problem(5, vars, 2, 3);
+    let run = |portable: bool| {
+        PORTABLE_ROUTING.with(|flag| flag.set(portable));
+        let result = p.net().loss_and_gradients(&p.segments()).unwrap();
+        PORTABLE_ROUTING.with(|flag| flag.set(false));
+        result
+    };
+    let bits = |r: &StepResult| {
+        let mut all: Vec<u64> = r.nll.iter().map(|v| v.to_bits()).collect();
+        let grads = [&r.features_w, &r.features_b]
+            .into_iter()
+            .chain(r.layers.iter().flat_map(|(w, b)| [w, b]));
+        all.extend(grads.flatten().map(|v| u64::from(v.to_bits())));
+        all
+    };
+    let (fast, portable) = (run(false), run(true));
+    assert!(fast.features_w.iter().any(|&g| g != 0.0));
+    assert_eq!(bits(&fast), bits(&portable));
+}
+
 #[test]
 fn fed_back_samples_follow_the_gumbel_noise() {
     // With overwhelming noise on one class, every fed-back sample is that class, so the loss
