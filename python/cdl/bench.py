@@ -208,6 +208,8 @@ def _bench_train(args: argparse.Namespace) -> None:
         )
     print(f"release baseline: {RELEASE_UPDATES_PER_S} updates/s (batch 64, [64, 64] extractors)")
     print("vs autograd: against the paper-size autograd row of this process (same batch and H)")
+    print("fused pass only: gradients returned, no Adam step (not a training update: its gap to")
+    print("the paper row is what the Adam step costs)")
 
 
 TARGETS: dict[str, Target] = {

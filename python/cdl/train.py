@@ -706,9 +706,12 @@ def _updates_per_second(
     eval_every: int = 10,
     eval_batch: int = 32,
     torch_adam: bool = False,
+    pass_only: bool = False,
 ) -> tuple[float, float]:
     """Updates per wall-clock second and per CPU-second (all threads of the process); with
-    ``torch_adam`` the step is torch's own ``opt.step()`` rather than :meth:`model.update`'s."""
+    ``torch_adam`` the step is torch's own ``opt.step()`` rather than :meth:`model.update`'s;
+    with ``pass_only`` each "update" is the fused pass alone, its gradients returned and no
+    step taken (what the Adam step adds to an update, not a training update)."""
 
     def update(step: int) -> None:
         obs, actions = train_s.sample(batch)
@@ -716,6 +719,11 @@ def _updates_per_second(
             opt.zero_grad(set_to_none=True)
             model.loss_backward(obs, actions, step)
             opt.step()
+        elif pass_only:
+            from cdl.models.cdl import CDL
+
+            assert isinstance(model, CDL)
+            model._fused_gradients(obs, actions, step)
         else:
             model.update(obs, actions, step, opt)
         if step % eval_every == 0:
@@ -747,11 +755,13 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
     paper = "paper: linear extractors, d_f 64, q [64, 32]"
     autograd = "paper sizes, torch autograd (no fused step)"
     torch_adam = "paper sizes, fused step, torch's Adam (1 thread)"
+    pass_only = "paper sizes, fused pass only (no Adam step)"
     # (name, model overrides, batch, H, CMI every, CMI batch)
     settings: list[tuple[str, dict[str, Any], int, int, int, int]] = [
         (autograd, {}, 32, 3, 10, 32),
         (paper, {}, 32, 3, 10, 32),
         (torch_adam, {}, 32, 3, 10, 32),
+        (pass_only, {}, 32, 3, 10, 32),
         ("paper sizes, release batch 64, H 2", {}, 64, 2, 10, 32),
         ("paper sizes, --fast (CMI on 128 every 5)", {}, 128, 3, 5, 128),
         ("release: [64, 64] extractors", {"extractor_hidden": (64, 64)}, 64, 2, 10, 32),
@@ -776,7 +786,16 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         slow = overrides or not model.use_fused_step
         count = updates if not slow else max(20, updates // 5)
         per_s, per_cpu_s = _updates_per_second(
-            model, opt, train_s, held_s, batch, count, eval_every, eval_batch, name == torch_adam
+            model,
+            opt,
+            train_s,
+            held_s,
+            batch,
+            count,
+            eval_every,
+            eval_batch,
+            torch_adam=name == torch_adam,
+            pass_only=name == pass_only,
         )
         rows.append(
             {
