@@ -189,8 +189,9 @@ struct Dims {
     /// input gradients take the scalar loop.
     dx_width: Vec<usize>,
     /// Whether the pooled gradient is routed to the feature weights by [`route_avx512`] (and
-    /// input gradients take [`dx_column_avx512`]): the CPU has AVX-512F and VL, and every slot fits one 32-entry permute table (`S <= 32`, `K * F`
-    /// indexable by `i32`).
+    /// the input gradients, where `dx_width` is set, take [`dx_columns_avx512`]): the CPU has
+    /// AVX-512F and VL, every slot fits one 32-entry permute table (`S <= 32`), and `K * F`
+    /// is indexable by `i32`.
     route512: bool,
 }
 
@@ -199,6 +200,7 @@ const ROUTE_SLOTS: usize = 32;
 
 /// Per column of one step's inputs `[N, S]`: each slot's weight row times `F` and its value,
 /// padded to [`ROUTE_SLOTS`] entries (the tables [`route_avx512`] permutes from).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 struct RouteTables {
     /// `[N, ROUTE_SLOTS]`, each a multiple of `F` below `limit`.
     rows: Vec<i32>,
@@ -1222,7 +1224,10 @@ impl FactoredNet<'_> {
             None => false,
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let routed = false;
+        let routed = {
+            let _ = route;
+            false
+        };
         #[cfg(target_arch = "x86_64")]
         let dx_done = needs_dx && vector_dx && d.route512 && {
             let starts = &self.features.slot_start[..s];
