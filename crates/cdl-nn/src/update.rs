@@ -1393,9 +1393,9 @@ unsafe fn route_avx512(
 }
 
 /// [`dx_column_avx2`] over every column, with AVX-512VL mask registers: `g` and `arg` are
-/// `[N, F]`, `wf` is `[F, K + DX_LANES]`, `dx` is `[N, K]`, and `masks[slot]` has the slot's first `width` bits set. The
-/// weights are read unmasked (each row of `wf` has `DX_LANES` floats of padding), so the lanes
-/// past a slot's width add up values that are never stored.
+/// `[N, F]`, `wf` is `[F, K + DX_LANES]`, `dx` is `[N, K]`, and `masks[slot]` has the slot's
+/// first `width` bits set. The weights are read unmasked (each row of `wf` has `DX_LANES`
+/// floats of padding), so the lanes past a slot's width add up values that are never stored.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl")]
 #[allow(clippy::too_many_arguments)]

@@ -1,3 +1,5 @@
+use std::cell::Cell;
+
 use super::*;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -253,7 +255,7 @@ fn results_do_not_depend_on_thread_count() {
 thread_local! {
     /// Set by a test to make [`FactoredNet::loss_and_gradients`] on this thread take the
     /// routing and input-gradient loops of CPUs without AVX-512.
-    pub(super) static PORTABLE_ROUTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    pub(super) static PORTABLE_ROUTING: Cell<bool> = const { Cell::new(false) };
 }
 
 #[test]
