@@ -115,8 +115,26 @@ struct Coefficients {
 }
 
 impl Coefficients {
-    #[inline]
+    /// The update of one chunk, compiled for AVX-512F where the CPU has it: every element is
+    /// the same sequence of correctly rounded operations (no fused multiply-add), so the
+    /// vector width does not change a bit of the result.
     fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { self.apply_avx512(p, g, m, v) };
+        }
+        self.apply_portable(p, g, m, v)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn apply_avx512(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        self.apply_portable(p, g, m, v)
+    }
+
+    #[inline(always)]
+    fn apply_portable(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
             *m += self.one_minus_beta1 * (g - *m);
             *v = self.beta2 * *v + self.one_minus_beta2 * g * g;
@@ -182,6 +200,35 @@ mod tests {
                 p[i]
             );
         }
+    }
+
+    #[test]
+    fn vector_width_does_not_change_a_bit() {
+        let c = Coefficients {
+            one_minus_beta1: 0.1,
+            beta2: 0.999,
+            one_minus_beta2: 1e-3,
+            step_size: 3e-3,
+            inv_correction2_sqrt: 1.7,
+            eps: 1e-8,
+        };
+        let n = 1_000 + 13; // a tail past every vector width
+        let wave = |scale: f32, phase: f32| -> Vec<f32> {
+            (0..n)
+                .map(|i| (i as f32 * 0.731 + phase).sin() * scale)
+                .collect()
+        };
+        let (g, p0, m0) = (wave(1e-2, 0.0), wave(1.0, 1.0), wave(1e-3, 2.0));
+        let v0: Vec<f32> = wave(1e-4, 3.0).iter().map(|x| x.abs()).collect();
+        let (mut p1, mut m1, mut v1) = (p0.clone(), m0.clone(), v0.clone());
+        c.apply(&mut p1, &g, &mut m1, &mut v1);
+        let (mut p2, mut m2, mut v2) = (p0.clone(), m0, v0);
+        c.apply_portable(&mut p2, &g, &mut m2, &mut v2);
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_ne!(bits(&p1), bits(&p0));
+        assert_eq!(bits(&p1), bits(&p2));
+        assert_eq!(bits(&m1), bits(&m2));
+        assert_eq!(bits(&v1), bits(&v2));
     }
 
     #[test]
