@@ -42,7 +42,7 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -696,6 +696,9 @@ RELEASE_UPDATES_PER_S = 3.1
 extractors, H = 2, one env step and the periodic CMI evaluation per update)."""
 
 
+_BenchMode = Literal["update", "torch_adam", "pass_only"]
+
+
 def _updates_per_second(
     model: DynamicsModel,
     opt: torch.optim.Optimizer,
@@ -705,21 +708,20 @@ def _updates_per_second(
     count: int,
     eval_every: int = 10,
     eval_batch: int = 32,
-    torch_adam: bool = False,
-    pass_only: bool = False,
+    mode: _BenchMode = "update",
 ) -> tuple[float, float]:
-    """Updates per wall-clock second and per CPU-second (all threads of the process); with
-    ``torch_adam`` the step is torch's own ``opt.step()`` rather than :meth:`model.update`'s;
-    with ``pass_only`` each "update" is the fused pass alone, its gradients returned and no
-    step taken (what the Adam step adds to an update, not a training update)."""
+    """Updates per wall-clock second and per CPU-second (all threads of the process). ``mode``
+    ``"update"`` is :meth:`model.update`; ``"torch_adam"`` takes torch's own ``opt.step()``
+    instead of its step; ``"pass_only"`` runs the fused pass alone, its gradients returned and
+    no step taken (what the Adam step adds to an update, not a training update)."""
 
     def update(step: int) -> None:
         obs, actions = train_s.sample(batch)
-        if torch_adam:
+        if mode == "torch_adam":
             opt.zero_grad(set_to_none=True)
             model.loss_backward(obs, actions, step)
             opt.step()
-        elif pass_only:
+        elif mode == "pass_only":
             from cdl.models.cdl import CDL
 
             assert isinstance(model, CDL)
@@ -785,17 +787,10 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
 
         slow = overrides or not model.use_fused_step
         count = updates if not slow else max(20, updates // 5)
+        modes: dict[str, _BenchMode] = {torch_adam: "torch_adam", pass_only: "pass_only"}
+        mode = modes.get(name, "update")
         per_s, per_cpu_s = _updates_per_second(
-            model,
-            opt,
-            train_s,
-            held_s,
-            batch,
-            count,
-            eval_every,
-            eval_batch,
-            torch_adam=name == torch_adam,
-            pass_only=name == pass_only,
+            model, opt, train_s, held_s, batch, count, eval_every, eval_batch, mode
         )
         rows.append(
             {

@@ -490,9 +490,7 @@ mod simd {
                     let better = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(loser, *ms);
                     *ms = _mm512_mask_blend_ps(better, *ms, loser);
                 }
-                // max_ps(v, mo) is `v > mo ? v : mo`, NaN and ties included, and keeps the
-                // running max off the comparison's latency.
-                *mo = _mm512_max_ps(v, *mo);
+                *mo = _mm512_mask_blend_ps(gt, *mo, v);
                 *ma = _mm512_mask_blend_epi32(gt, *ma, slot);
             }
         }

@@ -193,6 +193,9 @@ struct Dims {
     /// AVX-512F and VL, every slot fits one 32-entry permute table (`S <= 32`), and `K * F`
     /// is indexable by `i32`.
     route512: bool,
+    /// `[S]` with `route512`: [`Self::dx_width`] as mask-register bits (the slot's first
+    /// `width` bits set), for [`dx_columns_avx512`]; else empty.
+    dx_lane_masks: Vec<u8>,
 }
 
 /// Slots of one [`RouteTables`] column: the most [`route_avx512`] handles.
@@ -453,14 +456,17 @@ impl FactoredNet<'_> {
         let avx512 = false;
         #[cfg(test)]
         let avx512 = avx512 && !tests::PORTABLE_ROUTING.with(|p| p.get());
-        let route512 = avx512
-            && s <= ROUTE_SLOTS
-            && k.max(s)
-                .checked_mul(f)
-                .is_some_and(|x| x <= i32::MAX as usize);
+        // Every slot has a column, so `K >= S` and `K * F` bounds the bias indices too.
+        let route512 =
+            avx512 && s <= ROUTE_SLOTS && k.checked_mul(f).is_some_and(|x| x <= i32::MAX as usize);
+        let dx_lane_masks = match route512 {
+            true => dx_width.iter().map(|&w| ((1u16 << w) - 1) as u8).collect(),
+            false => Vec::new(),
+        };
         Ok(Dims {
             dx_width,
             route512,
+            dx_lane_masks,
             j,
             s,
             k,
@@ -1209,12 +1215,6 @@ impl FactoredNet<'_> {
             Vec::new()
         };
         #[cfg(target_arch = "x86_64")]
-        let lane_masks: Vec<u8> = d
-            .dx_width
-            .iter()
-            .map(|&w| ((1u16 << w) - 1) as u8)
-            .collect();
-        #[cfg(target_arch = "x86_64")]
         let routed = match route {
             // SAFETY: `route` is only built where `d.route512`, which needs AVX-512F.
             Some(tables) => unsafe {
@@ -1240,7 +1240,7 @@ impl FactoredNet<'_> {
                     f,
                     wf,
                     starts,
-                    &lane_masks,
+                    &d.dx_lane_masks,
                     &mut lanes,
                     dx_all,
                 )
@@ -1258,15 +1258,17 @@ impl FactoredNet<'_> {
                 &acts.arg[col * f..(col + 1) * f],
             );
             let col_inputs = &inputs[col * s..(col + 1) * s];
-            for e in (0..f).filter(|_| !routed) {
-                let slot = ar[e] as usize;
-                let Input { row, value } = col_inputs[slot];
-                let (bi, wi) = (slot * f + e, row as usize * f + e);
-                assert!(bi < gb.len() && wi < gw.len());
-                // SAFETY: both indices were checked by the assert just above.
-                unsafe {
-                    *gb.get_unchecked_mut(bi) += gr[e];
-                    *gw.get_unchecked_mut(wi) += gr[e] * value;
+            if !routed {
+                for e in 0..f {
+                    let slot = ar[e] as usize;
+                    let Input { row, value } = col_inputs[slot];
+                    let (bi, wi) = (slot * f + e, row as usize * f + e);
+                    assert!(bi < gb.len() && wi < gw.len());
+                    // SAFETY: both indices were checked by the assert just above.
+                    unsafe {
+                        *gb.get_unchecked_mut(bi) += gr[e];
+                        *gw.get_unchecked_mut(wi) += gr[e] * value;
+                    }
                 }
             }
             if !needs_dx || dx_done {
