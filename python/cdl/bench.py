@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -35,8 +36,8 @@ def _bench_graph(args: argparse.Namespace) -> None:
     print(f"{'d':>6} {'density':>8} {'partition ms':>13} {'python BFS ms':>14} {'ratio':>7}")
     for d in (100, 1000, 2000):
         g = rng.random((d, d + 1)) < args.density
-        t_rust = best_time(lambda g=g: graph.partition(g))
-        t_py = best_time(lambda g=g: _python_partition(g), repeats=1)
+        t_rust = best_time(partial(graph.partition, g))
+        t_py = best_time(partial(_python_partition, g), repeats=1)
         print(
             f"{d:>6} {args.density:>8.2f} {1e3 * t_rust:>13.3f} {1e3 * t_py:>14.3f} "
             f"{t_py / t_rust:>6.0f}x"

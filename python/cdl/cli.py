@@ -30,14 +30,14 @@ def _run_graph(args: argparse.Namespace) -> int:
 
     from cdl import graph
 
+    given_names: Sequence[str] = ()
     if args.file:
         g = np.load(args.file)
-        names = None
     else:
-        g, names = graph.paper_example()
+        g, given_names = graph.paper_example()
         print("Causal graph of the paper's Fig. 2 (rows = effect at t+1, columns = cause at t):")
     g = graph.as_graph(g, args.threshold)
-    names = list(names) if names else [f"s{i}" for i in range(g.shape[0])]
+    names = list(given_names) or [f"s{i}" for i in range(g.shape[0])]
     print(_format_graph(g, names))
     print(graph.partition(g).describe(names))
     kept = graph.abstraction(g).kept

@@ -86,9 +86,10 @@ def adam_step(
                 if p.grad is not None:
                     chosen.append((p, p.grad.detach().contiguous().numpy()))
                 continue
-            g = grads.get(p)
-            if g is None:
+            given = grads.get(p)
+            if given is None:
                 continue
+            g = given
             if not isinstance(g, np.ndarray) or g.dtype != np.float32:
                 raise ValueError(f"grads must be float32 numpy arrays, got {type(g)}")
             if g.shape != p.shape:

@@ -178,7 +178,7 @@ class Budget:
         """The named ``budget`` for ``env``, with any of its numbers overridden."""
         if budget not in BUDGETS:
             raise ValueError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
-        short = {"gnn": SMALL_GNN, "train": SHORT_RUN_TRAIN, "cdl": SHORT_RUN_CDL}
+        short: dict[str, Any] = {"gnn": SMALL_GNN, "train": SHORT_RUN_TRAIN, "cdl": SHORT_RUN_CDL}
         if budget == "quick":
             base = cls(400, 20_000, 1, num_starts=500, name=budget, **short)
         elif budget == "standard":
@@ -791,7 +791,7 @@ def _dense_truth(
         for r in results.get((graph, m), []):
             if r.get("ground_truth") is not None:
                 truth = np.asarray(r["ground_truth"], dtype=bool)
-                return bool(truth[~np.eye(*truth.shape, dtype=bool)].all())
+                return bool(truth[~np.eye(truth.shape[0], truth.shape[1], dtype=bool)].all())
     return False
 
 

@@ -59,6 +59,7 @@ from cdl.data import (
 )
 from cdl.models import METHODS, DynamicsModel
 from cdl.models.base import check_config_fields
+from cdl.models.cdl import CDL
 
 __all__ = ["TrainConfig", "TrainResult", "load_run", "train", "train_dynamics"]
 
@@ -242,10 +243,10 @@ def _score_metrics(
     env a ground truth."""
     from cdl.eval.metrics import score_metrics
 
-    scores = model.graph_scores()
-    if scores is None or truth is None or scores.shape != truth.shape:
+    scores, threshold = model.graph_scores(), model.threshold
+    if scores is None or truth is None or threshold is None or scores.shape != truth.shape:
         return None
-    return {k: float(v) for k, v in score_metrics(scores, truth, model.threshold).items()}
+    return {k: float(v) for k, v in score_metrics(scores, truth, threshold).items()}
 
 
 def _graph_metrics(
@@ -416,7 +417,7 @@ def train(
 
     # 3. Model and optimizer.
     model = METHODS[config.method](env.variables, config.model_config())
-    if hasattr(model, "use_fused_step"):
+    if isinstance(model, CDL):
         model.use_fused_step = config.fused_update
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     start, wall_time = 0, 0.0
@@ -776,10 +777,8 @@ def bench_updates(updates: int = 200, num_objects: int = 10) -> list[dict[str, A
         if name != untuned:
             _alloc.keep_freed_memory()
         torch.manual_seed(0)
-        config = dataclasses.replace(
-            METHODS["cdl"].Config.for_env("chemical", "collider"), **overrides
-        )
-        model = METHODS["cdl"](env.variables, config)
+        config = dataclasses.replace(CDL.Config.for_env("chemical", "collider"), **overrides)
+        model = CDL(env.variables, config)
         model.use_fused_step = name not in (untuned, autograd)
         opt = torch.optim.Adam(model.parameters(), lr=3e-4, fused=True)
         train_s = SegmentSampler(train_data, horizon, seed=1)

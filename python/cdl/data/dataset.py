@@ -175,9 +175,15 @@ class TransitionDataset:
                     if key not in data:
                         raise ValueError(f"{chunk} has no array {key!r}")
                     values.append(data[key])
+        obs, action, next_obs, episode = (
+            np.concatenate(parts[k]) for k in ("obs", "action", "next_obs", "episode")
+        )
         return cls(
             spec,
-            *(np.concatenate(parts[k]) for k in ("obs", "action", "next_obs", "episode")),
+            obs,
+            action,
+            next_obs,
+            episode,
             env=meta.get("env", ""),
             env_kwargs=meta.get("env_kwargs", {}),
         )
@@ -212,7 +218,7 @@ class SegmentSampler:
     @property
     def state(self) -> dict[str, Any]:
         """The random stream's state (JSON-ready); assign it back to continue the stream."""
-        return self.rng.bit_generator.state
+        return dict(self.rng.bit_generator.state)
 
     @state.setter
     def state(self, value: dict[str, Any]) -> None:

@@ -103,7 +103,7 @@ def action_space(variables: VariableSpec) -> spaces.Space[Any]:
     return spaces.Box(low=a.low, high=a.high, shape=(a.n,), dtype=np.float32)
 
 
-class RustVectorEnv(VectorEnv):  # type: ignore[type-arg]
+class RustVectorEnv(VectorEnv):
     """A gymnasium ``VectorEnv`` backed by a Rust :class:`BatchedCore`.
 
     Subclasses build the core and call ``super().__init__(core, variables, copy=copy)``; they may
@@ -302,7 +302,7 @@ def _single_info(info: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-class SingleEnv(gymnasium.Env):  # type: ignore[type-arg]
+class SingleEnv(gymnasium.Env):
     """A single gymnasium ``Env`` over a ``num_envs=1`` :class:`RustVectorEnv`.
 
     Used by ``gymnasium.make``; passes ``check_env``. Observations are float32 ``[d]``. The

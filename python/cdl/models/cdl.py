@@ -51,6 +51,13 @@ from cdl.models.layers import (
 )
 from cdl.spec import VariableSpec
 
+F32 = npt.NDArray[np.float32]
+I64 = npt.NDArray[np.int64]
+FusedNetwork = tuple[F32, F32, I64, list[F32], list[F32], I64, I64, F32, tuple[float, float]]
+"""The network arguments of the fused passes (:meth:`CDL._fused_network`)."""
+FusedBatch = tuple[F32, npt.NDArray[np.int32], npt.NDArray[np.bool_], F32, int]
+"""The batch arguments of ``factored_step`` / ``factored_update`` (:meth:`CDL._fused_inputs`)."""
+
 __all__ = ["CDL", "PAPER_THRESHOLDS", "AbstractDynamics", "CDLConfig"]
 
 PAPER_THRESHOLDS: dict[str, float] = {
@@ -117,6 +124,15 @@ class CDLConfig(ModelConfig):
 class CDL(DynamicsModel):
     """The CDL causal dynamics model; see the module docstring for the equations."""
 
+    threshold: float
+    use_fused_step: bool
+    """Whether updates and CMI estimates may take the fused Rust passes (default on; they are
+    taken where :attr:`fused_step_available`)."""
+    cmi_ema: Tensor
+    cmi_last: Tensor
+    num_evals: Tensor
+    _diag: Tensor
+
     name = "cdl"
     Config = CDLConfig
     config: CDLConfig
@@ -129,7 +145,10 @@ class CDL(DynamicsModel):
         self.features = PerInputFeatures(
             self.encoder, d, cfg.feature_dim, tuple(cfg.extractor_hidden)
         )
-        self.heads = VariableHeads(spec, std_range=tuple(cfg.std_range), residual=cfg.residual)
+        std_lo, std_hi = cfg.std_range
+        self.heads = VariableHeads(
+            spec, std_range=(float(std_lo), float(std_hi)), residual=cfg.residual
+        )
         self.predictor = PerVariableMLP(
             d, cfg.feature_dim, tuple(cfg.predictor_hidden), self.heads.out_dim
         )
@@ -278,7 +297,7 @@ class CDL(DynamicsModel):
         """Whether updates and CMI estimates take the fused Rust passes now."""
         return self.use_fused_step and self.fused_step_available
 
-    def _fused_network(self, params: list[Tensor] | None = None) -> tuple[object, ...]:
+    def _fused_network(self, params: list[Tensor] | None = None) -> FusedNetwork:
         """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
         the parameters and normalisation buffers, no copies). Kept between calls while the
         tensors are the same objects over the same memory and the normalisation buffers are
@@ -302,7 +321,7 @@ class CDL(DynamicsModel):
         if cached is not None and cached[0] == key:
             return cached[1]
         norm = torch.stack([t if t.ndim == 1 else t[:, 0] for t in buffers], dim=1)
-        network = (
+        network: FusedNetwork = (
             features.weight.detach().numpy(),
             features.bias.detach().numpy(),
             features._slot_start.numpy(),
@@ -334,16 +353,14 @@ class CDL(DynamicsModel):
                 noise[t, idx, :width] = gumbel_noise(len(idx), width, n)
         return noise
 
-    def _fused_inputs(
-        self, obs: Tensor, actions: Tensor, step: int
-    ) -> tuple[tuple[object, ...], int, int]:
+    def _fused_inputs(self, obs: Tensor, actions: Tensor, step: int) -> tuple[FusedBatch, int, int]:
         """The batch arguments of ``_core.factored_step`` / ``factored_update`` (segments,
         masks, Gumbel noise, number of variants), drawn from torch's generator as :meth:`loss`
         draws them, with the horizon."""
         b, horizon = self._check_segments(obs, actions)
         masks, num_variants = self._training_masks(b, step, obs.device, samples_first=True)
         gumbel = self._gumbel_noise(horizon, num_variants * b)
-        batch = (
+        batch: FusedBatch = (
             obs.detach().to(torch.float32).contiguous().numpy(),
             actions.detach().to(torch.int32).contiguous().numpy(),
             masks.numpy(),
@@ -355,7 +372,7 @@ class CDL(DynamicsModel):
     def _fused_parameters(self) -> list[Tensor]:
         """The parameters of the fused passes in their order there: extractor weight and bias,
         then each layer's weight and bias."""
-        params = [self.features.weight, self.features.bias]
+        params: list[Tensor] = [self.features.weight, self.features.bias]
         for w, b in zip(self.predictor.weights, self.predictor.biases, strict=True):
             params += [w, b]
         return params
@@ -483,6 +500,8 @@ class AbstractDynamics(torch.nn.Module):
     only kept inputs: the other inputs are masked and never evaluated for their value. ``obs`` and
     predictions are ``[B, k]`` over ``kept`` (ascending state indices).
     """
+
+    _kept: Tensor
 
     def __init__(self, model: CDL, kept: npt.ArrayLike) -> None:
         super().__init__()

@@ -54,6 +54,11 @@ class _Group:
 class InputEncoder(nn.Module):
     """Encodes ``(obs [N, d], action)`` into per-group tensors ``[m, k, N]`` (batch last)."""
 
+    _slot_of_input: Tensor
+    _input_of_slot: Tensor
+    input_loc: Tensor
+    input_scale: Tensor
+
     def __init__(self, spec: VariableSpec) -> None:
         super().__init__()
         self.spec = spec
@@ -140,6 +145,8 @@ class PerInputFeatures(nn.Module):
     release: ``[64, 64]``); ReLU between layers, none after the last. ``forward(groups)`` takes
     :class:`InputEncoder` groups and returns features ``[S, J, feature_dim, N]`` in slot order.
     """
+
+    _slot_start: Tensor
 
     def __init__(
         self,
@@ -339,7 +346,7 @@ class _FusedMaxFeatures(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: torch.autograd.function.FunctionCtx,
         x: Tensor,
         w: Tensor,
@@ -355,7 +362,7 @@ class _FusedMaxFeatures(torch.autograd.Function):
         return out
 
     @staticmethod
-    def backward(  # type: ignore[override]
+    def backward(
         ctx: torch.autograd.function.FunctionCtx, grad: Tensor
     ) -> tuple[Tensor | None, ...]:
         x, w, slot_start = ctx.saved_tensors  # type: ignore[attr-defined]
@@ -374,7 +381,7 @@ class _FusedZeroedMax(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: torch.autograd.function.FunctionCtx,
         x: Tensor,
         w: Tensor,
@@ -396,7 +403,7 @@ class _FusedZeroedMax(torch.autograd.Function):
         return out_t
 
     @staticmethod
-    def backward(  # type: ignore[override]
+    def backward(
         ctx: torch.autograd.function.FunctionCtx, grad: Tensor
     ) -> tuple[Tensor | None, ...]:
         x, w, b, slot_start, slots_ext, dropped, out = ctx.saved_tensors  # type: ignore[attr-defined]
@@ -406,7 +413,7 @@ class _FusedZeroedMax(torch.autograd.Function):
         gx, gw, gb_ext = _kernel_backward(ctx, x, w, slots_ext, arg, grad, flags)
         s = b.shape[1]
         grad_mask = None
-        if ctx.needs_input_grad[3]:
+        if ctx.needs_input_grad[3]:  # type: ignore[attr-defined]
             arg_t = torch.from_numpy(arg).long()  # [J, N, F]
             # A kept arg-max input: d(m_i f_i) / d m_i = f_i, the pooled value itself.
             on = grad.new_zeros(*grad.shape[:2], s + 1)
@@ -490,6 +497,12 @@ class VariableHeads(nn.Module):
     it can never leave the range and always gets a gradient. ``residual`` adds the current value
     to the predicted mean of continuous variables (``mean = s_j + out``).
     """
+
+    _is_cat: Tensor
+    _logit_mask: Tensor
+    _outputs: Tensor
+    target_loc: Tensor
+    target_scale: Tensor
 
     def __init__(
         self,

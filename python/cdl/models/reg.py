@@ -89,7 +89,7 @@ class Reg(Modular):
     """CDL's network with a learned Bernoulli edge mask and an L1 penalty; see the module doc."""
 
     name = "reg"
-    Config = RegConfig  # type: ignore[assignment]
+    Config = RegConfig
     config: RegConfig
     _diag: Tensor
 

@@ -175,7 +175,7 @@ def _osc_kernel(
         ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
 
 
-class TableTopScene(_RobosuiteManipulationEnv):  # type: ignore[misc]
+class TableTopScene(_RobosuiteManipulationEnv):
     """One robosuite simulation of the causal table-top scene (not a gymnasium env; see
     :class:`cdl.envs.manipulation.ManipulationEnv`).
 
