@@ -73,8 +73,8 @@ def adam_step(
     """
     if not rust_adam_supports(optimizer):
         if grads is not None:
-            for p, g in grads.items():
-                p.grad = torch.from_numpy(np.ascontiguousarray(g, dtype=np.float32))
+            for p, given in grads.items():
+                p.grad = torch.from_numpy(np.ascontiguousarray(given, dtype=np.float32))
         optimizer.step()
         return
     from cdl import _core
@@ -86,10 +86,9 @@ def adam_step(
                 if p.grad is not None:
                     chosen.append((p, p.grad.detach().contiguous().numpy()))
                 continue
-            given = grads.get(p)
-            if given is None:
+            g = grads.get(p)
+            if g is None:
                 continue
-            g = given
             if not isinstance(g, np.ndarray) or g.dtype != np.float32:
                 raise ValueError(f"grads must be float32 numpy arrays, got {type(g)}")
             if g.shape != p.shape:
