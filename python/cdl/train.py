@@ -723,8 +723,6 @@ def _updates_per_second(
             model.loss_backward(obs, actions, step)
             opt.step()
         elif mode == "pass_only":
-            from cdl.models.cdl import CDL
-
             assert isinstance(model, CDL)
             model._fused_gradients(obs, actions, step)
         else:
