@@ -511,7 +511,7 @@ class AbstractDynamics(torch.nn.Module):
         self.spec = VariableSpec([model.spec.state[i] for i in self.kept], model.spec.action)
         graph_now = model.causal_graph()
         assert graph_now is not None
-        cols = [*self.kept.tolist(), d]
+        cols = np.append(self.kept, d)
         self.graph = graph_now[np.ix_(self.kept, cols)]
         self.register_buffer("_kept", torch.as_tensor(self.kept), persistent=False)
 
