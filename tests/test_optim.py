@@ -283,3 +283,30 @@ def test_cdl_update_falls_back_when_the_parameters_span_groups() -> None:
         results.append([p.detach().clone() for p in model.parameters()])
     for a, b in zip(*results, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_weight_average_is_the_mean_of_the_snapshots() -> None:
+    from cdl.optim import WeightAverage
+
+    gen = torch.Generator().manual_seed(0)
+    shapes = [(3, 4), (5,)]
+    snapshots = [[torch.randn(s, generator=gen) for s in shapes] for _ in range(7)]
+    average = WeightAverage(snapshots[0])
+    with pytest.raises(ValueError, match="no snapshot"):
+        average.average()
+    for snap in snapshots[:4]:
+        average.add(snap)
+    # A copy restored from the state continues as the original would.
+    copy = WeightAverage(snapshots[0])
+    copy.state = average.state
+    for snap in snapshots[4:]:
+        average.add(snap)
+        copy.add(snap)
+    assert average.count == copy.count == 7
+    for k, (got, again) in enumerate(zip(average.average(), copy.average(), strict=True)):
+        expect = torch.stack([s[k].double() for s in snapshots]).mean(0).float()
+        torch.testing.assert_close(got, expect, rtol=0, atol=1e-7)
+        torch.testing.assert_close(got, again, rtol=0, atol=0)
+        assert got.dtype == torch.float32 and got.shape == shapes[k]
+    with pytest.raises(ValueError, match="expected 2 parameters"):
+        average.add(snapshots[0][:1])

@@ -276,3 +276,81 @@ def test_cli_autograd_flag(tmp_path: Path) -> None:
     ]  # fmt: skip
     assert cli_main(argv) == 0
     assert json.loads((out / "train_config.json").read_text())["fused_update"] is False
+
+
+def test_weight_averaging_returns_the_mean_weights_and_resumes_exactly(tmp_path: Path) -> None:
+    """``average_weights_from=0.5``: the returned model holds the mean of the weights after
+    updates 21 - 40, its CMI is the estimate over every held-out transition, checkpoints keep
+    the raw weights, and an interrupted run resumes to the same result."""
+    snapshots: list[list[torch.Tensor]] = []
+
+    def record(step: int, model: DynamicsModel, info: dict[str, float]) -> None:
+        if step > 20:
+            snapshots.append([p.detach().clone() for p in model.parameters()])
+
+    result = train(small_config(tmp_path / "a", 40, average_weights_from=0.5), callback=record)
+    final = result.model
+    assert isinstance(final, CDL) and len(snapshots) == 20
+    for k, p in enumerate(final.parameters()):
+        mean = torch.stack([s[k].double() for s in snapshots]).mean(0).float()
+        torch.testing.assert_close(p.detach(), mean, rtol=0, atol=1e-6)
+    # The last weights are not the average (the run moved), and the checkpoint keeps them.
+    raw = DynamicsModel.load(tmp_path / "a" / "checkpoints" / "step-000000040" / "model")
+    last = list(raw.parameters())
+    for p, s in zip(last, snapshots[-1], strict=True):
+        torch.testing.assert_close(p.detach(), s, rtol=0, atol=0)
+    assert any(not torch.equal(p, q) for p, q in zip(last, final.parameters(), strict=True))
+    # The CMI is the averaged model's, over all held-out transitions.
+    data = TransitionDataset.load(tmp_path / "a" / "data")
+    _, heldout = data.split(0.1, seed=0)
+    check = DynamicsModel.load(tmp_path / "a" / "checkpoints" / "step-000000040" / "final_model")
+    assert isinstance(check, CDL)
+    expect = check.estimate_cmi(
+        torch.from_numpy(heldout.obs),
+        torch.from_numpy(heldout.action),
+        torch.from_numpy(heldout.next_obs),
+        batch_size=7,
+    )
+    np.testing.assert_allclose(final.cmi(), expect, rtol=1e-5, atol=1e-7)
+    summary = json.loads((tmp_path / "a" / "result.json").read_text())
+    assert summary["weight_average"]["updates_averaged"] == 20
+    assert summary["weight_average"]["after_update"] == 20
+    assert summary["scores"] == final.graph_scores().tolist()
+    np.testing.assert_array_equal(load_run(tmp_path / "a").cmi(), final.cmi())
+
+    def stop(step: int, model: DynamicsModel, info: dict[str, float]) -> None:
+        if step == 33:
+            raise Interrupt
+
+    config = small_config(tmp_path / "b", 40, average_weights_from=0.5, checkpoint_every=10)
+    with pytest.raises(Interrupt):
+        train(config, callback=stop)
+    resumed = train(config, resume=True).model
+    for (name, a), (_, b) in zip(
+        final.state_dict().items(), resumed.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    with pytest.raises(ValueError, match="average_weights_from"):
+        small_config(tmp_path / "c", 5, average_weights_from=1.0).validate()
+
+
+def test_cli_average_weights_flag_and_estimate_cmi_checks(tmp_path: Path) -> None:
+    from cdl.cli import build_parser
+    from cdl.train import config_from_args
+
+    argv = ["train", "--fast", "--average-weights-from", "0.5", "--out", str(tmp_path)]
+    config, resume = config_from_args(build_parser().parse_args(argv))
+    assert config.average_weights_from == 0.5 and not resume
+    assert config.lr_schedule == "cosine"  # --fast still applies
+    config, _ = config_from_args(build_parser().parse_args(["train", "--out", str(tmp_path)]))
+    assert config.average_weights_from is None
+    env = make_env("chemical", num_envs=2, seed=0, num_objects=2)
+    model = CDL(env.variables, CDL.Config.for_env("chemical"))
+    obs = torch.zeros(4, len(env.variables))
+    action = torch.zeros(4, dtype=torch.int64)
+    with pytest.raises(ValueError, match="batch_size"):
+        model.estimate_cmi(obs, action, obs, batch_size=0)
+    with pytest.raises(ValueError, match="at least one transition"):
+        model.estimate_cmi(obs[:0], action[:0], obs[:0])
+    with pytest.raises(ValueError, match="obs must have shape"):
+        model.estimate_cmi(obs[:, :2], action, obs[:, :2])

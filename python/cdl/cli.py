@@ -227,6 +227,14 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ema-discount", type=float, help="CMI moving-average discount (0.999)")
     p.add_argument("--eval-every", type=int, help="CMI evaluation period (default 10 updates)")
     p.add_argument("--eval-batch", type=int, help="held-out CMI batch size (default 32)")
+    p.add_argument(
+        "--average-weights-from",
+        type=float,
+        metavar="FRACTION",
+        help="Polyak averaging: average the weights over the updates after this fraction of "
+        "--steps and report that model, its CMI estimated on all held-out transitions "
+        "(default: off, the paper's last weights and CMI moving average)",
+    )
     p.add_argument("--checkpoint-minutes", type=float, help="default 5")
     p.add_argument("--threads", type=int, default=1, help="torch threads (Rust kernels: all)")
     p.add_argument(

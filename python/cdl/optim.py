@@ -10,18 +10,27 @@ that is not a contiguous float32 CPU tensor), it calls ``optimizer.step()``.
 
 On the paper's chemical network (482K parameters, 2 cores) it takes about half the time of
 torch's fused CPU Adam on one thread (see ``BENCHMARKS.md``).
+
+:class:`WeightAverage` keeps the uniform (Polyak-Ruppert) average of parameters over the
+updates of a run's tail (``TrainConfig.average_weights_from``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-__all__ = ["FusedAdamStep", "adam_step", "fused_adam_step", "rust_adam_supports"]
+__all__ = [
+    "FusedAdamStep",
+    "WeightAverage",
+    "adam_step",
+    "fused_adam_step",
+    "rust_adam_supports",
+]
 
 
 def _group_ok(group: Mapping[str, object]) -> bool:
@@ -181,3 +190,47 @@ def fused_adam_step(
         eps=float(group["eps"]),
         counters=counters,
     )
+
+
+class WeightAverage:
+    """The uniform running average of a list of parameters (Polyak-Ruppert averaging).
+
+    Sums are kept in float64, so the average of many float32 snapshots is exact to float32
+    rounding whatever their number. :attr:`state` (sums and count) goes into checkpoints and
+    is restored by assigning it, so that a resumed run averages exactly what an
+    uninterrupted one would.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor]) -> None:
+        self._sums = [torch.zeros(p.shape, dtype=torch.float64) for p in params]
+        self.count = 0
+        """Number of snapshots added."""
+
+    @torch.no_grad()
+    def add(self, params: Sequence[torch.Tensor]) -> None:
+        """Add one snapshot of ``params`` (same shapes and order as at construction)."""
+        if len(params) != len(self._sums):
+            raise ValueError(f"expected {len(self._sums)} parameters, got {len(params)}")
+        for total, p in zip(self._sums, params, strict=True):
+            total.add_(p.detach())
+        self.count += 1
+
+    def average(self) -> list[torch.Tensor]:
+        """The mean of the snapshots, in the parameters' shapes, as float32."""
+        if self.count == 0:
+            raise ValueError("no snapshot has been added to the average")
+        return [(total / self.count).to(torch.float32) for total in self._sums]
+
+    @property
+    def state(self) -> dict[str, object]:
+        return {"sums": [t.clone() for t in self._sums], "count": self.count}
+
+    @state.setter
+    def state(self, value: Mapping[str, object]) -> None:
+        sums = value["sums"]
+        assert isinstance(sums, list) and len(sums) == len(self._sums)
+        for total, saved in zip(self._sums, sums, strict=True):
+            total.copy_(saved)
+        count = value["count"]
+        assert isinstance(count, int)
+        self.count = count

@@ -10,8 +10,11 @@ reads top to bottom:
 4. per update: sample ``H``-step segments, take an Adam step on ``model.loss``; every
    ``eval_every`` updates call ``model.on_eval`` on a held-out batch (CDL: the CMI estimate and
    its moving average); log to TensorBoard and the progress bar (steps/s, losses, graph F1);
-   checkpoint every ``checkpoint_minutes``;
-5. at the end write the final checkpoint, ``result.json`` and ``graph.png``.
+   checkpoint every ``checkpoint_minutes``; with ``average_weights_from``, add the weights to
+   their running average (Polyak averaging) over the last part of the run;
+5. at the end (with averaging: on a copy with the averaged weights, for CDL its CMI
+   estimated on all held-out transitions) write the final checkpoint, ``result.json`` and
+   ``graph.png``.
 
 Run directory ``DIR`` (``config.out``)::
 
@@ -20,7 +23,9 @@ Run directory ``DIR`` (``config.out``)::
     DIR/data/                  the transition dataset (cdl.data format; collected into
                                data.partial/ and renamed when complete)
     DIR/checkpoints/step-N/    model.safetensors + model.json, state.pt (optimizer, RNG states,
-                               sampler states, step, wall time)
+                               sampler states, step, wall time, the weights' running average);
+                               a finished run that averaged its weights also has
+                               final_model.safetensors + .json, the returned model
     DIR/checkpoint             name of the newest complete checkpoint (written last, atomically)
     DIR/tb/                    TensorBoard logs
     DIR/result.json, graph.png
@@ -60,6 +65,7 @@ from cdl.data import (
 from cdl.models import METHODS, DynamicsModel
 from cdl.models.base import check_config_fields
 from cdl.models.cdl import CDL
+from cdl.optim import WeightAverage
 
 __all__ = ["TrainConfig", "TrainResult", "load_run", "train", "train_dynamics"]
 
@@ -119,6 +125,13 @@ class TrainConfig:
     """Stop after this much training wall time (the run then is not reproducible to the step)."""
     eval_every: int = 10
     """Call ``model.on_eval`` (CDL: CMI) every this many updates."""
+    average_weights_from: float | None = None
+    """Polyak averaging: keep the uniform average of the weights over the updates after
+    ``round(average_weights_from * steps)`` and return the model with the averaged weights;
+    for CDL its CMI is then estimated on every held-out transition
+    (:meth:`cdl.models.CDL.estimate_cmi`), since the moving average was taken along the raw
+    weights. ``None`` (the default, the paper's) keeps the last weights and the moving
+    average. Checkpoints hold the raw weights and the running sums, so runs resume exactly."""
     eval_batch: int = 32
     log_every: int = 100
     checkpoint_minutes: float = 5.0
@@ -163,6 +176,10 @@ class TrainConfig:
             raise ValueError(f"max_minutes must be > 0, got {self.max_minutes}")
         if self.checkpoint_minutes <= 0:
             raise ValueError(f"checkpoint_minutes must be > 0, got {self.checkpoint_minutes}")
+        if self.average_weights_from is not None and not 0 <= self.average_weights_from < 1:
+            raise ValueError(
+                f"average_weights_from must be in [0, 1) or None, got {self.average_weights_from}"
+            )
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         self.model_config()  # unknown or invalid model fields
@@ -288,14 +305,20 @@ def _save_checkpoint(
     samplers: dict[str, SegmentSampler],
     step: int,
     wall_time: float,
+    averager: WeightAverage | None = None,
+    final_model: DynamicsModel | None = None,
 ) -> None:
-    """Write ``checkpoints/step-N`` completely, then point ``checkpoint`` at it."""
+    """Write ``checkpoints/step-N`` completely, then point ``checkpoint`` at it. The model
+    there holds the raw weights (what a resumed run continues from); ``final_model``, where
+    training ended with averaged weights, goes beside it as ``final_model``."""
     name = f"step-{step:09d}"
     root = run_dir / "checkpoints"
     tmp = root / (name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     model.save(tmp / "model")
+    if final_model is not None:
+        final_model.save(tmp / "final_model")
     state = {
         "step": step,
         "wall_time": wall_time,
@@ -303,6 +326,8 @@ def _save_checkpoint(
         "torch_rng": torch.get_rng_state(),
         "samplers": {k: s.state for k, s in samplers.items()},
     }
+    if averager is not None:
+        state["weight_average"] = averager.state
     torch.save(state, tmp / "state.pt")
     final = root / name
     shutil.rmtree(final, ignore_errors=True)
@@ -317,10 +342,15 @@ def _save_checkpoint(
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> DynamicsModel:
-    """The model of a run directory's newest checkpoint."""
+    """The model of a run directory's newest checkpoint: the returned model of a finished run
+    (with averaged weights where the run averaged them), else the weights of the last
+    checkpoint."""
     path = _checkpoint_dir(Path(run_dir))
     if path is None:
         raise ValueError(f"{run_dir} has no checkpoint (no 'checkpoint' file)")
+    final = path / "final_model"
+    if final.with_suffix(".json").exists():
+        return DynamicsModel.load(final)
     return DynamicsModel.load(path / "model")
 
 
@@ -420,6 +450,9 @@ def train(
     if isinstance(model, CDL):
         model.use_fused_step = config.fused_update
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
+    weights = list(model.parameters())
+    averager = WeightAverage(weights) if config.average_weights_from is not None else None
+    average_after = round((config.average_weights_from or 0.0) * config.steps)
     start, wall_time = 0, 0.0
     if resume:
         assert run_dir is not None
@@ -436,6 +469,8 @@ def train(
         for key, sampler in samplers.items():
             sampler.state = state["samplers"][key]
         start, wall_time = int(state["step"]), float(state["wall_time"])
+        if averager is not None and "weight_average" in state:
+            averager.state = state["weight_average"]
     else:
         model.fit_normalization(train_data.obs, train_data.next_obs)
         if run_dir is not None:
@@ -466,6 +501,8 @@ def train(
         obs, actions = samplers["train"].sample(config.batch_size)
         loss, info = model.update(obs, actions, step, optimizer)
         step += 1
+        if averager is not None and step > average_after:
+            averager.add(weights)
 
         if step % config.eval_every == 0:
             info.update(
@@ -487,7 +524,7 @@ def train(
             time.perf_counter() - last_checkpoint > 60 * config.checkpoint_minutes
             or (config.checkpoint_every and step % config.checkpoint_every == 0)
         ):
-            _save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time)
+            _save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time, averager)
             last_checkpoint = time.perf_counter()
         if callback is not None:
             callback(step, model, info)
@@ -497,12 +534,30 @@ def train(
     model.eval()
 
     # 5. Final checkpoint and results.
-    summary = _summary(config, model, truth, step, wall_time, env)
+    final = model
+    if averager is not None and averager.count > 0:
+        final = _averaged_model(model, averager, heldout)
+    summary = _summary(config, final, truth, step, wall_time, env)
+    if final is not model:
+        summary["weight_average"] = {
+            "after_update": average_after,
+            "updates_averaged": averager.count if averager is not None else 0,
+            "last_weights_metrics": _graph_metrics(model, truth),
+        }
     if run_dir is not None:
-        _save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time)
+        _save_checkpoint(
+            run_dir,
+            model,
+            optimizer,
+            samplers,
+            step,
+            wall_time,
+            averager,
+            final if final is not model else None,
+        )
         _atomic_json(run_dir / "result.json", summary)
-        scores = model.graph_scores()
-        if scores is not None and model.threshold is not None:
+        scores = final.graph_scores()
+        if scores is not None and final.threshold is not None:
             from matplotlib import pyplot as plt
 
             from cdl.plots import graph_heatmap
@@ -510,15 +565,36 @@ def train(
             fig = graph_heatmap(
                 scores,
                 truth,
-                threshold=model.threshold,
-                names=list(model.spec.names),
+                threshold=final.threshold,
+                names=list(final.spec.names),
                 title=f"{config.method} on {_env_label(config)} (seed {config.seed})",
                 path=run_dir / "graph.png",
             )
             plt.close(fig)
     if writer is not None:
         writer.close()
-    return TrainResult(model, summary)
+    return TrainResult(final, summary)
+
+
+def _averaged_model(
+    model: DynamicsModel, averager: WeightAverage, heldout: TransitionDataset
+) -> DynamicsModel:
+    """A copy of ``model`` with the averaged weights; a CDL copy gets its CMI estimated on all
+    of ``heldout``."""
+    final = type(model)(model.spec, model.config)
+    final.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        for p, mean in zip(final.parameters(), averager.average(), strict=True):
+            p.copy_(mean)
+    if isinstance(model, CDL) and isinstance(final, CDL):
+        final.use_fused_step = model.use_fused_step
+        final.estimate_cmi(
+            torch.from_numpy(heldout.obs),
+            torch.from_numpy(heldout.action),
+            torch.from_numpy(heldout.next_obs),
+        )
+    final.eval()
+    return final
 
 
 def _env_label(config: TrainConfig) -> str:
@@ -617,6 +693,7 @@ def config_from_args(args: Any) -> tuple[TrainConfig, bool]:
         "lr_schedule",
         "eval_every",
         "eval_batch",
+        "average_weights_from",
         "checkpoint_minutes",
         "max_minutes",
     ):

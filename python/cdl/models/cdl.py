@@ -482,6 +482,30 @@ class CDL(DynamicsModel):
         self.num_evals += 1
         return {"cmi_mean": float(cmi.mean())}
 
+    @torch.no_grad()
+    def estimate_cmi(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, batch_size: int = 4096
+    ) -> npt.NDArray[np.float64]:
+        """Set the CMI scores to the mean of :meth:`cmi_batch` over all the given transitions
+        (e.g. every held-out one) instead of the moving average, and return them
+        ``(d, d + 1)``. Training calls it after averaging the weights
+        (``TrainConfig.average_weights_from``): the moving average was taken along the raw
+        weights and does not describe the averaged ones."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.check_batch(obs, action, next_obs)
+        n = obs.shape[0]
+        if n == 0:
+            raise ValueError("estimate_cmi needs at least one transition, got 0")
+        total = torch.zeros(self.cmi_ema.shape, dtype=torch.float64)
+        for start in range(0, n, batch_size):
+            stop = min(n, start + batch_size)
+            cmi = self.cmi_batch(obs[start:stop], action[start:stop], next_obs[start:stop])
+            total += cmi.to(torch.float64) * (stop - start)
+        self.cmi_ema.copy_(total / n)
+        self.cmi_last.copy_(self.cmi_ema)
+        return self.cmi()
+
     # ------------------------------------------------------------------ abstraction
     def abstract_model(self) -> AbstractDynamics:
         """The causal model restricted to the abstraction ``phi(s) = (s^C, s^R)``."""
