@@ -131,7 +131,9 @@ class TrainConfig:
     for CDL its CMI is then estimated on every held-out transition
     (:meth:`cdl.models.CDL.estimate_cmi`), since the moving average was taken along the raw
     weights. ``None`` (the default, the paper's) keeps the last weights and the moving
-    average. Checkpoints hold the raw weights and the running sums, so runs resume exactly."""
+    average. Checkpoints hold the raw weights and the running sums, so runs resume exactly
+    (a run resumed with another ``steps`` keeps the sums taken so far). A run stopped by
+    ``max_minutes`` before the window starts returns its last weights."""
     eval_batch: int = 32
     log_every: int = 100
     checkpoint_minutes: float = 5.0
