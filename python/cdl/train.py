@@ -540,10 +540,10 @@ def train(
     if averager is not None and averager.count > 0:
         final = _averaged_model(model, averager, heldout)
     summary = _summary(config, final, truth, step, wall_time, env)
-    if final is not model:
+    if averager is not None and final is not model:
         summary["weight_average"] = {
             "after_update": average_after,
-            "updates_averaged": averager.count if averager is not None else 0,
+            "updates_averaged": averager.count,
             "last_weights_metrics": _graph_metrics(model, truth),
         }
     if run_dir is not None:
