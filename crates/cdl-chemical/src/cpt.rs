@@ -135,14 +135,8 @@ impl Cpt {
             w1t,
             b1p,
             w2p,
-            #[cfg(target_arch = "x86_64")]
-            avx: std::arch::is_x86_feature_detected!("avx"),
-            #[cfg(not(target_arch = "x86_64"))]
-            avx: false,
-            #[cfg(target_arch = "x86_64")]
-            avx2: std::arch::is_x86_feature_detected!("avx2"),
-            #[cfg(not(target_arch = "x86_64"))]
-            avx2: false,
+            avx: cdl_parallel::cpu::features().avx,
+            avx2: cdl_parallel::cpu::features().avx2,
         })
     }
 
@@ -685,7 +679,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn vector_exp_matches_scalar_bitwise() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
+        if !cdl_parallel::cpu::features().avx2 {
             return;
         }
         let mut rng = Pcg64::new(3, 1);

@@ -2,16 +2,15 @@
 //!
 //! State is stored as struct-of-arrays in fixed chunks of [`CHUNK`] envs (colors `u8`, goals
 //! `u8`, positions `f32`, step counters, autoreset flags, one RNG per env, and per-chunk scratch),
-//! so a step allocates nothing. Chunks run in parallel with rayon; a batch of one chunk runs on
-//! the calling thread. Env `i` owns its own `Pcg64Mcg` stream, so results never depend on the
+//! so a step allocates nothing but the list of its chunks. Chunks run in parallel on a
+//! fork-safe [`cdl_parallel::Pool`]; a batch of one chunk runs on the calling thread. Env `i` owns its own `Pcg64Mcg` stream, so results never depend on the
 //! thread count or on how the batch is split.
 
 use rand::{Rng, RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64Mcg;
-use rayon::prelude::*;
 
-use cdl_parallel::{forked, install_fork_guard};
+use cdl_parallel::Pool;
 
 use crate::ChemicalError;
 use crate::cpt::Cpt;
@@ -311,9 +310,10 @@ pub struct ChemicalEnv {
     cfg: Config,
     num_envs: usize,
     chunks: Vec<Chunk>,
-    pool: Option<rayon::ThreadPool>,
-    /// The process that built `pool` (a private pool has no threads in a forked child either).
-    pid: u32,
+    /// Runs the chunks: in parallel where it has threads in this process (rayon's threads are
+    /// not copied by `fork()`: in a forked child, e.g. a `multiprocessing` worker, the envs
+    /// step on the calling thread, with the same results, instead of waiting forever).
+    pool: Pool,
 }
 
 impl ChemicalEnv {
@@ -327,28 +327,19 @@ impl ChemicalEnv {
         num_threads: Option<usize>,
     ) -> Result<Self, ChemicalError> {
         cfg.validate()?;
-        install_fork_guard();
         if num_envs == 0 {
             return Err(ChemicalError::Argument(
                 "num_envs must be >= 1, got 0".into(),
             ));
         }
-        let pool = match num_threads {
-            None => None,
-            Some(0) => {
-                return Err(ChemicalError::Argument(
-                    "num_threads must be >= 1 (or None for the global pool), got 0".into(),
-                ));
-            }
-            Some(t) => Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(t)
-                    .build()
-                    .map_err(|e| {
-                        ChemicalError::Argument(format!("cannot start {t} threads: {e}"))
-                    })?,
-            ),
-        };
+        if num_threads == Some(0) {
+            return Err(ChemicalError::Argument(
+                "num_threads must be >= 1 (or None for the global pool), got 0".into(),
+            ));
+        }
+        let pool = Pool::new(num_threads).map_err(|e| {
+            ChemicalError::Argument(format!("cannot start {num_threads:?} threads: {e}"))
+        })?;
         let (n, lanes, c) = (model.n(), model.cpt.scratch_len(), model.c());
         let chunks = (0..num_envs)
             .step_by(CHUNK)
@@ -377,7 +368,6 @@ impl ChemicalEnv {
             num_envs,
             chunks,
             pool,
-            pid: std::process::id(),
         };
         env.reset(None, None)?;
         Ok(env)
@@ -429,25 +419,6 @@ impl ChemicalEnv {
         Ok(())
     }
 
-    /// Whether the chunks can run on a thread pool: more than one chunk, and a pool that has
-    /// threads in this process (rayon's threads are not copied by `fork()`: in a forked child,
-    /// e.g. a `multiprocessing` worker, the envs step on the calling thread, with the same
-    /// results, instead of waiting forever).
-    fn parallel(&self) -> bool {
-        self.chunks.len() > 1
-            && match self.pool {
-                Some(_) => std::process::id() == self.pid,
-                None => !forked(),
-            }
-    }
-
-    fn run<F: FnOnce() + Send>(pool: Option<&rayon::ThreadPool>, f: F) {
-        match pool {
-            Some(p) => p.install(f),
-            None => f(),
-        }
-    }
-
     /// Resets the envs selected by `mask` (all if None), reseeding env `i` with `seeds[i]` first
     /// if given (only the reset envs).
     pub fn reset(
@@ -475,14 +446,8 @@ impl ChemicalEnv {
                 chunk.reset_env(e, model, cfg);
             }
         };
-        if !self.parallel() {
-            self.chunks.iter_mut().enumerate().for_each(work);
-        } else {
-            let chunks = &mut self.chunks;
-            Self::run(self.pool.as_ref(), || {
-                chunks.par_iter_mut().enumerate().for_each(work)
-            });
-        }
+        let chunks: Vec<(usize, &mut Chunk)> = self.chunks.iter_mut().enumerate().collect();
+        self.pool.for_each(chunks, work);
         Ok(())
     }
 
@@ -524,33 +489,19 @@ impl ChemicalEnv {
             });
         }
         let (model, cfg) = (&self.model, &self.cfg);
-        if !self.parallel() {
-            for (((((chunk, a), o), r), te), tr) in self
-                .chunks
-                .iter_mut()
-                .zip(actions.chunks(CHUNK))
-                .zip(obs.chunks_mut(CHUNK * d))
-                .zip(reward.chunks_mut(CHUNK))
-                .zip(terminated.chunks_mut(CHUNK))
-                .zip(truncated.chunks_mut(CHUNK))
-            {
-                chunk.step(model, cfg, a, o, r, te, tr);
-            }
-            return Ok(());
-        }
-        let chunks = &mut self.chunks;
-        Self::run(self.pool.as_ref(), || {
-            chunks
-                .par_iter_mut()
-                .zip(actions.par_chunks(CHUNK))
-                .zip(obs.par_chunks_mut(CHUNK * d))
-                .zip(reward.par_chunks_mut(CHUNK))
-                .zip(terminated.par_chunks_mut(CHUNK))
-                .zip(truncated.par_chunks_mut(CHUNK))
-                .for_each(|(((((chunk, a), o), r), te), tr)| {
-                    chunk.step(model, cfg, a, o, r, te, tr)
-                });
-        });
+        let chunks: Vec<_> = self
+            .chunks
+            .iter_mut()
+            .zip(actions.chunks(CHUNK))
+            .zip(obs.chunks_mut(CHUNK * d))
+            .zip(reward.chunks_mut(CHUNK))
+            .zip(terminated.chunks_mut(CHUNK))
+            .zip(truncated.chunks_mut(CHUNK))
+            .collect();
+        self.pool
+            .for_each(chunks, |(((((chunk, a), o), r), te), tr)| {
+                chunk.step(model, cfg, a, o, r, te, tr)
+            });
         Ok(())
     }
 

@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use cdl_nn::{Dense, FactoredNet, PerInputLinear, Segments, Variable};
+use cdl_nn::{Dense, FactoredNet, Isa, PerInputLinear, Segments, Variable};
 
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 unsafe extern "C" {
@@ -91,6 +91,7 @@ fn main() {
         variables: &variables,
         log_std_min: (0.001f32).ln(),
         log_std_span: 10f32.ln(),
+        isa: Isa::detect(),
     };
     let states: Vec<f32> = (0..b * (h + 1) * d)
         .map(|p| match variables[p % d] {

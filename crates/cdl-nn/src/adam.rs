@@ -15,6 +15,7 @@
 use cdl_parallel::Team;
 
 use crate::NnError;
+use crate::isa::{Isa, Simd, Stage};
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,15 +98,24 @@ impl Adam {
                     .map(|(((p, g), m), v)| (p, g, m, v)),
             );
         }
+        let isa = Isa::detect();
         // The team the fused update uses: its workers are already awake after an update.
-        Team::current().for_each_mut(&mut tasks, |(p, g, m, v)| coefficients.apply(p, g, m, v));
+        Team::current().for_each_mut(&mut tasks, |(p, g, m, v)| {
+            isa.run(Chunk {
+                c: &coefficients,
+                p,
+                g,
+                m,
+                v,
+            })
+        });
         Ok(())
     }
 }
 
 /// The step's scalars, in `f32`.
 #[derive(Debug, Clone, Copy)]
-struct Coefficients {
+pub(crate) struct Coefficients {
     one_minus_beta1: f32,
     beta2: f32,
     one_minus_beta2: f32,
@@ -115,31 +125,33 @@ struct Coefficients {
 }
 
 impl Coefficients {
-    /// The update of one chunk, compiled for AVX-512F where the CPU has it: every element is
-    /// the same sequence of correctly rounded operations (no fused multiply-add), so the
-    /// vector width does not change a bit of the result.
-    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F, checked just above.
-            return unsafe { self.apply_avx512(p, g, m, v) };
-        }
-        self.apply_portable(p, g, m, v)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn apply_avx512(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-        self.apply_portable(p, g, m, v)
-    }
-
+    /// The update of one chunk, element by element (the module docs' equations).
     #[inline(always)]
-    fn apply_portable(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    pub(crate) fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
             *m += self.one_minus_beta1 * (g - *m);
             *v = self.beta2 * *v + self.one_minus_beta2 * g * g;
             let denom = v.sqrt() * self.inv_correction2_sqrt + self.eps;
             *p -= self.step_size * *m / denom;
+        }
+    }
+}
+
+/// One chunk of a step: [`Simd::adam`] where the set has it, else [`Coefficients::apply`].
+struct Chunk<'a> {
+    c: &'a Coefficients,
+    p: &'a mut [f32],
+    g: &'a [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+}
+
+impl Stage for Chunk<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<I: Simd>(self, isa: I) {
+        if !isa.adam(self.c, self.p, self.g, self.m, self.v) {
+            self.c.apply(self.p, self.g, self.m, self.v)
         }
     }
 }
@@ -221,9 +233,15 @@ mod tests {
         let (g, p0, m0) = (wave(1e-2, 0.0), wave(1.0, 1.0), wave(1e-3, 2.0));
         let v0: Vec<f32> = wave(1e-4, 3.0).iter().map(|x| x.abs()).collect();
         let (mut p1, mut m1, mut v1) = (p0.clone(), m0.clone(), v0.clone());
-        c.apply(&mut p1, &g, &mut m1, &mut v1);
+        Isa::detect().run(Chunk {
+            c: &c,
+            p: &mut p1,
+            g: &g,
+            m: &mut m1,
+            v: &mut v1,
+        });
         let (mut p2, mut m2, mut v2) = (p0.clone(), m0, v0);
-        c.apply_portable(&mut p2, &g, &mut m2, &mut v2);
+        c.apply(&mut p2, &g, &mut m2, &mut v2);
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_ne!(bits(&p1), bits(&p0));
         assert_eq!(bits(&p1), bits(&p2));

@@ -3,24 +3,25 @@
 //!
 //! The products here are at most a few hundred rows by 64 - 128 columns, so every operand sits
 //! in L1 and packing them into panels (what `matrixmultiply` does on every call, about a third
-//! of its time at these shapes) is pure overhead. Where the CPU has AVX-512F, [`gemm`] runs a
-//! register-tiled kernel straight off the operands: a tile of `MR` rows by up to four vectors
-//! of 16 columns is accumulated over `k` (one broadcast of `A` and one fused multiply-add per
-//! vector), and only then added into `C`. Elsewhere it calls `matrixmultiply`. Each element of
+//! of its time at these shapes) is pure overhead. With AVX-512, [`gemm`] runs a register-tiled
+//! kernel straight off the operands ([`Simd::product`]); elsewhere it calls `matrixmultiply`. Each element of
 //! `C` is one sum over `k` in index order, so the result does not depend on how rows are tiled
 //! (and so not on the number of threads).
 
-/// Whether [`gemm`] runs the tiled AVX-512 kernel on this CPU.
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-fn tiled_kernel() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+use crate::isa::Simd;
+
+/// The operands of one `m`-row product: the raw parts of the slices [`gemm`] checked;
+/// `accumulate` is `beta == 1`.
+#[derive(Clone, Copy)]
+pub(crate) struct Operands {
+    pub(crate) k: usize,
+    pub(crate) n: usize,
+    pub(crate) a: *const f32,
+    pub(crate) a_strides: (usize, usize),
+    pub(crate) b: *const f32,
+    pub(crate) ldb: usize,
+    pub(crate) accumulate: bool,
+    pub(crate) c: *mut f32,
 }
 
 /// `C[m, n] = beta * C + A[m, k] B[k, n]`, with `A(r, q) = a[r * a_strides.0 + q *
@@ -30,7 +31,8 @@ fn tiled_kernel() -> bool {
 /// # Panics
 /// If a slice is too short for its shape.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn gemm(
+pub(crate) fn gemm<I: Simd>(
+    isa: I,
     m: usize,
     k: usize,
     n: usize,
@@ -44,7 +46,20 @@ pub(crate) fn gemm(
     assert!(c.len() >= m * n);
     assert!(beta == 0.0 || beta == 1.0, "beta must be 0 or 1");
     // SAFETY: `c` holds the `m x n` elements the product reads (with beta 1) and writes.
-    unsafe { product(m, k, n, a, a_strides, b, ldb, beta == 1.0, c.as_mut_ptr()) }
+    unsafe {
+        product(
+            isa,
+            m,
+            k,
+            n,
+            a,
+            a_strides,
+            b,
+            ldb,
+            beta == 1.0,
+            c.as_mut_ptr(),
+        )
+    }
 }
 
 /// `A[m, k] B[k, n]` (operands as in [`gemm`]) in a new row-major `[m, n]` buffer, written
@@ -52,7 +67,9 @@ pub(crate) fn gemm(
 ///
 /// # Panics
 /// If a slice is too short for its shape.
-pub(crate) fn gemm_new(
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_new<I: Simd>(
+    isa: I,
     m: usize,
     k: usize,
     n: usize,
@@ -70,7 +87,7 @@ pub(crate) fn gemm_new(
     // it: the tiled kernel stores its accumulators, `matrixmultiply` documents that C need not
     // be initialised when beta is 0), so all are initialised before `set_len`.
     unsafe {
-        product(m, k, n, a, a_strides, b, ldb, false, c.as_mut_ptr());
+        product(isa, m, k, n, a, a_strides, b, ldb, false, c.as_mut_ptr());
         c.set_len(m * n);
     }
     c
@@ -81,7 +98,8 @@ pub(crate) fn gemm_new(
 /// # Safety
 /// `c` must be valid for writes of `m * n` elements (and for reads if `accumulate`).
 #[allow(clippy::too_many_arguments)]
-unsafe fn product(
+unsafe fn product<I: Simd>(
+    isa: I,
     m: usize,
     k: usize,
     n: usize,
@@ -100,25 +118,19 @@ unsafe fn product(
     if k > 0 {
         assert!(a.len() >= end(m, k, a_strides) && b.len() >= end(k, n, (ldb, 1)));
     }
-    #[cfg(target_arch = "x86_64")]
-    if tiled_kernel() {
-        // SAFETY: the CPU has AVX-512F (checked just above); the assert keeps every element
-        // the kernel reads of A and B inside its slice, and the caller vouches for `c`.
-        unsafe {
-            avx512::gemm(
-                m,
-                avx512::Operands {
-                    k,
-                    n,
-                    a: a.as_ptr(),
-                    a_strides,
-                    b: b.as_ptr(),
-                    ldb,
-                    accumulate,
-                    c,
-                },
-            )
-        };
+    let ops = Operands {
+        k,
+        n,
+        a: a.as_ptr(),
+        a_strides,
+        b: b.as_ptr(),
+        ldb,
+        accumulate,
+        c,
+    };
+    // SAFETY: the assert keeps every element the kernel reads of A and B inside its slice, and
+    // the caller vouches for `c`.
+    if unsafe { isa.product(m, ops) } {
         return;
     }
     // SAFETY: as above; `c` is the caller's unique buffer, so nothing aliases it.
@@ -142,137 +154,10 @@ unsafe fn product(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::*;
-
-    const LANES: usize = 16;
-
-    /// The operands of one `m`-row product: the raw parts of the slices [`super::gemm`]
-    /// checked; `accumulate` is `beta == 1`.
-    #[derive(Clone, Copy)]
-    pub(super) struct Operands {
-        pub(super) k: usize,
-        pub(super) n: usize,
-        pub(super) a: *const f32,
-        pub(super) a_strides: (usize, usize),
-        pub(super) b: *const f32,
-        pub(super) ldb: usize,
-        pub(super) accumulate: bool,
-        pub(super) c: *mut f32,
-    }
-
-    /// See [`super::gemm`].
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F, and the pointers must cover `m` rows of the shapes as
-    /// [`super::gemm`] checks.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn gemm(m: usize, ops: Operands) {
-        let n = ops.n;
-        // SAFETY: this function's own target feature; the column blocks and row tiles below
-        // stay inside `m x n`.
-        unsafe {
-            for col in (0..n).step_by(4 * LANES) {
-                let width = (n - col).min(4 * LANES);
-                match width.div_ceil(LANES) {
-                    4 => rows::<6, 4>(ops, m, col, width),
-                    3 => rows::<8, 3>(ops, m, col, width),
-                    2 => rows::<12, 2>(ops, m, col, width),
-                    _ => rows::<16, 1>(ops, m, col, width),
-                }
-            }
-        }
-    }
-
-    /// Rows `0 .. m` of the column block `col .. col + width` (`NV` vectors): tiles of `MR`
-    /// rows, then of 4, 2 and 1 for the rest.
-    #[inline(always)]
-    unsafe fn rows<const MR: usize, const NV: usize>(
-        ops: Operands,
-        m: usize,
-        col: usize,
-        width: usize,
-    ) {
-        let tail = width - (NV - 1) * LANES;
-        let mask: __mmask16 = if tail == LANES {
-            0xffff
-        } else {
-            (1u16 << tail) - 1
-        };
-        let mut row = 0;
-        // SAFETY: every tile lies inside rows `0 .. m` and the block's columns.
-        unsafe {
-            while row + MR <= m {
-                tile::<MR, NV>(ops, row, col, mask);
-                row += MR;
-            }
-            while row + 4 <= m {
-                tile::<4, NV>(ops, row, col, mask);
-                row += 4;
-            }
-            while row + 2 <= m {
-                tile::<2, NV>(ops, row, col, mask);
-                row += 2;
-            }
-            if row < m {
-                tile::<1, NV>(ops, row, col, mask);
-            }
-        }
-    }
-
-    /// `C[row .. row + MR, col ..]` over `NV` vectors, the last one under `mask`.
-    #[inline(always)]
-    unsafe fn tile<const MR: usize, const NV: usize>(
-        ops: Operands,
-        row: usize,
-        col: usize,
-        mask: __mmask16,
-    ) {
-        // SAFETY: the caller keeps the tile inside `C` and `B`'s columns `col .. col + width`
-        // (the masked last vector reads and writes only the block's columns).
-        unsafe {
-            let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-            let (ars, acs) = ops.a_strides;
-            let a0 = ops.a.add(row * ars);
-            for q in 0..ops.k {
-                let brow = ops.b.add(q * ops.ldb + col);
-                let mut bv = [_mm512_setzero_ps(); NV];
-                for (v, bvv) in bv.iter_mut().enumerate() {
-                    *bvv = if v + 1 == NV {
-                        _mm512_maskz_loadu_ps(mask, brow.add(v * LANES))
-                    } else {
-                        _mm512_loadu_ps(brow.add(v * LANES))
-                    };
-                }
-                let aq = a0.add(q * acs);
-                for (r, acc_r) in acc.iter_mut().enumerate() {
-                    let av = _mm512_set1_ps(*aq.add(r * ars));
-                    for (acc_rv, &bvv) in acc_r.iter_mut().zip(&bv) {
-                        *acc_rv = _mm512_fmadd_ps(av, bvv, *acc_rv);
-                    }
-                }
-            }
-            for (r, acc_r) in acc.iter().enumerate() {
-                let crow = ops.c.add((row + r) * ops.n + col);
-                for (v, &value) in acc_r.iter().enumerate() {
-                    let p = crow.add(v * LANES);
-                    let lanes = if v + 1 == NV { mask } else { 0xffff };
-                    let value = if ops.accumulate {
-                        _mm512_add_ps(_mm512_maskz_loadu_ps(lanes, p), value)
-                    } else {
-                        value
-                    };
-                    _mm512_mask_storeu_ps(p, lanes, value);
-                }
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::{gemm, gemm_new};
+    use crate::isa::{Check, Isa, Scalar, Simd, Stage, check_every_set};
 
     /// `C = beta * C + A B` in f64, the plain way.
     #[allow(clippy::too_many_arguments)]
@@ -310,8 +195,20 @@ mod tests {
             .collect()
     }
 
+    struct PlainProduct;
+
+    impl Check for PlainProduct {
+        fn check<I: Simd>(&self, isa: I) {
+            matches_the_plain_product(isa)
+        }
+    }
+
     #[test]
     fn matches_the_plain_product_for_every_shape_and_layout() {
+        check_every_set(PlainProduct);
+    }
+
+    fn matches_the_plain_product<I: Simd>(isa: I) {
         let sizes = [1usize, 2, 3, 5, 7, 13, 16, 17, 32, 33, 64, 70, 128, 130];
         let mut case = 0u64;
         for &m in &[1usize, 2, 5, 6, 7, 12, 13, 64, 67] {
@@ -330,7 +227,7 @@ mod tests {
                             let b = values(k.max(1) * ldb, case + 1000);
                             let c0 = values(m * n, case + 2000);
                             let mut c = c0.clone();
-                            gemm(m, k, n, &a, a_strides, &b, ldb, beta, &mut c);
+                            gemm(isa, m, k, n, &a, a_strides, &b, ldb, beta, &mut c);
                             let want = reference(m, k, n, &a, a_strides, &b, ldb, beta, &c0);
                             for (p, (&got, &want)) in c.iter().zip(&want).enumerate() {
                                 assert!(
@@ -346,31 +243,64 @@ mod tests {
         }
     }
 
+    struct BetaZero;
+
+    impl Check for BetaZero {
+        fn check<I: Simd>(&self, isa: I) {
+            beta_zero_ignores_c(isa)
+        }
+    }
+
     #[test]
     fn beta_zero_ignores_what_c_held() {
+        check_every_set(BetaZero);
+    }
+
+    fn beta_zero_ignores_c<I: Simd>(isa: I) {
         let (m, k, n) = (7, 5, 21);
         let a = values(m * k, 1);
         let b = values(k * n, 2);
         let mut clean = vec![0.0f32; m * n];
         let mut dirty = vec![f32::NAN; m * n];
-        gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut clean);
-        gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut dirty);
+        gemm(isa, m, k, n, &a, (k, 1), &b, n, 0.0, &mut clean);
+        gemm(isa, m, k, n, &a, (k, 1), &b, n, 0.0, &mut dirty);
         assert_eq!(clean, dirty);
+    }
+
+    struct NewProduct;
+
+    impl Check for NewProduct {
+        fn check<I: Simd>(&self, isa: I) {
+            new_product_equals_product_into_zeros(isa)
+        }
     }
 
     #[test]
     fn a_new_product_equals_the_product_into_zeros() {
+        check_every_set(NewProduct);
+    }
+
+    fn new_product_equals_product_into_zeros<I: Simd>(isa: I) {
         // Shapes that take every tile height and a masked last vector, and k = 0.
         for (m, k, n) in [(13, 64, 64), (7, 5, 21), (3, 0, 5), (1, 9, 70)] {
             let a = values(m * k, 5);
             let b = values(k * n, 6);
             let mut into = vec![0.0f32; m * n];
-            gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut into);
+            gemm(isa, m, k, n, &a, (k, 1), &b, n, 0.0, &mut into);
             assert_eq!(
-                gemm_new(m, k, n, &a, (k, 1), &b, n),
+                gemm_new(isa, m, k, n, &a, (k, 1), &b, n),
                 into,
                 "{m} x {k} x {n}"
             );
+        }
+    }
+
+    struct RowByRow;
+
+    impl Stage for RowByRow {
+        type Output = ();
+        fn run<I: Simd>(self, isa: I) {
+            tiling_keeps_rows(isa)
         }
     }
 
@@ -378,17 +308,20 @@ mod tests {
     fn tiling_does_not_change_a_row() {
         // Row r of a product is the same bits whether it is computed alone or in a tile: a
         // property of the AVX-512 kernel (`matrixmultiply`, the fallback, promises nothing).
-        if !super::tiled_kernel() {
-            return;
+        if Isa::detect() == Isa::Avx512 {
+            Isa::Avx512.run(RowByRow);
         }
+    }
+
+    fn tiling_keeps_rows<I: Simd>(isa: I) {
         let (m, k, n) = (13, 64, 64);
         let a = values(m * k, 3);
         let b = values(k * n, 4);
         let mut all = vec![0.0f32; m * n];
-        gemm(m, k, n, &a, (k, 1), &b, n, 0.0, &mut all);
+        gemm(isa, m, k, n, &a, (k, 1), &b, n, 0.0, &mut all);
         for r in 0..m {
             let mut one = vec![0.0f32; n];
-            gemm(1, k, n, &a[r * k..], (k, 1), &b, n, 0.0, &mut one);
+            gemm(isa, 1, k, n, &a[r * k..], (k, 1), &b, n, 0.0, &mut one);
             assert_eq!(one, all[r * n..(r + 1) * n], "row {r}");
         }
     }
@@ -397,6 +330,17 @@ mod tests {
     #[should_panic(expected = "beta must be 0 or 1")]
     fn other_betas_are_refused() {
         let mut c = vec![0.0f32; 4];
-        gemm(2, 2, 2, &[1.0; 4], (2, 1), &[1.0; 4], 2, 0.5, &mut c);
+        gemm(
+            Scalar,
+            2,
+            2,
+            2,
+            &[1.0; 4],
+            (2, 1),
+            &[1.0; 4],
+            2,
+            0.5,
+            &mut c,
+        );
     }
 }

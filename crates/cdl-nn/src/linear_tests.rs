@@ -327,65 +327,77 @@ fn register_chunks_and_tails_match_the_reference() {
     assert_eq!(&arg[9..], &[0; 9]);
 }
 
+/// Pools output `jj` of `pool` on `isa`.
+fn run(
+    pool: &MaxPool<'_>,
+    isa: Isa,
+    jj: usize,
+    out_j: &mut [f32],
+    arg_j: &mut [i32],
+    second_j: Option<&mut [f32]>,
+) {
+    isa.run(PoolOutput {
+        pool,
+        jj,
+        out_j,
+        arg_j,
+        second_j,
+    })
+}
+
 #[test]
 fn simd_pooling_is_bitwise_the_portable_pooling() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
-            return;
+    // Every instruction set the CPU has against the scalar one: groups of 4 registers
+    // (AVX-512 from 64 features, then AVX2), single registers and a scalar tail; one-hot,
+    // real, several non-zero and all-zero inputs; a NaN weight; ties from a shared bias.
+    for f in [8, 32, 45, 64, 70, 136, 171] {
+        let widths = [4, 1, 1, 3, 6, 1];
+        let mut c = case(21 + f as u64, 9, 3, f, &widths);
+        let k = *c.slot_start.last().unwrap();
+        for (n, row) in c.x.chunks_mut(k).enumerate() {
+            row[6..9].copy_from_slice(&[0.5, -1.0, 2.0]); // slot 3: three non-zeros
+            if n % 3 == 0 {
+                row[9..15].fill(0.0); // slot 4: nothing
+            }
         }
-        // Groups of 4 registers (AVX-512 from 64 features where the CPU has it, then AVX2),
-        // single registers and a scalar tail; one-hot, real, several non-zero and all-zero
-        // inputs; a NaN weight; ties from a shared bias.
-        for f in [8, 32, 45, 64, 70, 136, 171] {
-            let widths = [4, 1, 1, 3, 6, 1];
-            let mut c = case(21 + f as u64, 9, 3, f, &widths);
-            let k = *c.slot_start.last().unwrap();
-            for (n, row) in c.x.chunks_mut(k).enumerate() {
-                row[6..9].copy_from_slice(&[0.5, -1.0, 2.0]); // slot 3: three non-zeros
-                if n % 3 == 0 {
-                    row[9..15].fill(0.0); // slot 4: nothing
-                }
-            }
-            c.w[3 * f + 1] = f32::NAN;
-            // Output 0: slots 1 and 2 (columns 4 and 5) tie at the max in every feature.
-            for t in 0..f {
-                c.w[4 * f + t] = 0.0;
-                c.w[5 * f + t] = 0.0;
-                c.b[f + t] = 10.0;
-                c.b[2 * f + t] = 10.0;
-            }
-            let sparse = Sparse::new(&c.x, c.n, &c.slot_start);
-            let l = layer(&c);
-            let pool = Pool {
-                layer: &l,
-                sparse: &sparse,
-                mask: &c.mask,
-                n: c.n,
-            };
-            for jj in 0..c.j {
-                let mut portable = (vec![0.0; c.n * f], vec![0; c.n * f], vec![0.0; c.n * f]);
-                let mut simd = portable.clone();
-                let (o, a, s) = (&mut portable.0, &mut portable.1, &mut portable.2);
-                pool.run_inner::<false>(jj, o, a, Some(s));
-                let (o, a, s) = (&mut simd.0, &mut simd.1, &mut simd.2);
-                pool.run_inner::<true>(jj, o, a, Some(s));
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(
-                    bits(&portable.0),
-                    bits(&simd.0),
-                    "f = {f}, output {jj}: max"
-                );
-                assert_eq!(portable.1, simd.1, "f = {f}, output {jj}: arg-max");
-                assert_eq!(
-                    bits(&portable.2),
-                    bits(&simd.2),
-                    "f = {f}, output {jj}: second"
-                );
-                let (mut o, mut a) = (vec![0.0; c.n * f], vec![0; c.n * f]);
-                pool.run_inner::<true>(jj, &mut o, &mut a, None);
-                assert_eq!((bits(&o), a), (bits(&simd.0), simd.1.clone()));
-            }
+        c.w[3 * f + 1] = f32::NAN;
+        // Output 0: slots 1 and 2 (columns 4 and 5) tie at the max in every feature.
+        for t in 0..f {
+            c.w[4 * f + t] = 0.0;
+            c.w[5 * f + t] = 0.0;
+            c.b[f + t] = 10.0;
+            c.b[2 * f + t] = 10.0;
+        }
+        let sparse = Sparse::new(&c.x, c.n, &c.slot_start);
+        let l = layer(&c);
+        let pool = MaxPool {
+            layer: &l,
+            sparse: &sparse,
+            mask: &c.mask,
+            n: c.n,
+        };
+        for (jj, isa) in (0..c.j).flat_map(|jj| [(jj, Isa::Avx2), (jj, Isa::Avx512)]) {
+            let mut portable = (vec![0.0; c.n * f], vec![0; c.n * f], vec![0.0; c.n * f]);
+            let mut simd = portable.clone();
+            let (o, a, s) = (&mut portable.0, &mut portable.1, &mut portable.2);
+            run(&pool, Isa::Scalar, jj, o, a, Some(s));
+            let (o, a, s) = (&mut simd.0, &mut simd.1, &mut simd.2);
+            run(&pool, isa, jj, o, a, Some(s));
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&portable.0),
+                bits(&simd.0),
+                "f = {f}, output {jj}: max"
+            );
+            assert_eq!(portable.1, simd.1, "f = {f}, output {jj}: arg-max");
+            assert_eq!(
+                bits(&portable.2),
+                bits(&simd.2),
+                "f = {f}, output {jj}: second"
+            );
+            let (mut o, mut a) = (vec![0.0; c.n * f], vec![0; c.n * f]);
+            run(&pool, isa, jj, &mut o, &mut a, None);
+            assert_eq!((bits(&o), a), (bits(&simd.0), simd.1.clone()));
         }
     }
 }

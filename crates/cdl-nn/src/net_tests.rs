@@ -1,6 +1,9 @@
 use std::cell::Cell;
 
 use super::*;
+use crate::backward::{DX_LANES, RouteTables, dx_masks};
+use crate::isa::{Check, Simd, check_every_set};
+use crate::{NnError, PerInputLinear};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
@@ -131,6 +134,7 @@ impl Problem {
             variables: &self.variables,
             log_std_min: -1.0,
             log_std_span: 1.5,
+            isa: Isa::detect(),
         }
     }
 
@@ -255,12 +259,12 @@ fn results_do_not_depend_on_thread_count() {
 thread_local! {
     /// Set by a test to make [`FactoredNet::loss_and_gradients`] on this thread take the
     /// routing and input-gradient loops of CPUs without AVX-512.
-    pub(super) static PORTABLE_ROUTING: Cell<bool> = const { Cell::new(false) };
+    pub(crate) static PORTABLE_ROUTING: Cell<bool> = const { Cell::new(false) };
 }
 
 #[test]
 fn avx512_routing_gives_the_portable_results_bitwise() {
-    if !(std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl")) {
+    if Isa::detect() < Isa::Avx512 {
         return;
     }
     let vars = vec![
@@ -405,10 +409,21 @@ fn cmi_equals_the_loss_with_each_slot_masked() {
     );
 }
 
-#[cfg(target_arch = "x86_64")]
+struct InputGradient;
+
+impl Check for InputGradient {
+    fn check<I: Simd>(&self, isa: I) {
+        vector_input_gradient(isa)
+    }
+}
+
 #[test]
 fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
-    if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+    check_every_set(InputGradient);
+}
+
+fn vector_input_gradient<I: Simd>(isa: I) {
+    if !I::VECTOR {
         return;
     }
     let mut rng = Pcg64Mcg::seed_from_u64(11);
@@ -448,8 +463,7 @@ fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
         // Stale values everywhere (the pass reuses the buffer between steps unzeroed): every
         // state column must be stored, the action's left alone.
         let mut dx = vec![f32::NAN; k];
-        // SAFETY: the test checked the CPU features; the shapes are the documented ones.
-        unsafe { dx_column_avx2(&gr, &ar, &wf, &starts[..s], &masks, &mut lanes, &mut dx) };
+        assert!(isa.dx_column(&gr, &ar, &wf, &starts[..s], &masks, &mut lanes, &mut dx));
         assert_eq!(bits(&state(&dx)), bits(&state(&expected)));
         assert!(dx[action.clone()].iter().all(|v| v.is_nan()));
         all_g.extend(&gr);
@@ -457,35 +471,41 @@ fn vector_input_gradient_equals_the_scalar_loop_bitwise() {
         all_expected.extend(expected);
     }
     // The AVX-512 loop over all 20 columns at once gives the same bits.
-    if !(std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl")) {
-        return;
-    }
     let lane_masks: Vec<u8> = widths.iter().map(|&w| ((1u16 << w) - 1) as u8).collect();
     let mut dx = vec![f32::NAN; 20 * k];
-    // SAFETY: the CPU features were checked just above; the shapes are the documented ones.
-    unsafe {
-        dx_columns_avx512(
-            &all_g,
-            &all_arg,
-            f,
-            &wf,
-            &starts[..s],
-            &lane_masks,
-            &mut lanes,
-            &mut dx,
-        )
-    };
+    let starts = &starts[..s];
+    if !isa.dx_columns(
+        &all_g,
+        &all_arg,
+        f,
+        &wf,
+        starts,
+        &lane_masks,
+        &mut lanes,
+        &mut dx,
+    ) {
+        return;
+    }
     for (got, want) in dx.chunks(k).zip(all_expected.chunks(k)) {
         assert_eq!(bits(&state(got)), bits(&state(want)));
         assert!(got[action.clone()].iter().all(|v| v.is_nan()));
     }
 }
 
+struct Routing;
+
+impl Check for Routing {
+    fn check<I: Simd>(&self, isa: I) {
+        vector_routing(isa)
+    }
+}
+
 #[test]
 fn vector_weight_routing_equals_the_scalar_loop_bitwise() {
-    if !std::is_x86_feature_detected!("avx512f") {
-        return;
-    }
+    check_every_set(Routing);
+}
+
+fn vector_routing<I: Simd>(isa: I) {
     let mut rng = Pcg64Mcg::seed_from_u64(12);
     // 7 slots over 20 rows; 40 features (two full registers and a masked tail of 8).
     let starts = [0usize, 5, 6, 9, 10, 15, 16, 20];
@@ -523,8 +543,9 @@ fn vector_weight_routing_equals_the_scalar_loop_bitwise() {
     }
     let tables = RouteTables::new(&inputs, s, k, f);
     let (mut vw, mut vb) = (gw0, gb0);
-    // SAFETY: the CPU has AVX-512F, checked above.
-    unsafe { route_avx512(&g, &arg, &tables, s, f, &mut vw, &mut vb) };
+    if !isa.route(&g, &arg, &tables, s, f, &mut vw, &mut vb) {
+        return;
+    }
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&vw), bits(&gw));
     assert_eq!(bits(&vb), bits(&gb));

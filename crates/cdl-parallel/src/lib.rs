@@ -6,11 +6,14 @@
 //! start method, data-loader workers, ...). [`Pool::for_each`] therefore runs the work items on
 //! the calling thread when the pool has no threads in this process. Results are the same either
 //! way, because the engines never let an item depend on the thread that runs it.
+//!
+//! [`cpu`] detects the CPU's vector extensions once for every engine.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
+pub mod cpu;
 pub mod team;
 pub use team::Team;
 

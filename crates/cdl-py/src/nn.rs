@@ -247,6 +247,7 @@ impl NetParts<'_> {
             variables: &self.variables,
             log_std_min: self.log_std.0,
             log_std_span: self.log_std.1,
+            isa: cdl_nn::Isa::detect(),
         }
     }
 }
