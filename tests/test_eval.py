@@ -372,7 +372,7 @@ def test_protocols_follow_the_paper() -> None:
     m = protocol_for("manipulation", manip)
     assert m.scored == (0,) and m.perturbed == (1,) and m.metric == "log_likelihood"
     assert m.sigmas == (1.0,)
-    with pytest.raises(ValueError, match="no prediction protocol"):
+    with pytest.raises(ValueError, match="env must be one of"):
         protocol_for("atari", chem)
 
 

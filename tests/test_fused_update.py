@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from cdl import _core
-from cdl.data import DEFAULT_POLICY, SegmentSampler, collect, make_env
+from cdl.data import SegmentSampler, collect, make_env
+from cdl.envs import get_family
 from cdl.models import CDL, CDLConfig
 from cdl.models.layers import InputEncoder, VariableHeads
 from cdl.spec import ActionSpec, VariableSpec
@@ -83,7 +84,7 @@ def test_fused_update_matches_autograd(horizon: int, step: int) -> None:
 def test_fused_update_matches_autograd_on_the_envs(env_name: str) -> None:
     kwargs = {"num_objects": 4, "graph": "full"} if env_name == "chemical" else {"num_objects": 3}
     env = make_env(env_name, 4, 0, **kwargs)
-    data = collect(env, 400, policy=DEFAULT_POLICY[env_name], seed=0)
+    data = collect(env, 400, policy=get_family(env_name).default_policy, seed=0)
     spec = env.variables
     torch.manual_seed(0)
     model = CDL(spec, CDLConfig.for_env(env_name, "full"))

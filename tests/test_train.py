@@ -336,7 +336,7 @@ def test_weight_averaging_returns_the_mean_weights_and_resumes_exactly(tmp_path:
 
 def test_cli_average_weights_flag_and_estimate_cmi_checks(tmp_path: Path) -> None:
     from cdl.cli import build_parser
-    from cdl.train import config_from_args
+    from cdl.train.cli import config_from_args
 
     argv = ["train", "--fast", "--average-weights-from", "0.5", "--out", str(tmp_path)]
     config, resume = config_from_args(build_parser().parse_args(argv))
@@ -354,3 +354,45 @@ def test_cli_average_weights_flag_and_estimate_cmi_checks(tmp_path: Path) -> Non
         model.estimate_cmi(obs[:0], action[:0], obs[:0])
     with pytest.raises(ValueError, match="obs must have shape"):
         model.estimate_cmi(obs[:, :2], action, obs[:, :2])
+
+
+def test_cli_resume_refuses_flags_that_the_stored_run_fixes(tmp_path: Path) -> None:
+    from cdl.cli import build_parser
+    from cdl.train.cli import config_from_args
+
+    stored = TrainConfig(num_objects=3, lr=1e-3, out=str(tmp_path))
+    (tmp_path / "train_config.json").write_text(json.dumps(stored.to_dict()))
+
+    def parse(*flags: str) -> tuple[TrainConfig, bool]:
+        return config_from_args(
+            build_parser().parse_args(["train", "--resume", str(tmp_path), *flags])
+        )
+
+    config, resume = parse("--steps", "9", "--no-progress")
+    assert resume and config.steps == 9 and not config.progress and config.lr == 1e-3
+    for flags, named in (
+        (["--lr", "0.5"], "--lr"),
+        (["--batch-size", "7", "--method", "mlp"], "--batch-size, --method"),
+        (["--fast"], "--fast"),
+        (["--threads", "2"], "--threads"),
+    ):
+        with pytest.raises(SystemExit, match=f"which fixes {named}: only --steps"):
+            parse(*flags)
+    with pytest.raises(SystemExit, match="is not a training run"):
+        config_from_args(build_parser().parse_args(["train", "--resume", str(tmp_path / "x")]))
+
+
+def test_cli_flags_are_the_config_fields() -> None:
+    """Every TrainConfig field has a flag whose help is the field's docstring."""
+    import dataclasses
+
+    from cdl._config_fields import field_docs, flag_of
+    from cdl.cli import build_parser
+
+    subcommands = build_parser()._subparsers._group_actions[0]  # type: ignore[union-attr]
+    train_parser = subcommands.choices["train"]  # type: ignore[index]
+    flags = {opt for action in train_parser._actions for opt in action.option_strings}
+    docs = field_docs(TrainConfig)
+    for field in dataclasses.fields(TrainConfig):
+        assert flag_of(field) in flags, field.name
+        assert docs.get(field.name), f"{field.name} has no docstring"

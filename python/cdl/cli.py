@@ -38,31 +38,19 @@ def _run_graph(args: argparse.Namespace) -> int:
         print("Causal graph of the paper's Fig. 2 (rows = effect at t+1, columns = cause at t):")
     g = graph.as_graph(g, args.threshold)
     names = list(given_names) or [f"s{i}" for i in range(g.shape[0])]
-    print(_format_graph(g, names))
+    print(graph.format_graph(g, names))
     print(graph.partition(g).describe(names))
     kept = graph.abstraction(g).kept
     print(f"      abstraction: phi(s) = ({', '.join(names[i] for i in kept)})")
     return 0
 
 
-def _format_graph(g: object, names: Sequence[str]) -> str:
-    import numpy as np
-
-    g = np.asarray(g)
-    columns = [*names, "a"]
-    width = max(len(n) for n in columns) + 1
-    header = " " * width + "".join(f"{c:>{width}}" for c in columns)
-    rows = [
-        f"{names[j]:>{width}}" + "".join(f"{'x' if e else '.':>{width}}" for e in g[j])
-        for j in range(g.shape[0])
-    ]
-    return "\n".join([header, *rows])
-
-
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     from cdl import bench
 
-    p = sub.add_parser("bench", help="run a benchmark and print its numbers")
+    p = sub.add_parser(
+        "bench", help="run a benchmark and print its numbers", description=bench.DESCRIPTION
+    )
     bench.add_arguments(p)
     p.set_defaults(func=bench.run)
 
@@ -155,15 +143,20 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         "the paper's Table 1 / App. Table 4 / Fig. 6 equivalents and figures. Finished runs are "
         "skipped and checkpointed ones resumed, so rerunning the command continues.",
     )
-    p.add_argument("env", choices=["chemical", "physical"], help="environment")
+    p.add_argument(
+        "env",
+        help="environment family with a reproduction grid: chemical, physical, or one "
+        "registered with cdl.envs.register_family",
+    )
     p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-BUDGET])")
     p.add_argument(
         "--budget",
         choices=["quick", "standard", "paper"],
         default="standard",
-        help="quick: 1 seed, 400 updates, ~6 min on 2 cores; standard (default): the whole "
-        "grid with 3 seeds, 2,500 updates at batch 128 (chemical: 77 min on 2 cores); paper: the "
-        "paper's 500K / 2M updates at batch 32 and its network sizes (thousands of core-hours)",
+        help="quick: 1 seed, 400 updates (a smoke test); standard (default): the whole grid "
+        "with 3 seeds, 2,500 updates at batch 128; paper: the paper's 500K / 2M updates at batch "
+        "32 and its network sizes (thousands of core-hours on a CPU); BENCHMARKS.md has the "
+        "measured times",
     )
     p.add_argument("--quick", action="store_true", help="shorthand for --budget quick")
     p.add_argument("--steps", type=int, help="training updates per run (paper 500K / 2M)")
@@ -171,7 +164,11 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-transitions", type=int, help="transitions per dataset (paper 100K/2M)")
     p.add_argument("--num-starts", type=int, help="prediction start states (paper 5000)")
     p.add_argument("--methods", nargs="+", help="subset of methods (default all five)")
-    p.add_argument("--graphs", nargs="+", help="subset of chemical graphs (default all three)")
+    p.add_argument(
+        "--graphs",
+        nargs="+",
+        help="subset of the env's variants, the chemical graphs (default all)",
+    )
     p.add_argument("--address", help="address of an existing Ray cluster (default: local)")
     p.add_argument("--num-cpus", type=int, help="local Ray CPUs (default: all cores)")
     p.add_argument("--serial", action="store_true", help="run in this process, without Ray")
@@ -185,74 +182,25 @@ def _run_reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
+    from cdl.train.cli import add_arguments
+
     p = sub.add_parser(
         "train",
         help="learn a causal dynamics model (CDL or a baseline) on an environment",
-        description="Collect transitions from the environment (chemical: random policy, "
-        "physical: scripted policy), train the dynamics model and report its causal graph, "
-        "state partition and abstraction. Writes DIR/result.json (scores, graph, partition, "
-        "metrics vs the ground truth), DIR/graph.png, TensorBoard logs in DIR/tb and "
+        description="Collect transitions from the environment with its default policy "
+        "(chemical: random, physical: scripted), train the dynamics model and report its causal "
+        "graph, state partition and abstraction. Writes DIR/result.json (scores, graph, "
+        "partition, metrics vs the ground truth), DIR/graph.png, TensorBoard logs in DIR/tb and "
         "checkpoints every few minutes; --resume DIR continues an interrupted run exactly. "
-        "Defaults are the paper's settings (App. C.2).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "Defaults are the paper's settings (App. C.2); every setting is a field of "
+        "cdl.train.TrainConfig.",
     )
-    p.add_argument(
-        "--env",
-        choices=["chemical", "physical", "manipulation"],
-        default="chemical",
-        help="environment; manipulation trains on a dataset from `cdl collect` (--data DIR)",
-    )
-    p.add_argument("--graph", default="collider", help="chemical DAG: collider, chain, full, ...")
-    p.add_argument("--num-objects", type=int, default=10, help="chemical objects N")
-    p.add_argument("--num-colors", type=int, default=5, help="chemical colors C")
-    p.add_argument("--method", default="cdl", help="cdl, or a baseline: reg, modular, gnn, mlp")
-    p.add_argument("--seed", type=int, default=0, help="seeds the env, data, model and training")
-    p.add_argument("--out", help="run directory (default runs/ENV-GRAPHN-METHOD-seedS)")
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
-    p.add_argument("--steps", type=int, help="training updates (default 500000, the paper's)")
-    p.add_argument("--max-minutes", type=float, help="stop after this much training time")
-    p.add_argument("--num-transitions", type=int, help="default: chemical 100K, physical 2M")
-    p.add_argument("--data", metavar="DIR", help="train on this dataset instead of collecting")
-    p.add_argument(
-        "--fast",
-        action="store_true",
-        help="short-run settings: batch 128, lr 3e-3 with cosine decay, CMI EMA 0.95 every 5 "
-        "updates on 128 held-out transitions (explicit flags override them)",
-    )
-    p.add_argument("--batch-size", type=int, help="default 32 (the paper's)")
-    p.add_argument("--lr", type=float, help="Adam learning rate (default 3e-4)")
-    p.add_argument("--lr-schedule", choices=["constant", "cosine"], help="default constant")
-    p.add_argument("--horizon", type=int, help="prediction steps H of the loss (default 3)")
-    p.add_argument("--threshold", type=float, help="CMI edge threshold (default: the paper's)")
-    p.add_argument("--ema-discount", type=float, help="CMI moving-average discount (0.999)")
-    p.add_argument("--eval-every", type=int, help="CMI evaluation period (default 10 updates)")
-    p.add_argument("--eval-batch", type=int, help="held-out CMI batch size (default 32)")
-    p.add_argument(
-        "--average-weights-from",
-        type=float,
-        metavar="FRACTION",
-        help="Polyak averaging: average the weights over the updates after this fraction of "
-        "--steps and report that model, its CMI estimated on all held-out transitions "
-        "(default: off, the paper's last weights and CMI moving average)",
-    )
-    p.add_argument("--checkpoint-minutes", type=float, help="default 5")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (Rust kernels: all)")
-    p.add_argument(
-        "--autograd",
-        action="store_true",
-        help="train with torch autograd instead of the fused Rust update (same loss and "
-        "gradients up to rounding, 2-3x slower; for comparison)",
-    )
-    p.add_argument(
-        "--model-arg", action="append", metavar="KEY=VALUE", help="model config field (JSON)"
-    )
-    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (JSON)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_arguments(p)
     p.set_defaults(func=_run_train)
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from cdl.train import main
+    from cdl.train.cli import main
 
     return main(args)
 

@@ -31,6 +31,7 @@ __all__ = [
     "Partition",
     "abstraction",
     "as_graph",
+    "format_graph",
     "influence",
     "paper_example",
     "partition",
@@ -156,3 +157,17 @@ def paper_example() -> tuple[npt.NDArray[np.bool_], tuple[str, ...]]:
     for effect, cause in [(0, d), (1, 0), (1, 2), (2, 3), (4, 3)]:
         g[effect, cause] = True
     return g, ("s1", "s2", "s3", "s4", "s5")
+
+
+def format_graph(graph: npt.ArrayLike, names: Sequence[str]) -> str:
+    """A text table of a boolean ``(d, d + 1)`` graph: one row per effect, one column per cause
+    (the last is the action ``a``), ``x`` for an edge and ``.`` for none."""
+    g = np.asarray(graph)
+    columns = [*names, "a"]
+    width = max(len(n) for n in columns) + 1
+    header = " " * width + "".join(f"{c:>{width}}" for c in columns)
+    rows = [
+        f"{names[j]:>{width}}" + "".join(f"{'x' if e else '.':>{width}}" for e in g[j])
+        for j in range(g.shape[0])
+    ]
+    return "\n".join([header, *rows])

@@ -6,12 +6,10 @@
 * :class:`SegmentSampler` -- random ``H``-step segments of single episodes for multi-step losses.
 """
 
-from cdl.data.collect import DEFAULT_POLICY, DEFAULT_TRANSITIONS, collect, make_env
+from cdl.data.collect import collect, make_env
 from cdl.data.dataset import SegmentSampler, TransitionDataset
 
 __all__ = [
-    "DEFAULT_POLICY",
-    "DEFAULT_TRANSITIONS",
     "SegmentSampler",
     "TransitionDataset",
     "collect",

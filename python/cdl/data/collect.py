@@ -7,9 +7,10 @@ follows the end of an episode only resets the env (its action is ignored), so it
 episodes start; rows are grouped by episode, in time order. With ``out_dir`` the rows of finished
 episodes are written as atomic chunks while collecting.
 
-Policies (the paper's): ``"random"``, uniform random actions (chemical); ``"scripted"``, the
-env's scripted interaction policy (physical; an env provides it as
-``policy_actions("scripted")``); or any callable ``policy(obs, rng) -> actions``.
+Policies: ``"random"``, uniform random actions; any other name is asked of the env as
+``policy_actions(name)`` (physical: ``"scripted"``, the env's scripted interaction policy);
+or any callable ``policy(obs, rng) -> actions``. A family's default policy, the paper's, is
+:attr:`cdl.envs.EnvFamily.default_policy`.
 """
 
 from __future__ import annotations
@@ -25,42 +26,17 @@ import numpy.typing as npt
 from cdl.data.dataset import TransitionDataset, write_chunk, write_spec
 from cdl.spec import VariableSpec
 
-__all__ = ["DEFAULT_POLICY", "DEFAULT_TRANSITIONS", "collect", "make_env"]
+__all__ = ["collect", "make_env"]
 
 Policy = Callable[[npt.NDArray[np.float32], np.random.Generator], npt.NDArray[Any]]
 
-DEFAULT_TRANSITIONS: dict[str, int] = {
-    "chemical": 100_000,
-    "physical": 2_000_000,
-    "manipulation": 28_800_000,
-}
-"""The paper's dataset sizes (App. C.2, Table 3)."""
-
-DEFAULT_POLICY: dict[str, str] = {
-    "chemical": "random",
-    "physical": "scripted",
-    "manipulation": "uniform",
-}
-
 
 def make_env(name: str, num_envs: int = 1, seed: int = 0, **kwargs: Any) -> Any:
-    """A batched environment by name (``"chemical"``, ``"physical"`` or ``"manipulation"``)."""
-    if name == "chemical":
-        from cdl.envs import ChemicalEnv
+    """The batched environment of the registered family ``name`` (:func:`cdl.envs.get_family`:
+    ``"chemical"``, ``"physical"``, ``"manipulation"`` or one a user registered)."""
+    from cdl.envs import get_family
 
-        return ChemicalEnv(num_envs=num_envs, seed=seed, **kwargs)
-    if name == "physical":
-        import cdl.envs
-
-        physical = getattr(cdl.envs, "PhysicalEnv", None)
-        if physical is None:
-            raise ValueError("the physical environment is not available in this build of cdl")
-        return physical(num_envs=num_envs, seed=seed, **kwargs)
-    if name == "manipulation":
-        from cdl.envs.manipulation import ManipulationEnv
-
-        return ManipulationEnv(num_envs, seed=seed, **kwargs)
-    raise ValueError(f"unknown env {name!r}; choose 'chemical', 'physical' or 'manipulation'")
+    return get_family(name).make(num_envs, seed, **kwargs)
 
 
 def _policy_fn(env: Any, policy: str | Policy) -> Policy:

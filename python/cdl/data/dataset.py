@@ -28,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cdl._io import atomic_json, atomic_savez
 from cdl.spec import VariableSpec
 
 __all__ = ["SegmentSampler", "TransitionDataset", "write_chunk"]
@@ -35,18 +36,10 @@ __all__ = ["SegmentSampler", "TransitionDataset", "write_chunk"]
 CHUNK_PATTERN = "chunk-{:06d}.npz"
 
 
-def _atomic_savez(path: Path, **arrays: npt.NDArray[Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
-
-
 def write_chunk(directory: str | os.PathLike[str], index: int, **arrays: npt.NDArray[Any]) -> Path:
     """Write ``chunk-<index>.npz`` atomically (temporary name, then ``os.replace``)."""
     path = Path(directory) / CHUNK_PATTERN.format(index)
-    _atomic_savez(path, **arrays)
-    return path
+    return atomic_savez(path, **arrays)
 
 
 def write_spec(
@@ -56,12 +49,10 @@ def write_spec(
     env_kwargs: Mapping[str, Any],
 ) -> None:
     """Write ``spec.json`` atomically."""
-    path = Path(directory) / "spec.json"
-    tmp = path.with_name("spec.json.tmp")
-    tmp.write_text(
-        json.dumps({"variables": spec.to_dict(), "env": env, "env_kwargs": dict(env_kwargs)})
+    atomic_json(
+        Path(directory) / "spec.json",
+        {"variables": spec.to_dict(), "env": env, "env_kwargs": dict(env_kwargs)},
     )
-    os.replace(tmp, path)
 
 
 @dataclass

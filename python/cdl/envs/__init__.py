@@ -1,4 +1,5 @@
-"""Benchmark environments of the paper, batched in Rust, with a gymnasium API.
+"""Benchmark environments of the paper, batched in Rust, with a gymnasium API, and the registry
+that tells the rest of the package about each environment family.
 
 * :class:`ChemicalEnv` -- the chemical environment (Sec. 4.1, App. C.1.1); registered as
   ``cdl/Chemical-v0`` (``gymnasium.make`` gives one env, ``gymnasium.make_vec(...,
@@ -12,40 +13,72 @@
 * ``ManipulationEnv`` -- the robosuite manipulation environment (:mod:`cdl.envs.manipulation`;
   Sec. 4.1, App. C.1.2); registered as ``cdl/Manipulation-v0`` when robosuite is installed and
   imported on first access (robosuite takes seconds to import).
+* :mod:`cdl.envs.registry` -- :class:`EnvFamily`, one record per family, and
+  :func:`get_family`, which every other module uses instead of comparing names.
+
+Each family is one folder (``chemical/``, ``physical/``, ``manipulation/``) whose ``FAMILY``
+record is registered by one line below.
 """
 
 import importlib.util
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
+from cdl.envs import chemical, manipulation, physical
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.envs.chemical import ChemicalEnv
 from cdl.envs.physical import PhysicalEnv
+from cdl.envs.registry import (
+    EnvFamily,
+    PredictionProtocol,
+    families,
+    get_family,
+    register_family,
+    unregister_family,
+)
+
+if TYPE_CHECKING:
+    from cdl.envs.manipulation import ManipulationEnv
+
+register_family(chemical.FAMILY)
+register_family(physical.FAMILY)
+register_family(manipulation.FAMILY)
 
 
-def _register(env_id: str, entry_point: str, vector_entry_point: str) -> None:
+def _register_gym(env_id: str, entry_point: str, vector_entry_point: str) -> None:
     if env_id not in gymnasium.registry:
         gymnasium.register(
             id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point
         )
 
 
-_register("cdl/Chemical-v0", "cdl.envs.chemical:make_single", "cdl.envs.chemical:ChemicalEnv")
-_register("cdl/Physical-v0", "cdl.envs.physical:make_single", "cdl.envs.physical:PhysicalEnv")
+_register_gym("cdl/Chemical-v0", "cdl.envs.chemical:make_single", "cdl.envs.chemical:ChemicalEnv")
+_register_gym("cdl/Physical-v0", "cdl.envs.physical:make_single", "cdl.envs.physical:PhysicalEnv")
 if importlib.util.find_spec("robosuite") is not None:
-    _register(
+    _register_gym(
         "cdl/Manipulation-v0",
         "cdl.envs.manipulation:make_single",
         "cdl.envs.manipulation:ManipulationEnv",
     )
 
 
-def __getattr__(name: str) -> object:
+def __getattr__(name: str) -> Any:
     if name == "ManipulationEnv":
-        from cdl.envs.manipulation import ManipulationEnv
-
-        return ManipulationEnv
+        return manipulation.ManipulationEnv
     raise AttributeError(f"module 'cdl.envs' has no attribute {name!r}")
 
 
-__all__ = ["ChemicalEnv", "PhysicalEnv", "RustVectorEnv", "SingleEnv"]
+__all__ = [
+    "ChemicalEnv",
+    "EnvFamily",
+    "ManipulationEnv",
+    "PhysicalEnv",
+    "PredictionProtocol",
+    "RustVectorEnv",
+    "SingleEnv",
+    "families",
+    "get_family",
+    "register_family",
+    "unregister_family",
+]

@@ -14,7 +14,7 @@ true successors ``s_{t+k}``, k = 1..K, all from one held-out episode:
 Out-of-distribution states replace the *perturbed* variables of the start state by draws from
 ``N(0, sigma^2)`` and score only the other variables, which do not depend on them, so a model that
 ignores the spurious inputs keeps its ID performance (App. D.2.2). The protocol per environment
-(:func:`protocol_for`):
+(:func:`protocol_for`, from the environment's registry record):
 
 * chemical: positions perturbed, colors scored by accuracy, sigma in {1, 10, 100, 1000};
   the 1-step figure uses sigma = 1000;
@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cdl.envs.registry import PredictionProtocol
 from cdl.models.base import DynamicsModel
 from cdl.spec import VariableSpec
 
@@ -50,52 +51,12 @@ __all__ = [
 Metric = Literal["accuracy", "log_likelihood"]
 
 
-@dataclass(frozen=True)
-class PredictionProtocol:
-    """Which variables an OOD state perturbs, which ones are scored, and how."""
-
-    scored: tuple[int, ...]
-    """Indices of the variables the metric is computed on."""
-    metric: Metric
-    """The headline metric: ``accuracy`` (categorical scored variables) or ``log_likelihood``."""
-    perturbed: tuple[int, ...] = ()
-    """Indices replaced by ``N(0, sigma^2)`` draws in OOD start states."""
-    sigmas: tuple[float, ...] = ()
-    """OOD noise scales; empty for an in-distribution-only protocol."""
-    figure_sigma: float | None = None
-    """The sigma of the paper's 1-step ID vs OOD figure."""
-
-    def to_dict(self) -> dict[str, object]:
-        return {
-            "scored": list(self.scored),
-            "metric": self.metric,
-            "perturbed": list(self.perturbed),
-            "sigmas": list(self.sigmas),
-            "figure_sigma": self.figure_sigma,
-        }
-
-
 def protocol_for(env_name: str, spec: VariableSpec) -> PredictionProtocol:
-    """The paper's prediction protocol for ``env_name`` ("chemical", "physical", "manipulation")."""
-    d = len(spec)
-    if env_name == "chemical":
-        perturbed = tuple(i for i in range(d) if not spec[i].is_categorical)
-        scored = tuple(i for i in range(d) if spec[i].is_categorical)
-        return PredictionProtocol(scored, "accuracy", perturbed, (1.0, 10.0, 100.0, 1000.0), 1000.0)
-    if env_name == "physical":
-        return PredictionProtocol(tuple(range(d)), "accuracy")
-    if env_name == "manipulation":
-        perturbed = tuple(i for i in range(d) if spec[i].name.startswith("mkr"))
-        if not perturbed:
-            raise ValueError(
-                f"manipulation spec has no marker variables (names starting with 'mkr'): "
-                f"{spec.names}"
-            )
-        scored = tuple(i for i in range(d) if i not in perturbed)
-        return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0)
-    raise ValueError(
-        f"no prediction protocol for env {env_name!r}; known: chemical, physical, manipulation"
-    )
+    """The paper's prediction protocol of the registered environment ``env_name``
+    (:attr:`cdl.envs.EnvFamily.prediction_protocol`)."""
+    from cdl.envs import get_family
+
+    return get_family(env_name).prediction_protocol(spec)
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cdl._io import atomic_json
 from cdl.data import TransitionDataset
 from cdl.eval.metrics import graph_metrics, off_diagonal_mask, score_metrics
 from cdl.eval.prediction import evaluate_prediction, protocol_for, sample_segments
@@ -48,19 +49,10 @@ __all__ = ["CurveLogger", "evaluate", "heldout_data", "read_curves"]
 CURVES = "curves.jsonl"
 
 
-def _atomic_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def _train_config(run_dir: Path) -> Any:
     from cdl.train import TrainConfig
 
-    path = run_dir / "train_config.json"
-    if not path.exists():
-        raise ValueError(f"{run_dir} is not a training run: {path} does not exist")
-    return TrainConfig.from_dict(json.loads(path.read_text()))
+    return TrainConfig.from_run(run_dir)
 
 
 def _run_dataset(run: Path, config: Any) -> TransitionDataset:
@@ -138,7 +130,7 @@ def evaluate(
     if cmi_bound_samples:
         evaluation["cmi_bound"] = cmi_bound_section(run, cmi_bound_samples, seed=seed)
     result["evaluation"] = evaluation
-    _atomic_json(run / "result.json", result)
+    atomic_json(run / "result.json", result)
     return evaluation
 
 
@@ -162,7 +154,7 @@ def cmi_bound_section(
     :func:`cdl.plots.score_vs_bound` into ``run_dir/cmi_bound.png``.
     """
     from cdl.eval.oracle import cmi_upper_bound
-    from cdl.train import _build_env
+    from cdl.train.run_dir import build_env
 
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
         raise ValueError(f"samples must be an integer >= 2, got {samples!r}")
@@ -172,7 +164,7 @@ def cmi_bound_section(
     if truth is None:
         raise ValueError(f"{run}'s environment has no ground truth to bound")
     config = _train_config(run)
-    env = _build_env(config, run)
+    env = build_env(config, run)
     data = _run_dataset(run, config)
     rows = np.sort(np.random.default_rng(seed).permutation(len(data))[:samples])
     bound, stderr = cmi_upper_bound(

@@ -1,7 +1,7 @@
 """Dynamics models: CDL (:mod:`cdl.models.cdl`) and the baselines, behind one interface.
 
 Every model subclasses :class:`~cdl.models.base.DynamicsModel` and is listed in :data:`METHODS`
-under its ``--method`` name; ``METHODS[name](spec, METHODS[name].Config.for_env(env, graph))``
+under its ``--method`` name; ``METHODS[name](spec, METHODS[name].Config.for_env(env, variant))``
 builds one. Shared vectorised building blocks live in :mod:`cdl.models.layers`.
 """
 
@@ -16,10 +16,14 @@ METHODS: dict[str, type[DynamicsModel]] = {}
 
 
 def register(cls: type[DynamicsModel]) -> type[DynamicsModel]:
-    """Class decorator: add ``cls`` to :data:`METHODS` under ``cls.name``."""
+    """Class decorator: add ``cls`` to :data:`METHODS` under ``cls.name``; its ``Config`` takes
+    the environments' defaults for that name (:meth:`ModelConfig.for_env`) unless the config
+    class already names a method of its own."""
     if cls.name in METHODS and METHODS[cls.name] is not cls:
         raise ValueError(f"method name {cls.name!r} is already registered")
     METHODS[cls.name] = cls
+    if "method" not in vars(cls.Config):
+        cls.Config.method = cls.name
     return cls
 
 

@@ -30,6 +30,8 @@ import numpy.typing as npt
 import torch
 from torch import Tensor
 
+from cdl._config_fields import check_fields as check_config_fields
+from cdl._io import atomic_json, atomic_write
 from cdl.spec import VariableSpec
 
 __all__ = ["DynamicsModel", "ModelConfig", "check_config_fields"]
@@ -42,14 +44,21 @@ M = TypeVar("M", bound="DynamicsModel")
 class ModelConfig:
     """Base of every model's ``Config`` dataclass (hyperparameters of one method).
 
-    Subclasses add fields (all with defaults) and override :meth:`for_env` to return the paper's
-    settings for an environment. ``validate`` raises ``ValueError`` naming the bad field.
+    Subclasses add fields (all with defaults); the paper's settings for an environment come
+    from its registry record (:attr:`cdl.envs.EnvFamily.model_defaults`), which :meth:`for_env`
+    applies. ``validate`` raises ``ValueError`` naming the bad field.
     """
 
+    method: ClassVar[str] = ""
+    """The method whose per-environment defaults apply (set by :func:`cdl.models.register`)."""
+
     @classmethod
-    def for_env(cls: type[C], env_name: str, graph_name: str | None = None) -> C:
-        """The default configuration for ``env_name`` (and chemical ``graph_name``)."""
-        return cls()
+    def for_env(cls: type[C], env_name: str, variant: str | None = None) -> C:
+        """The paper's configuration for the registered environment ``env_name`` and its
+        ``variant`` (chemical: the graph name)."""
+        from cdl.envs import get_family
+
+        return cls.from_dict(get_family(env_name).model_defaults(cls.method, variant))
 
     def validate(self) -> None:
         """Raise ``ValueError`` for an invalid field value (subclasses extend this)."""
@@ -69,16 +78,6 @@ class ModelConfig:
                 value = tuple(value)
             kwargs[key] = value
         return cls(**kwargs)
-
-
-def check_config_fields(cls: type, data: dict[str, Any]) -> None:
-    """Raise ``ValueError`` when ``data`` has keys that are not fields of dataclass ``cls``."""
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(
-            f"unknown {cls.__qualname__} field(s) {unknown}; known fields: {sorted(known)}"
-        )
 
 
 class DynamicsModel(torch.nn.Module, abc.ABC):
@@ -244,7 +243,7 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
 
         ``path`` may end in ``.safetensors``; the suffix is replaced.
         """
-        from safetensors.torch import save_file
+        from safetensors.torch import save
 
         stem = _stem(path)
         stem.parent.mkdir(parents=True, exist_ok=True)
@@ -256,9 +255,8 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
             "threshold": self.threshold,
         }
         weights = _with(stem, ".safetensors")
-        save_file(tensors, str(weights) + ".tmp")
-        os.replace(str(weights) + ".tmp", weights)
-        _atomic_write_text(_with(stem, ".json"), json.dumps(meta, indent=2))
+        atomic_write(weights, save(tensors))
+        atomic_json(_with(stem, ".json"), meta)
 
     @classmethod
     def load(cls: type[M], path: str | os.PathLike[str]) -> M:
@@ -324,9 +322,3 @@ def _stem(path: str | os.PathLike[str]) -> Path:
 
 def _with(stem: Path, suffix: str) -> Path:
     return stem.with_name(stem.name + suffix)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

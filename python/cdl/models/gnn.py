@@ -53,10 +53,6 @@ class GNNConfig(ModelConfig):
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
 
-    @classmethod
-    def for_env(cls, env_name: str, graph_name: str | None = None) -> GNNConfig:
-        return cls(residual=env_name == "manipulation")
-
     def validate(self) -> None:
         for name in ("node_dim", "edge_dim"):
             if getattr(self, name) < 1:

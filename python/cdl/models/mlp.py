@@ -34,12 +34,6 @@ class MonolithicConfig(ModelConfig):
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
 
-    @classmethod
-    def for_env(cls, env_name: str, graph_name: str | None = None) -> MonolithicConfig:
-        if env_name == "manipulation":
-            return cls(hidden=(512, 512, 512), residual=True)
-        return cls()
-
     def validate(self) -> None:
         check_widths("hidden", self.hidden)
         check_std_range(self.std_range)

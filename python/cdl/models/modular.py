@@ -3,9 +3,9 @@
 For each predicted variable ``s_j'`` every input (the state variables and the action) has its own
 feature extractor ``f_j^i``; ``h_j = max_i f_j^i`` over ALL inputs; a predictive network ``q_j``
 gives the distribution of ``s_j'``. This is CDL's full model ``p(s_j' | s, a)`` trained alone:
-the same layers, sizes and heads (:meth:`ModularConfig.for_env` copies CDL's per-environment
-architecture), but no masked variants, no CMI and no graph, so each ``q_j`` may use every input,
-spurious ones included. The loss is the ``H``-step negative log-likelihood of
+the same layers, sizes and heads (each environment's record gives both the same architecture),
+but no masked variants, no CMI and no graph, so each ``q_j`` may use every input, spurious ones
+included. The loss is the ``H``-step negative log-likelihood of
 :mod:`cdl.models.predictor`.
 """
 
@@ -17,7 +17,6 @@ from torch import Tensor
 
 from cdl.models import register
 from cdl.models.base import ModelConfig
-from cdl.models.cdl import CDLConfig
 from cdl.models.layers import PerInputFeatures, PerVariableMLP
 from cdl.models.predictor import PredictorModel, check_std_range, check_widths
 from cdl.spec import VariableSpec
@@ -48,11 +47,6 @@ class ModularConfig(ModelConfig):
     """Range of the Normal standard deviation of continuous variables."""
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
-
-    @classmethod
-    def for_env(cls, env_name: str, graph_name: str | None = None) -> ModularConfig:
-        cdl = CDLConfig.for_env(env_name, graph_name)
-        return cls(**{n: getattr(cdl, n) for n in ARCHITECTURE_FIELDS})
 
     def validate(self) -> None:
         if self.feature_dim < 1:

@@ -37,14 +37,7 @@ from cdl.models import register
 from cdl.models.modular import Modular, ModularConfig
 from cdl.spec import VariableSpec
 
-__all__ = ["PAPER_PENALTY", "Reg", "RegConfig"]
-
-PAPER_PENALTY: dict[str, tuple[float, int]] = {
-    "chemical": (0.002, 100_000),
-    "manipulation": (0.001, 750_000),
-    "physical": (0.0, 0),
-}
-"""The paper's (coefficient, start update) of the L1 penalty by environment (App. C.2, Table 4)."""
+__all__ = ["Reg", "RegConfig"]
 
 
 @dataclasses.dataclass
@@ -63,12 +56,6 @@ class RegConfig(ModularConfig):
     moves at most about 0.3 per 1000 updates)."""
     temperature: float = 1.0
     """Gumbel-sigmoid temperature ``tau`` (shapes the gradient only)."""
-
-    @classmethod
-    def for_env(cls, env_name: str, graph_name: str | None = None) -> RegConfig:
-        base = ModularConfig.for_env(env_name, graph_name)
-        penalty, start = PAPER_PENALTY.get(env_name, PAPER_PENALTY["chemical"])
-        return cls(**dataclasses.asdict(base), penalty=penalty, penalty_start=start)
 
     def validate(self) -> None:
         super().validate()

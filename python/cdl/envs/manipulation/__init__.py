@@ -8,28 +8,64 @@
   Uniform collection policy;
 * :mod:`~cdl.envs.manipulation.tasks` -- Reach, Lift, Stack rewards and goal sampling;
 * :mod:`~cdl.envs.manipulation.collect` -- parallel, chunked, resumable collection
-  (``cdl collect manipulation``).
+  (``cdl collect manipulation``);
+* :mod:`~cdl.envs.manipulation.family` -- its record in the environment registry.
 
-Importing this package imports robosuite (a few seconds); ``import cdl.envs`` does not.
+Importing this package does not import robosuite: its names load on first access (robosuite
+takes a few seconds to import), and the registry record :data:`FAMILY` needs none of them.
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# ``collect`` (robosuite-free at import) is bound here so that the submodule of the same name
+# never shadows the function.
 from cdl.envs.manipulation.collect import collect
-from cdl.envs.manipulation.env import ManipulationEnv, ground_truth_graph, make_single, variables
-from cdl.envs.manipulation.scene import TableTopScene
-from cdl.envs.manipulation.skills import (
-    SKILLS,
-    Atomic,
-    Grasp,
-    Lift,
-    Open,
-    Push,
-    Reach,
-    Skill,
-    UniformPolicy,
-)
-from cdl.envs.manipulation.tasks import TASKS, reward, sample_goal
+from cdl.envs.manipulation.family import FAMILY
+
+if TYPE_CHECKING:
+    from cdl.envs.manipulation.env import (
+        ManipulationEnv,
+        ground_truth_graph,
+        make_single,
+        variables,
+    )
+    from cdl.envs.manipulation.scene import TableTopScene
+    from cdl.envs.manipulation.skills import (
+        SKILLS,
+        Atomic,
+        Grasp,
+        Lift,
+        Open,
+        Push,
+        Reach,
+        Skill,
+        UniformPolicy,
+    )
+    from cdl.envs.manipulation.tasks import TASKS, reward, sample_goal
+
+_LAZY = {
+    **dict.fromkeys(("ManipulationEnv", "ground_truth_graph", "make_single", "variables"), "env"),
+    "TableTopScene": "scene",
+    **dict.fromkeys(
+        ("SKILLS", "Atomic", "Grasp", "Lift", "Open", "Push", "Reach", "Skill", "UniformPolicy"),
+        "skills",
+    ),
+    **dict.fromkeys(("TASKS", "reward", "sample_goal"), "tasks"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cdl.envs.manipulation' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"cdl.envs.manipulation.{module}"), name)
+
 
 __all__ = [
+    "FAMILY",
     "SKILLS",
     "TASKS",
     "Atomic",

@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from cdl._io import atomic_json, atomic_savez
+
 __all__ = ["CollectResult", "CollectSettings", "chunk_path", "collect", "collect_chunk"]
 
 ENV_NAME = "manipulation"
@@ -129,13 +131,6 @@ def collect_chunk(
     return {"obs": obs, "action": action, "next_obs": next_obs, "episode": episode}
 
 
-def _write_chunk(path: Path, arrays: dict[str, npt.NDArray[Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
-
-
 def _existing_rows(path: Path) -> int:
     try:
         with np.load(path) as z:
@@ -168,7 +163,7 @@ def _worker(
             arrays = collect_chunk(
                 scene, settings, index, rows, report=lambda n: results.put(("rows", (pid, n)))
             )
-            _write_chunk(chunk_path(Path(out), index), arrays)
+            atomic_savez(chunk_path(Path(out), index), **arrays)
             results.put(("chunk", index))
         results.put(("exit", time.process_time() - cpu_start))
     except BaseException:
@@ -191,19 +186,13 @@ def _prepare(out: Path, settings: CollectSettings) -> None:
                 f"this call uses {wanted} (choose another --out or the same settings)"
             )
     else:
-        _write_json(meta, wanted)
+        atomic_json(meta, wanted)
     spec = {
         "variables": variables().to_dict(),
         "env": ENV_NAME,
         "env_kwargs": {"horizon": settings.horizon, "robot": settings.robot},
     }
-    _write_json(out / "spec.json", spec)
-
-
-def _write_json(path: Path, data: object) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_json(out / "spec.json", spec)
 
 
 def collect(
@@ -253,8 +242,8 @@ def collect(
             cpu_start = time.process_time()
             for k in missing:
                 rows = _chunk_rows(settings, transitions, k)
-                _write_chunk(
-                    chunk_path(path, k), collect_chunk(scene, settings, k, rows, meter.update)
+                atomic_savez(
+                    chunk_path(path, k), **collect_chunk(scene, settings, k, rows, meter.update)
                 )
             scene.close()
             cpu = time.process_time() - cpu_start

@@ -1,5 +1,7 @@
 """``cdl bench env manipulation``: step rate beside plain robosuite Lift, collection scaling.
 
+Imports robosuite (only this benchmark needs it).
+
 1. Steps/s of one env, in interleaved rounds (best round of each, so that a burst of load from
    other processes hits all candidates alike):
 
@@ -26,11 +28,11 @@ import argparse
 import multiprocessing as mp
 import os
 import tempfile
-import time
 
 import numpy as np
 import robosuite
 
+from cdl.bench.timing import rate
 from cdl.envs.manipulation.collect import collect
 from cdl.envs.manipulation.env import ManipulationEnv
 from cdl.envs.manipulation.scene import TableTopScene, osc_position_config
@@ -54,10 +56,11 @@ def make_lift(robot: str = "UR5e") -> object:
 
 
 def _rate(step: object, actions: np.ndarray) -> float:
-    start = time.perf_counter()
-    for a in actions:
-        step(a)  # type: ignore[operator]
-    return len(actions) / (time.perf_counter() - start)
+    def run() -> None:
+        for a in actions:
+            step(a)  # type: ignore[operator]
+
+    return rate(len(actions), run)[0]
 
 
 def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
@@ -138,8 +141,8 @@ def run(args: argparse.Namespace) -> None:
     base = rates["robosuite Lift"]
     print(f"\none env, {steps} random steps per round, best of 3 interleaved rounds")
     print(f"{'':>22} {'steps/s':>9} {'vs Lift':>8}")
-    for name, rate in rates.items():
-        print(f"{name:>22} {rate:>9.1f} {rate / base:>7.2f}x")
+    for name, steps_per_s in rates.items():
+        print(f"{name:>22} {steps_per_s:>9.1f} {steps_per_s / base:>7.2f}x")
     overhead = 1.0 - rates["ManipulationEnv"] / base
     print(f"ManipulationEnv overhead vs plain Lift: {100 * overhead:+.1f}%")
     print(f"\ncollection, {transitions} transitions (UniformPolicy, horizon 250)")

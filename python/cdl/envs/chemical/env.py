@@ -29,9 +29,6 @@ itself; positions have only their diagonal (Assumption A3).
 
 from __future__ import annotations
 
-import argparse
-import os
-import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -39,10 +36,11 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
+from cdl.envs._checks import int_arg
 from cdl.envs._vector import RustVectorEnv, SingleEnv, make_single_env
 from cdl.spec import ActionSpec, Variable, VariableSpec
 
-__all__ = ["GRAPH_NAMES", "ChemicalEnv", "benchmark", "chemical_variables", "make_single"]
+__all__ = ["GRAPH_NAMES", "ChemicalEnv", "chemical_variables", "make_single"]
 
 GRAPH_NAMES = ("chain", "collider", "full", "tree", "jungle", "bidiag", "fork", "random")
 """Named DAG families; each works for any ``num_objects`` (``"chain10"`` etc. also accepted)."""
@@ -58,16 +56,6 @@ def chemical_variables(num_objects: int, num_colors: int) -> VariableSpec:
         state.append(Variable(f"obj{j}.x", "continuous"))
         state.append(Variable(f"obj{j}.y", "continuous"))
     return VariableSpec(state, ActionSpec("discrete", num_objects * num_colors))
-
-
-def _int_arg(name: str, value: Any, low: int, high: int = 2**32 - 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    if value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value}")
-    return int(value)
 
 
 MAX_PARAMETERS = 2**28
@@ -90,7 +78,7 @@ def _optional_std(name: str, value: Any) -> float | None:
 def _threads_arg(num_threads: int | None) -> int | None:
     if num_threads is None:
         return None
-    return _int_arg("num_threads", num_threads, 1)
+    return int_arg("num_threads", num_threads, 1)
 
 
 class ChemicalEnv(RustVectorEnv):
@@ -138,16 +126,16 @@ class ChemicalEnv(RustVectorEnv):
         _core_env: Any = None,
     ) -> None:
         if _core_env is None:
-            num_envs = _int_arg("num_envs", num_envs, 1)
-            num_objects = _int_arg("num_objects", num_objects, 1)
-            num_colors = _int_arg("num_colors", num_colors, 2)
+            num_envs = int_arg("num_envs", num_envs, 1)
+            num_objects = int_arg("num_objects", num_objects, 1)
+            num_colors = int_arg("num_colors", num_colors, 2)
             if 4 * num_objects**3 * num_colors > MAX_PARAMETERS:
                 raise ValueError(
                     f"num_objects={num_objects} with num_colors={num_colors} needs "
                     f"4 N^3 C = {4 * num_objects**3 * num_colors:,} CPT weights, more than "
                     f"{MAX_PARAMETERS:,}"
                 )
-            seed = _int_arg("seed", seed, 0, 2**64 - 1)
+            seed = int_arg("seed", seed, 0, 2**64 - 1)
             text, adjacency = self._graph_arg(graph, num_objects)
             _core_env = _core.ChemicalCore(
                 num_envs,
@@ -158,8 +146,8 @@ class ChemicalEnv(RustVectorEnv):
                 seed,
                 _std_arg("position_std", position_std),
                 _optional_std("ood_position_std", ood_position_std),
-                _int_arg("episode_length", episode_length, 1),
-                _int_arg("goal_interventions", goal_interventions, 0),
+                int_arg("episode_length", episode_length, 1),
+                int_arg("goal_interventions", goal_interventions, 0),
                 _threads_arg(num_threads),
             )
         self._chem = _core_env
@@ -223,12 +211,12 @@ class ChemicalEnv(RustVectorEnv):
             arrays["w2"],
             arrays["b2"],
             arrays["dag"],
-            _int_arg("num_envs", num_envs, 1),
-            _int_arg("seed", seed, 0, 2**64 - 1),
+            int_arg("num_envs", num_envs, 1),
+            int_arg("seed", seed, 0, 2**64 - 1),
             _std_arg("position_std", position_std),
             _optional_std("ood_position_std", ood_position_std),
-            _int_arg("episode_length", episode_length, 1),
-            _int_arg("goal_interventions", goal_interventions, 0),
+            int_arg("episode_length", episode_length, 1),
+            int_arg("goal_interventions", goal_interventions, 0),
             _threads_arg(num_threads),
         )
         return cls(graph="custom", seed=seed, copy=copy, _core_env=core)
@@ -309,74 +297,3 @@ def make_single(**kwargs: Any) -> SingleEnv:
     """Entry point of ``gymnasium.make("cdl/Chemical-v0", ...)``: one env as a gymnasium
     ``Env`` (keyword arguments as for :class:`ChemicalEnv`, without ``num_envs``)."""
     return make_single_env(ChemicalEnv, **kwargs)
-
-
-RELEASE_STEPS_PER_SECOND = {"full": 911.0, "chain": 860.0, "collider": 2592.0}
-"""The authors' Python chemical env (10 objects, resets included) on one core of this machine."""
-
-
-def _wall_and_cpu(fn: Any, repeats: int = 5) -> tuple[float, float]:
-    """Best wall time and best process CPU time (all threads) of ``repeats`` calls, in seconds,
-    after one warm-up call. On a shared machine the CPU time shows the cost of the work itself."""
-    fn()
-    wall, cpu = float("inf"), float("inf")
-    for _ in range(repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        fn()
-        wall = min(wall, time.perf_counter() - start)
-        cpu = min(cpu, time.process_time() - start_cpu)
-    return wall, cpu
-
-
-def benchmark(args: argparse.Namespace) -> None:
-    """``cdl bench env chemical``: env steps/s with autoreset on full, chain and collider (N = 10,
-    C = 5) for B = 1, 256, 4096 on the ``copy=False`` fast path (uniform random actions drawn
-    outside the timing; best of 5 rounds of ``--steps`` batched steps), the ratio to the authors'
-    release (and env steps per CPU-second of the process, which a busy machine distorts less);
-    then the single-env overheads: ``copy=True`` and ``gymnasium.make``."""
-    import gymnasium
-
-    threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"rayon threads: {threads}; load average before: {load}")
-    print(
-        f"{'graph':>9} {'B':>5} {'steps/round':>12} {'env-steps/s':>14} {'us/call':>9} "
-        f"{'x release':>10} {'per CPU-s':>12}"
-    )
-    rng = np.random.default_rng(0)
-    for graph, reference in RELEASE_STEPS_PER_SECOND.items():
-        for b in (1, 256, 4096):
-            env = ChemicalEnv(num_envs=b, graph=graph, copy=False)
-            rounds = args.steps or max(100, 200_000 // b)
-            actions = list(rng.integers(0, env.variables.action.n, size=(64, b)))
-
-            def run(env: ChemicalEnv = env, actions: list[Any] = actions, rounds: int = rounds):
-                for t in range(rounds):
-                    env.step(actions[t % 64])
-
-            seconds, cpu = _wall_and_cpu(run)
-            rate = rounds * b / seconds
-            print(
-                f"{graph:>9} {b:>5} {rounds:>12} {rate:>14,.0f} {1e6 * seconds / rounds:>9.2f} "
-                f"{rate / reference:>9,.0f}x {rounds * b / cpu:>12,.0f}"
-            )
-    release = ", ".join(f"{g} {r:,.0f}" for g, r in RELEASE_STEPS_PER_SECOND.items())
-    print(f"(release: {release} steps/s, its Python env on one core of this machine)")
-    rounds = args.steps or 200_000
-    actions = list(rng.integers(0, 50, size=(64, 1)))
-    copied = ChemicalEnv(num_envs=1, graph="full")
-    single = gymnasium.make("cdl/Chemical-v0", graph="full")
-    single.reset(seed=0)
-    ints = [int(a[0]) for a in actions]
-
-    def run_copy() -> None:
-        for t in range(rounds):
-            copied.step(actions[t % 64])
-
-    def run_single() -> None:
-        for t in range(rounds):
-            single.step(ints[t % 64])
-
-    for name, fn in (("B = 1, copy=True", run_copy), ("gymnasium.make (full)", run_single)):
-        seconds, _ = _wall_and_cpu(fn)
-        print(f"{name:>24}: {1e6 * seconds / rounds:.2f} us/step ({rounds / seconds:,.0f} steps/s)")

@@ -40,9 +40,7 @@ blocked moves and wall hits.
 
 from __future__ import annotations
 
-import argparse
 import os
-import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,6 +51,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
+from cdl.envs._checks import int_arg
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.spec import ActionSpec, Variable, VariableSpec
 
@@ -88,14 +87,6 @@ def physical_variables(
         state.append(Variable(f"{name}.x", "categorical", width))
         state.append(Variable(f"{name}.y", "categorical", height))
     return VariableSpec(state, ActionSpec("discrete", 5 * num_objects))
-
-
-def _int_arg(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    return int(value)
 
 
 def _weight_ranks(weights: Sequence[float] | None, num_objects: int) -> list[int] | None:
@@ -161,23 +152,23 @@ def ground_truth(
         cache: with ``method="auto"`` and ``prune``, read / write the result under
             :func:`cache_dir` (it is always cached in memory for the process).
     """
-    num_objects = _int_arg("num_objects", num_objects, 1)
+    num_objects = int_arg("num_objects", num_objects, 1)
     if method not in ("auto", "exact", "sample"):
         raise ValueError(f"method must be 'auto', 'exact' or 'sample', got {method!r}")
     if samples is not None and method != "sample":
         raise ValueError("samples is only used with method='sample'")
     n_samples = (
-        _core.PHYSICAL_DEFAULT_SAMPLES if samples is None else _int_arg("samples", samples, 1)
+        _core.PHYSICAL_DEFAULT_SAMPLES if samples is None else int_arg("samples", samples, 1)
     )
     graph, exact, transitions = _core.physical_ground_truth(
-        _int_arg("width", width, 2),
-        _int_arg("height", height, 2),
+        int_arg("width", width, 2),
+        int_arg("height", height, 2),
         num_objects,
-        _int_arg("num_random_objects", num_random_objects, 0),
+        int_arg("num_random_objects", num_random_objects, 0),
         _weight_ranks(weights, num_objects),
         method,
         n_samples,
-        _int_arg("seed", seed, 0),
+        int_arg("seed", seed, 0),
         bool(prune),
         str(cache_dir()) if cache else None,
     )
@@ -249,18 +240,18 @@ class PhysicalEnv(RustVectorEnv):
         num_threads: int | None = None,
         copy: bool = True,
     ) -> None:
-        num_objects = _int_arg("num_objects", num_objects, 1)
+        num_objects = int_arg("num_objects", num_objects, 1)
         core = _core.PhysicalCore(
-            _int_arg("num_envs", num_envs, 1),
-            _int_arg("width", width, 2),
-            _int_arg("height", height, 2),
+            int_arg("num_envs", num_envs, 1),
+            int_arg("width", width, 2),
+            int_arg("height", height, 2),
             num_objects,
-            _int_arg("num_random_objects", num_random_objects, 0),
+            int_arg("num_random_objects", num_random_objects, 0),
             _weight_ranks(weights, num_objects),
-            _int_arg("seed", seed, 0),
-            _int_arg("episode_length", episode_length, 1),
-            _int_arg("goal_steps", goal_steps, 0),
-            None if num_threads is None else _int_arg("num_threads", num_threads, 1),
+            int_arg("seed", seed, 0),
+            int_arg("episode_length", episode_length, 1),
+            int_arg("goal_steps", goal_steps, 0),
+            None if num_threads is None else int_arg("num_threads", num_threads, 1),
         )
         self._phys = core
         self.seed = int(seed)
@@ -439,74 +430,3 @@ def make_single(**kwargs: Any) -> SingleEnv:
     if "num_envs" in kwargs:
         raise TypeError("gymnasium.make builds one env; use gymnasium.make_vec for num_envs")
     return SingleEnv(PhysicalEnv(num_envs=1, **kwargs), render_mode=render_mode)
-
-
-# --- benchmark (``cdl bench env physical``) ---------------------------------------------------
-
-RELEASE_STEPS_PER_SECOND = 29_000.0
-"""The authors' Python physical env, 5 objects, resets included, one core of this machine."""
-
-
-def _best_times(fn: Any, repeats: int = 5) -> tuple[float, float]:
-    """Best wall time and best CPU time (all threads of the process) of ``repeats`` calls of
-    ``fn`` in seconds, after one warm-up call."""
-    fn()
-    wall = cpu = float("inf")
-    for _ in range(repeats):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall = min(wall, time.perf_counter() - w)
-        cpu = min(cpu, time.process_time() - c)
-    return wall, cpu
-
-
-def benchmark(args: argparse.Namespace) -> None:
-    """``cdl bench env physical [exhaustive]``: env steps/s with autoreset for B = 1, 256, 4096
-    (``copy=False`` fast path, actions of the scripted policy precomputed outside the timing;
-    best of 5 rounds of ``--steps`` batched steps) per wall second and per CPU second (all
-    threads; on a shared machine the latter shows what the cores deliver), with ratios to the
-    release; move outcomes of 100K transitions of each policy; the time of the exact ground truth
-    (pruned; ``exhaustive`` also times the full enumeration without pruning)."""
-    threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"rayon threads: {threads}; load average before: {load}")
-    print(
-        f"{'B':>6} {'steps/round':>12} {'env-steps/s':>14} {'x release':>10} "
-        f"{'per CPU-s':>14} {'x release':>10}"
-    )
-    release = RELEASE_STEPS_PER_SECOND
-    for b in (1, 256, 4096):
-        env = PhysicalEnv(num_envs=b, seed=0, copy=False)
-        rounds = args.steps or max(200, 400_000 // b)
-        actions = [env.scripted_actions().copy() for _ in range(64)]
-
-        def run(env: PhysicalEnv = env, actions: list[Any] = actions, rounds: int = rounds) -> None:
-            for t in range(rounds):
-                env.step(actions[t % 64])
-
-        wall, cpu = _best_times(run)
-        rate, cpu_rate = rounds * b / wall, rounds * b / cpu
-        print(
-            f"{b:>6} {rounds:>12} {rate:>14,.0f} {rate / release:>9.0f}x "
-            f"{cpu_rate:>14,.0f} {cpu_rate / release:>9.0f}x"
-        )
-    print(f"(release: {RELEASE_STEPS_PER_SECOND:,.0f} steps/s, its Python env on one core)")
-    print(f"{'policy':>9} " + " ".join(f"{k:>15}" for k in (*OUTCOMES, "blocked (all)")))
-    for policy in ("scripted", "uniform"):
-        env = PhysicalEnv(num_envs=1000, seed=0, copy=False)
-        for _ in range(100):
-            env.step(env.policy_actions(policy))
-        c = env.move_counts()
-        print(
-            f"{policy:>9} "
-            + " ".join(f"{c.agent[k]:>15,}" for k in OUTCOMES)
-            + f" {c.blocked:>15,}"
-        )
-    for prune in (True, False) if "exhaustive" in args.rest[1:] else (True,):
-        start = time.perf_counter()
-        truth = ground_truth(method="exact", prune=prune, cache=False)
-        elapsed = time.perf_counter() - start
-        print(
-            f"ground truth 5x5 / 5 objects, exact, prune={prune}: {elapsed:.2f} s "
-            f"({truth.transitions:,} tuples; {int(truth.graph.sum())} of {truth.graph.size} edges)"
-        )

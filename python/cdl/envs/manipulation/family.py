@@ -1,0 +1,67 @@
+"""The manipulation family's record in the environment registry: the paper's settings for it.
+
+This module does not import robosuite: the env is imported when it is first built."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cdl.envs.registry import EnvFamily, PredictionProtocol
+from cdl.spec import VariableSpec
+
+__all__ = ["FAMILY"]
+
+_ARCHITECTURE: dict[str, Any] = {
+    "feature_dim": 128,
+    "predictor_hidden": (128, 64),
+    "residual": True,
+}
+"""CDL's (and so Reg's and Modular's) network on manipulation (App. C.2, Table 4)."""
+
+
+def _make(num_envs: int, seed: int, **kwargs: Any) -> Any:
+    from cdl.envs.manipulation.env import ManipulationEnv
+
+    return ManipulationEnv(num_envs, seed=seed, **kwargs)
+
+
+def _model_defaults(method: str, variant: str | None) -> dict[str, Any]:
+    if method == "cdl":
+        return {**_ARCHITECTURE, "threshold": 0.002}
+    if method == "modular":
+        return dict(_ARCHITECTURE)
+    if method == "reg":
+        return {**_ARCHITECTURE, "penalty": 0.001, "penalty_start": 750_000}
+    if method == "mlp":
+        return {"hidden": (512, 512, 512), "residual": True}
+    if method == "gnn":
+        return {"residual": True}
+    return {}
+
+
+def _protocol(spec: VariableSpec) -> PredictionProtocol:
+    """Markers (variables named ``mkr*``) perturbed with sigma = 1, the other variables scored
+    by log-likelihood."""
+    d = len(spec)
+    perturbed = tuple(i for i in range(d) if spec[i].name.startswith("mkr"))
+    if not perturbed:
+        raise ValueError(
+            f"manipulation spec has no marker variables (names starting with 'mkr'): {spec.names}"
+        )
+    scored = tuple(i for i in range(d) if i not in perturbed)
+    return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0)
+
+
+FAMILY = EnvFamily(
+    name="manipulation",
+    make=_make,
+    default_policy="uniform",
+    default_transitions=28_800_000,
+    requires_data="env='manipulation' trains on a collected dataset: run `cdl collect "
+    "manipulation --transitions N --workers W --out DIR` first and pass data=DIR (--data DIR)",
+    model_defaults=_model_defaults,
+    prediction_protocol=_protocol,
+    ood_note="OOD start states replace the markers by N(0, sigma^2) draws, the other variables "
+    "are scored",
+    gym_id="cdl/Manipulation-v0",
+)

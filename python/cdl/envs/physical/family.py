@@ -1,0 +1,52 @@
+"""The physical family's record in the environment registry: the paper's settings for it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cdl.envs.physical.env import PhysicalEnv
+from cdl.envs.registry import EnvFamily, PredictionProtocol
+from cdl.spec import VariableSpec
+
+__all__ = ["FAMILY"]
+
+_ARCHITECTURE = {"feature_dim": 128, "predictor_hidden": (128, 128)}
+"""CDL's (and so Reg's and Modular's) network sizes on the physical env (App. C.2, Table 4)."""
+
+
+def _make(num_envs: int, seed: int, **kwargs: Any) -> PhysicalEnv:
+    return PhysicalEnv(num_envs=num_envs, seed=seed, **kwargs)
+
+
+def _model_defaults(method: str, variant: str | None) -> dict[str, Any]:
+    if method == "cdl":
+        return {**_ARCHITECTURE, "threshold": 0.01}
+    if method == "modular":
+        return dict(_ARCHITECTURE)
+    if method == "reg":
+        return {**_ARCHITECTURE, "penalty": 0.0, "penalty_start": 0}
+    return {}
+
+
+def _protocol(spec: VariableSpec) -> PredictionProtocol:
+    """In distribution only (as in the paper), every variable scored by accuracy."""
+    return PredictionProtocol(tuple(range(len(spec))), "accuracy")
+
+
+FAMILY = EnvFamily(
+    name="physical",
+    make=_make,
+    default_policy="scripted",
+    default_transitions=2_000_000,
+    model_defaults=_model_defaults,
+    prediction_protocol=_protocol,
+    ood_note="in-distribution only, as in the paper",
+    cmi_bound=True,
+    paper_steps=2_000_000,
+    standard_steps=2_500,
+    paper_results={
+        (None, m): {k: (1.0, 0.0) for k in ("accuracy", "recall", "precision", "f1", "roc_auc")}
+        for m in ("cdl", "reg")
+    },
+    gym_id="cdl/Physical-v0",
+)

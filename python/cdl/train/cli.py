@@ -1,0 +1,116 @@
+"""``cdl train``: flags (one per :class:`~cdl.train.TrainConfig` field, generated), the config
+they give, and the printed report of a finished run."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from cdl._config_fields import add_fields, flag_of, given_fields
+from cdl.train.config import FAST_SETTINGS, RESUMABLE, TrainConfig
+
+__all__ = ["add_arguments", "config_from_args", "main"]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Declare ``cdl train``'s flags on ``p``."""
+    run = p.add_argument_group("run")
+    run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    run.add_argument(
+        "--fast",
+        action="store_true",
+        help="short-run settings: batch 128, lr 3e-3 with cosine decay, CMI EMA 0.95 every 5 "
+        "updates on 128 held-out transitions (explicit flags override them)",
+    )
+    run.add_argument("--threshold", type=float, help="CDL's CMI edge threshold (a model field)")
+    run.add_argument(
+        "--ema-discount", type=float, help="CDL's CMI moving-average discount (a model field)"
+    )
+    add_fields(p.add_argument_group("settings (TrainConfig fields)"), TrainConfig)
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
+    """The :class:`TrainConfig` of parsed ``cdl train`` arguments, and whether to resume."""
+    given = given_fields(args, TrainConfig)
+    if args.resume:
+        try:
+            config = TrainConfig.from_run(args.resume)
+        except ValueError as exc:
+            raise SystemExit(f"--resume {args.resume}: {exc}") from exc
+        fixed = sorted(set(given) - set(RESUMABLE))
+        extra = [f for f in ("fast", "threshold", "ema_discount") if getattr(args, f)]
+        if fixed or extra:
+            flags = {f.name: flag_of(f) for f in dataclasses.fields(TrainConfig)}
+            names = [flags[k] for k in fixed] + ["--" + f.replace("_", "-") for f in extra]
+            allowed = ", ".join(flags[k] for k in RESUMABLE if k != "out")
+            raise SystemExit(
+                f"--resume {args.resume} continues the stored run, which fixes "
+                f"{', '.join(names)}: only {allowed} may change"
+            )
+        given.pop("out", None)
+        config = dataclasses.replace(config, out=str(args.resume), **given)
+        return config, True
+    fields: dict[str, Any] = dict(FAST_SETTINGS) if args.fast else {"model": {}}
+    model = dict(fields.pop("model"))
+    model.update(given.pop("model", {}))
+    for key in ("threshold", "ema_discount"):
+        if getattr(args, key) is not None:
+            model[key] = getattr(args, key)
+    config = TrainConfig(**{**fields, **given, "model": model})
+    if config.out is None:
+        label = config.label().replace(" ", "-")
+        config.out = str(Path("runs") / f"{label}-{config.method}-seed{config.seed}")
+    if (Path(config.out) / "train_config.json").exists():
+        raise SystemExit(
+            f"{config.out} already holds a run: continue it with --resume {config.out}, "
+            "or choose another --out"
+        )
+    return config, False
+
+
+def main(args: argparse.Namespace) -> int:
+    """``cdl train``: train, then print the learned graph, its partition and its metrics."""
+    import numpy as np
+
+    from cdl import graph as cgraph
+    from cdl.train.loop import train
+
+    try:
+        config, resume = config_from_args(args)
+        result = train(config, resume=resume)
+    except ValueError as exc:
+        raise SystemExit(f"cdl train: {exc}") from exc
+    s = result.summary
+    names = s["variables"]
+    print(
+        f"\n{s['env']}, {s['method']}, seed {s['seed']}: {s['steps']} updates in "
+        f"{s['wall_time_s']:.0f} s"
+    )
+    if s["graph"] is not None:
+        g = np.array(s["graph"], dtype=bool)
+        print(f"learned causal graph (CMI >= {s['threshold']}; rows = effect, columns = cause):")
+        print(cgraph.format_graph(g, names))
+        print(cgraph.partition(g).describe(names))
+        kept = s["abstraction"]
+        print(f"      abstraction: phi(s) = ({', '.join(names[i] for i in kept)})")
+    m = s["metrics"]
+    if m:
+        exact = "exact" if m["accuracy"] == 1.0 else "not exact"
+        print(
+            f"vs ground truth: accuracy {m['accuracy']:.4f}, precision {m['precision']:.3f}, "
+            f"recall {m['recall']:.3f}, F1 {m['f1']:.3f} ({exact}; diagonal excluded)"
+        )
+        if "best_accuracy" in m:
+            print(
+                f"  at the best-F1 threshold {m['best_threshold']:.4g} (the paper's evaluation, "
+                f"App. D.2.1): accuracy {m['best_accuracy']:.4f}, F1 {m['best_f1']:.3f}; "
+                f"ROC AUC {m['roc_auc']:.3f}"
+            )
+    if config.out:
+        print(
+            f"results: {config.out}/result.json, {config.out}/graph.png, TensorBoard logs in "
+            f"{config.out}/tb"
+        )
+    return 0
