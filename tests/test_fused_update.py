@@ -1,4 +1,4 @@
-"""The fused Rust training update of CDL (``_core.factored_step``) against torch autograd."""
+"""The fused Rust training update of CDL (``_core.FactoredNetwork``) against torch autograd."""
 
 from __future__ import annotations
 
@@ -153,23 +153,34 @@ def test_fused_update_does_not_depend_on_the_thread_count(tmp_path) -> None:
         assert np.array_equal(one[key], two[key]), key
 
 
-def _step_args(model: CDL, obs: torch.Tensor, actions: torch.Tensor) -> list:
-    """Valid arguments of ``_core.factored_step`` for one non-causal update."""
+def _network(model: CDL, **overrides: object) -> _core.FactoredNetwork:
+    """``model``'s layout as a ``_core.FactoredNetwork``, built here from the model's parts."""
+    args: dict[str, object] = {
+        "slot_start": model.features._slot_start.numpy(),
+        "state_slot": model.encoder._slot_of_input[:-1].numpy(),
+        "classes": np.array([v.num_classes for v in model.spec.state], dtype=np.int64),
+        "features": model.features.weight.shape[2],
+        "layers": [(w.shape[1], w.shape[2]) for w in model.predictor.weights],
+        "log_std": (model.heads.log_std_min, model.heads.log_std_span),
+    }
+    return _core.FactoredNetwork(**{**args, **overrides})  # type: ignore[arg-type]
+
+
+def _step_args(
+    model: CDL, obs: torch.Tensor, actions: torch.Tensor
+) -> tuple[_core.FactoredNetwork, list]:
+    """``model``'s network and valid arguments of its ``step`` for one non-causal update."""
     masks, variants = model._training_masks(obs.shape[0], 1, obs.device)
     enc, heads, feats = model.encoder, model.heads, model.features
     norm = torch.stack(
         [enc.input_loc, enc.input_scale, heads.target_loc[:, 0], heads.target_scale[:, 0]], 1
     )
-    return [
-        feats.weight.detach().numpy(),
-        feats.bias.detach().numpy(),
-        feats._slot_start.numpy(),
-        [w.detach().numpy() for w in model.predictor.weights],
-        [b.detach().numpy() for b in model.predictor.biases],
-        enc._slot_of_input[:-1].numpy(),
-        np.array([v.num_classes for v in model.spec.state], dtype=np.int64),
+    params = [feats.weight, feats.bias]
+    for w, b in zip(model.predictor.weights, model.predictor.biases, strict=True):
+        params += [w, b]
+    return _network(model), [
+        [p.detach().numpy() for p in params],
         norm.numpy(),
-        (heads.log_std_min, heads.log_std_span),
         obs.numpy(),
         actions.to(torch.int32).numpy(),
         masks.permute(2, 1, 0).contiguous().numpy(),
@@ -182,41 +193,75 @@ def test_fused_update_rejects_bad_inputs() -> None:
     spec = mixed_spec()
     model = model_for(spec)
     obs, actions = segments(spec, 4, 2, seed=0)
-    args = _step_args(model, obs, actions)
-    nll, *_ = _core.factored_step(*args)
+    network, args = _step_args(model, obs, actions)
+    nll, grads = network.step(*args)
     assert nll.shape == (2, 2)
+    assert [g.shape for g in grads] == [p.shape for p in args[0]]
 
     def call(index: int, value: object) -> None:
         bad = list(args)
         bad[index] = value
-        _core.factored_step(*bad)
+        network.step(*bad)
 
     wrong_class = obs.clone()
     wrong_class[1, 0, 3] = 4.0  # c2 has 4 classes
     with pytest.raises(ValueError, match="states value 4 at flat position"):
-        call(9, wrong_class.numpy())
+        call(2, wrong_class.numpy())
     fractional = obs.clone()
     fractional[0, 1, 0] = 0.5
     with pytest.raises(ValueError, match=r"states value 0\.5"):
-        call(9, fractional.numpy())
+        call(2, fractional.numpy())
     with pytest.raises(ValueError, match=r"actions value 6 .* out of range"):
-        call(10, np.full(tuple(actions.shape), 6, dtype=np.int32))
-    no_input = args[11].copy()
+        call(3, np.full(tuple(actions.shape), 6, dtype=np.int32))
+    no_input = args[4].copy()
     no_input[3, 2] = False
     with pytest.raises(ValueError, match="mask allows no input for sample 3, output 2"):
-        call(11, no_input)
+        call(4, no_input)
     with pytest.raises(ValueError, match="gumbel must have"):
-        call(12, args[12][:, :, :, :-1].copy())
+        call(5, args[5][:, :, :, :-1].copy())
     with pytest.raises(ValueError, match="norm must have shape"):
-        call(7, args[7][:-1].copy())
-    with pytest.raises(ValueError, match="layer 1 reads 16 inputs, the previous gives 12"):
-        call(3, [args[3][0], args[3][0][:, :8].copy(), args[3][2]])
+        call(1, args[1][:-1].copy())
+    params = args[0]
+    with pytest.raises(ValueError, match=r"params\[4\] must have shape \[5, 8, 12\]"):
+        call(0, [*params[:4], params[2][:, :8].copy(), *params[5:]])
+    with pytest.raises(ValueError, match="params must list 8 arrays"):
+        call(0, params[:-1])
     with pytest.raises(ValueError, match="states must have shape"):
-        call(9, obs[:, :1].numpy())
+        call(2, obs[:, :1].numpy())
     with pytest.raises(ValueError, match="C-contiguous"):
-        call(11, args[11].transpose(1, 0, 2))
+        call(4, args[4].transpose(1, 0, 2))
     with pytest.raises(ValueError, match="obs must have shape"):
         model.loss_backward(obs[:, :1], actions[:, :0], 0)
+
+
+def test_fused_network_rejects_bad_layouts() -> None:
+    """The layout is checked once, when the network is built, with a message naming the part."""
+    model = model_for(mixed_spec())
+    with pytest.raises(ValueError, match="layer 1 reads 16 inputs, the previous gives 12"):
+        _network(model, layers=[(12, 16), (8, 16), (5, 8)])
+    with pytest.raises(ValueError, match="last layer must give at least 4 outputs"):
+        _network(model, layers=[(12, 16), (8, 12), (3, 8)])
+    with pytest.raises(ValueError, match="state_slot must list distinct slots"):
+        _network(model, state_slot=np.zeros(5, dtype=np.int64))
+    with pytest.raises(ValueError, match="variable 0 needs 2 input columns, its slot 0 has 3"):
+        _network(model, classes=np.array([2, 0, 4, 0, 0], dtype=np.int64))
+    with pytest.raises(ValueError, match="isa must be"):
+        _network(model, isa="sse9")
+    assert _network(model).isa in {"scalar", "avx2", "avx512"}
+
+
+def test_every_instruction_set_gives_the_same_update() -> None:
+    """The scalar, AVX2 and AVX-512 passes agree (bit for bit where only the vector loops
+    differ; the AVX-512 matrix products round differently, so to float rounding)."""
+    model = model_for(mixed_spec())
+    obs, actions = segments(model.spec, 9, 3, seed=4)
+    _, args = _step_args(model, obs, actions)
+    results = [_network(model, isa=isa).step(*args) for isa in ("scalar", "avx2", "avx512")]
+    (nll_s, grads_s), *others = results
+    for nll, grads in others:
+        np.testing.assert_allclose(nll, nll_s, rtol=1e-5)
+        for g, want in zip(grads, grads_s, strict=True):
+            np.testing.assert_allclose(g, want, rtol=1e-4, atol=1e-6 * float(np.abs(want).max()))
 
 
 def test_feedback_standardises_continuous_predictions() -> None:
@@ -284,7 +329,7 @@ def test_fused_network_follows_parameter_and_normalisation_changes() -> None:
 
     def fresh() -> torch.Tensor:
         twin = copy.deepcopy(model)
-        twin.__dict__.pop("_network_cache", None)
+        assert "_fused_cache" not in twin.__dict__ and "_core_network" not in twin.__dict__
         return twin.cmi_batch(*batch)
 
     d = len(spec)

@@ -198,8 +198,8 @@ def test_fallback_takes_gradients_from_the_mapping() -> None:
 
 
 def test_fused_update_equals_step_then_adam_bitwise() -> None:
-    """``_core.factored_update`` is ``factored_step`` followed by ``adam_step`` on its
-    gradients, bit for bit (the same Rust Adam on the same gradients)."""
+    """``FactoredNetwork.update`` is its ``step`` followed by ``adam_step`` on the gradients,
+    bit for bit (the same Rust Adam on the same gradients)."""
     from test_fused_update import _step_args
 
     spec = mixed_spec()
@@ -208,17 +208,16 @@ def test_fused_update_equals_step_then_adam_bitwise() -> None:
         model = model_for(spec, seed=3)
         obs, actions = segments(spec, 12, 2, seed=1)
         torch.manual_seed(5)
-        args = _step_args(model, obs, actions)
+        network, args = _step_args(model, obs, actions)
         params = model._fused_parameters()
         moments = [
             (np.full(p.shape, 0.01, np.float32), np.full(p.shape, 0.02, np.float32)) for p in params
         ]
         m, v = [a for a, _ in moments], [b for _, b in moments]
         if fused:
-            nll = _core.factored_update(*args, m, v, 3, 1e-2, 0.9, 0.99, 1e-8)
+            nll = network.update(*args, m, v, 3, 1e-2, 0.9, 0.99, 1e-8)
         else:
-            nll, gw, gb, layer_grads = _core.factored_step(*args)
-            grads = [gw, gb, *(g for pair in layer_grads for g in pair)]
+            nll, grads = network.step(*args)
             _core.adam_step(
                 [p.detach().numpy() for p in params], grads, m, v, 3, 1e-2, 0.9, 0.99, 1e-8
             )
@@ -237,22 +236,22 @@ def test_fused_update_rejects_bad_moments() -> None:
     spec = mixed_spec()
     model = model_for(spec, seed=3)
     obs, actions = segments(spec, 4, 2, seed=1)
-    args = _step_args(model, obs, actions)
+    network, args = _step_args(model, obs, actions)
     params = model._fused_parameters()
     before = [p.detach().clone() for p in params]
     m = [np.zeros(p.shape, np.float32) for p in params]
     v = [np.zeros(p.shape, np.float32) for p in params]
     with pytest.raises(ValueError, match="one array per parameter"):
-        _core.factored_update(*args, m[:-1], v[:-1], 1, 1e-3, 0.9, 0.999, 1e-8)
+        network.update(*args, m[:-1], v[:-1], 1, 1e-3, 0.9, 0.999, 1e-8)
     bad = [*m[:2], np.zeros((1, 2, 3), np.float32), *m[3:]]
     with pytest.raises(ValueError, match=r"exp_avgs\[2\]"):
-        _core.factored_update(*args, bad, v, 1, 1e-3, 0.9, 0.999, 1e-8)
-    frozen = [a.copy() for a in args[3]]
-    frozen[0].flags.writeable = False
-    with pytest.raises(ValueError, match="layer_w must be a writeable array"):
-        _core.factored_update(*args[:3], frozen, *args[4:], m, v, 1, 1e-3, 0.9, 0.999, 1e-8)
+        network.update(*args, bad, v, 1, 1e-3, 0.9, 0.999, 1e-8)
+    frozen = [a.copy() for a in args[0]]
+    frozen[2].flags.writeable = False
+    with pytest.raises(ValueError, match="params must be writeable arrays"):
+        network.update(frozen, *args[1:], m, v, 1, 1e-3, 0.9, 0.999, 1e-8)
     with pytest.raises(ValueError, match="step"):
-        _core.factored_update(*args, m, v, 0, 1e-3, 0.9, 0.999, 1e-8)
+        network.update(*args, m, v, 0, 1e-3, 0.9, 0.999, 1e-8)
     for p, q in zip(params, before, strict=True):
         assert torch.equal(p.detach(), q)  # nothing changed by the rejected calls
     assert all(np.all(a == 0) for a in m + v)

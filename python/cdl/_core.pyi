@@ -162,85 +162,85 @@ def max_features_backward(
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """``(grad_w [J, K, F], grad_b [J, S, F], grad_x [N, K])`` of ``sum(grad * pooled)``."""
 
-def factored_step(
-    w: npt.NDArray[np.float32],
-    b: npt.NDArray[np.float32],
-    slot_start: npt.NDArray[np.int64],
-    layer_w: list[npt.NDArray[np.float32]],
-    layer_b: list[npt.NDArray[np.float32]],
-    state_slot: npt.NDArray[np.int64],
-    classes: npt.NDArray[np.int64],
-    norm: npt.NDArray[np.float32],
-    log_std: tuple[float, float],
-    states: npt.NDArray[np.float32],
-    actions: npt.NDArray[np.int32],
-    mask: npt.NDArray[np.bool_],
-    gumbel: npt.NDArray[np.float32],
-    variants: int,
-) -> tuple[
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]],
-]:
-    """One fused CDL training update (``cdl.models.CDL.loss_backward``): the ``H``-step rollout
-    of ``variants`` masked copies of the batch, the negative log-likelihood ``[H, V]`` and the
-    gradients of its sum for ``w [J, K, F]``, ``b [J, S, F]`` and each layer
-    ``(layer_w[l] [J, out, in], layer_b[l] [J, out, 1])``.
+@final
+class FactoredNetwork:
+    """CDL's fused network over one fixed layout (Python API: ``cdl.models.CDL``), built once.
 
-    Variable ``i`` is categorical with ``classes[i]`` classes, or continuous where it is 0, with
-    ``norm[i]`` = (input loc, input scale, target loc, target scale); ``state_slot [d]`` is each
-    variable's slot (the remaining slot is the action's). ``states [B, H + 1, d]``,
-    ``actions [B, H]``, ``mask [V * B, J, S]`` (true = use the slot), ``gumbel [H - 1, J, C,
-    V * B]`` (``C`` = the most classes, at least 1), ``log_std = (min, span)`` of the Normal
-    heads. Invalid shapes or values raise ValueError naming the argument."""
+    ``slot_start [S + 1]``: slot ``s`` owns input columns ``slot_start[s] .. slot_start[s + 1]``;
+    ``state_slot [d]``: each state variable's slot (the remaining slot is the action's);
+    ``classes [d]``: the classes of each variable, 0 for a continuous one; ``features``: ``F``;
+    ``layers``: each layer's ``(outputs, inputs)``, first to last; ``log_std = (min, span)`` of
+    the Normal heads; ``isa``: ``"scalar"``, ``"avx2"``, ``"avx512"`` or None (the widest the
+    CPU has, which also replaces a wider one asked for). An inconsistent layout raises
+    ValueError naming the part at fault.
 
-def factored_update(
-    w: npt.NDArray[np.float32],
-    b: npt.NDArray[np.float32],
-    slot_start: npt.NDArray[np.int64],
-    layer_w: list[npt.NDArray[np.float32]],
-    layer_b: list[npt.NDArray[np.float32]],
-    state_slot: npt.NDArray[np.int64],
-    classes: npt.NDArray[np.int64],
-    norm: npt.NDArray[np.float32],
-    log_std: tuple[float, float],
-    states: npt.NDArray[np.float32],
-    actions: npt.NDArray[np.int32],
-    mask: npt.NDArray[np.bool_],
-    gumbel: npt.NDArray[np.float32],
-    variants: int,
-    exp_avgs: list[npt.NDArray[np.float32]],
-    exp_avg_sqs: list[npt.NDArray[np.float32]],
-    step: int,
-    lr: float,
-    beta1: float,
-    beta2: float,
-    eps: float,
-) -> npt.NDArray[np.float64]:
-    """:func:`factored_step` followed by :func:`adam_step` on its gradients, in one call
-    (``cdl.models.CDL.update``; the same values bit for bit). The parameters ``w``, ``b``,
-    ``layer_w``, ``layer_b`` (writeable) are updated in place, and so are their moving averages
-    ``exp_avgs`` and ``exp_avg_sqs``, listed in the order ``w``, ``b``, ``layer_w[0]``,
-    ``layer_b[0]``, ``layer_w[1]``, ... Returns the negative log-likelihood ``[H, V]``. Invalid
-    arguments raise ValueError before anything is changed."""
+    The methods take ``params``: ``w [J, K, F]``, ``b [J, S, F]``, then each layer's
+    ``[J, out, in]`` weight and ``[J, out, 1]`` bias (float32, C-contiguous), and
+    ``norm [d, 4]`` = (input loc, input scale, target loc, target scale) per variable.
+    """
 
-def factored_cmi(
-    w: npt.NDArray[np.float32],
-    b: npt.NDArray[np.float32],
-    slot_start: npt.NDArray[np.int64],
-    layer_w: list[npt.NDArray[np.float32]],
-    layer_b: list[npt.NDArray[np.float32]],
-    state_slot: npt.NDArray[np.int64],
-    classes: npt.NDArray[np.int64],
-    norm: npt.NDArray[np.float32],
-    log_std: tuple[float, float],
-    states: npt.NDArray[np.float32],
-    actions: npt.NDArray[np.int32],
-) -> npt.NDArray[np.float64]:
-    """CMI estimates ``[J, S]`` (slot order) of the network of :func:`factored_step` on the
-    transitions ``states [B, 2, d]`` (``s``, ``s'``), ``actions [B]``: the batch mean of
-    ``log p(s_j' | all) - log p(s_j' | all but slot s)``."""
+    def __new__(
+        cls,
+        slot_start: npt.NDArray[np.int64],
+        state_slot: npt.NDArray[np.int64],
+        classes: npt.NDArray[np.int64],
+        features: int,
+        layers: list[tuple[int, int]],
+        log_std: tuple[float, float],
+        isa: str | None = None,
+    ) -> FactoredNetwork: ...
+    @property
+    def isa(self) -> str:
+        """The instruction set the passes run on."""
+    def step(
+        self,
+        params: list[npt.NDArray[np.float32]],
+        norm: npt.NDArray[np.float32],
+        states: npt.NDArray[np.float32],
+        actions: npt.NDArray[np.int32],
+        mask: npt.NDArray[np.bool_],
+        gumbel: npt.NDArray[np.float32],
+        variants: int,
+    ) -> tuple[npt.NDArray[np.float64], list[npt.NDArray[np.float32]]]:
+        """One fused training pass (``cdl.models.CDL.loss_backward``): the ``H``-step rollout of
+        ``variants`` masked copies of ``states [B, H + 1, d]``, ``actions [B, H]`` under
+        ``mask [V * B, J, S]`` (true = use the slot) with the Gumbel noise ``gumbel [H - 1, J,
+        C, V * B]`` (``C`` = the most classes, at least 1). Returns the negative
+        log-likelihood ``[H, V]`` and the gradient of its sum for every parameter, in the order
+        and shapes of ``params``. Invalid shapes or values raise ValueError naming the
+        argument."""
+    def update(
+        self,
+        params: list[npt.NDArray[np.float32]],
+        norm: npt.NDArray[np.float32],
+        states: npt.NDArray[np.float32],
+        actions: npt.NDArray[np.int32],
+        mask: npt.NDArray[np.bool_],
+        gumbel: npt.NDArray[np.float32],
+        variants: int,
+        exp_avgs: list[npt.NDArray[np.float32]],
+        exp_avg_sqs: list[npt.NDArray[np.float32]],
+        step: int,
+        lr: float,
+        beta1: float,
+        beta2: float,
+        eps: float,
+    ) -> npt.NDArray[np.float64]:
+        """:meth:`step` followed by :func:`adam_step` on its gradients, in one call
+        (``cdl.models.CDL.update``; the same values bit for bit): ``params`` (writeable) and
+        their moving averages ``exp_avgs``, ``exp_avg_sqs`` (in the order of ``params``) are
+        updated in place. Returns the negative log-likelihood ``[H, V]``. Invalid arguments
+        raise ValueError before anything is changed."""
+    def cmi(
+        self,
+        params: list[npt.NDArray[np.float32]],
+        norm: npt.NDArray[np.float32],
+        states: npt.NDArray[np.float32],
+        actions: npt.NDArray[np.int32],
+    ) -> npt.NDArray[np.float64]:
+        """CMI estimates ``[J, S]`` (slot order) on the transitions ``states [B, 2, d]``
+        (``s``, ``s'``), ``actions [B]``: the batch mean of ``log p(s_j' | all) - log p(s_j' |
+        all but slot s)`` (paper Eq. 2)."""
 
 def adam_step(
     params: list[npt.NDArray[np.float32]],

@@ -140,8 +140,8 @@ def adam_step(
 
 @dataclass
 class FusedAdamStep:
-    """What a fused update (``cdl._core.factored_update``) needs to apply one Adam step itself:
-    the moving averages of the parameters (float32 views of ``optimizer.state``, in the
+    """What a fused update (``cdl._core.FactoredNetwork.update``) needs to apply one Adam step
+    itself: the moving averages of the parameters (float32 views of ``optimizer.state``, in the
     parameters' order), the step number this update takes and the group's hyper-parameters.
     Call :meth:`commit` once the step has been applied, to advance ``optimizer.state``'s step
     counters as ``optimizer.step()`` would."""

@@ -550,11 +550,12 @@ impl ChemicalEnv {
         Ok(())
     }
 
-    /// The goal colors `[B, N]`.
-    pub fn goals(&self) -> Vec<u8> {
+    /// The goal colors `[B, N]`, as [`Self::set_goals`] takes them (and as the physical
+    /// engine's `goals` gives its goal cells).
+    pub fn goals(&self) -> Vec<i64> {
         self.chunks
             .iter()
-            .flat_map(|c| c.goals.iter().copied())
+            .flat_map(|c| c.goals.iter().map(|&g| i64::from(g)))
             .collect()
     }
 

@@ -39,11 +39,17 @@ pub(crate) struct Dims {
 }
 
 impl FactoredNet<'_> {
-    /// The shapes of a pass over `seg`, or the first argument that does not fit.
-    pub(crate) fn dims(&self, seg: &Segments<'_>) -> Result<Dims, NnError> {
+    /// `Ok` where the network's parts fit together: slots, variables, layers and heads (its
+    /// parameters' lengths included); else the first that does not, by name.
+    pub fn check_layout(&self) -> Result<(), NnError> {
+        self.layout().map(|_| ())
+    }
+
+    /// [`Self::check_layout`], and the action's slot and `C`, the most classes (at least 1).
+    fn layout(&self) -> Result<(usize, usize), NnError> {
         let feat = &self.features;
         feat.validate()?;
-        let (k, s, j, f) = (feat.width(), feat.slots(), feat.outputs, feat.features);
+        let (s, j, f) = (feat.slots(), feat.outputs, feat.features);
         let bad = |message: String| Err(NnError::Network { message });
         if self.state_slot.len() != j || self.variables.len() != j || s != j + 1 {
             return bad(format!(
@@ -120,6 +126,15 @@ impl FactoredNet<'_> {
             })
             .max()
             .unwrap_or(1);
+        Ok((action_slot, c))
+    }
+
+    /// The shapes of a pass over `seg`, or the first argument that does not fit.
+    pub(crate) fn dims(&self, seg: &Segments<'_>) -> Result<Dims, NnError> {
+        let (action_slot, c) = self.layout()?;
+        let feat = &self.features;
+        let (k, s, j, f) = (feat.width(), feat.slots(), feat.outputs, feat.features);
+        let bad = |message: String| Err(NnError::Network { message });
         let (b, h, v) = (seg.batch, seg.horizon, seg.variants);
         let n = v * b;
         if h == 0 || b == 0 || v == 0 {

@@ -326,8 +326,7 @@ impl ChemicalCore {
     /// The goal colors `[B, N]`.
     fn goals<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
         let (b, n) = (self.env.num_envs(), self.num_objects());
-        let goals = self.env.goals().into_iter().map(i64::from).collect();
-        Array2::from_shape_vec((b, n), goals)
+        Array2::from_shape_vec((b, n), self.env.goals())
             .expect("b * n entries")
             .into_pyarray(py)
     }

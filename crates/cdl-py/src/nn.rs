@@ -1,12 +1,14 @@
-//! Bindings for `cdl-nn`: the fused per-input linear features + masked max (CDL's network).
+//! Bindings for `cdl-nn`: the per-input linear features + masked max kernels, CDL's fused
+//! network as one stateful object over a fixed layout ([`FactoredNetwork`]), and Adam.
 
 use cdl_nn::{
-    Adam, AdamBuffers, Dense, FactoredNet, NnError, PerInputLinear, Segments, StepResult, Variable,
+    Adam, AdamBuffers, Dense, FactoredNet, Isa, NnError, PerInputLinear, Segments, StepResult,
+    Variable,
 };
-use numpy::ndarray::{Array2, Array3, Array4};
+use numpy::ndarray::{Array2, Array3, Array4, ArrayD, IxDyn};
 use numpy::{
-    IntoPyArray, PyArray2, PyArray3, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
-    PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArray3, PyReadwriteArrayDyn,
+    IntoPyArray, PyArray2, PyArray3, PyArray4, PyArrayDyn, PyArrayMethods, PyReadonlyArray1,
+    PyReadonlyArray2, PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArrayDyn,
     PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyValueError;
@@ -220,253 +222,153 @@ fn indices(name: &str, values: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize
         .collect()
 }
 
-/// The owned pieces of a [`FactoredNet`] parsed from Python arguments.
-struct NetParts<'a> {
+/// CDL's network (`cdl_nn::FactoredNet`) over one fixed layout, built once: the slots' input
+/// columns, each state variable's slot and classes, the layers' widths, the Normal heads'
+/// `log std` range and the instruction set. Its methods take the parameters (`params`: `w [J,
+/// K, F]`, `b [J, S, F]`, then each layer's `[J, out, in]` weight and `[J, out, 1]` bias, all
+/// float32 and C-contiguous; numpy views of torch tensors serve), the standardisation `norm
+/// [d, 4]` and the batch; every shape is checked against the layout.
+#[pyclass(module = "cdl._core", frozen)]
+pub struct FactoredNetwork {
     starts: Vec<usize>,
-    w: &'a [f32],
-    b: &'a [f32],
-    dims: (usize, usize),
-    layers: Vec<Dense<'a>>,
     state_slot: Vec<usize>,
-    variables: Vec<Variable>,
+    /// Per state variable: its classes, 0 for a continuous one.
+    classes: Vec<usize>,
+    /// `J` and `F`.
+    outputs: usize,
+    features: usize,
+    /// Per layer `(outputs, inputs)`.
+    layers: Vec<(usize, usize)>,
     log_std: (f32, f32),
+    isa: Isa,
 }
 
-impl NetParts<'_> {
-    fn net(&self) -> FactoredNet<'_> {
-        FactoredNet {
-            features: PerInputLinear {
-                w: self.w,
-                b: self.b,
-                slot_start: &self.starts,
-                outputs: self.dims.0,
-                features: self.dims.1,
-            },
-            layers: self.layers.clone(),
-            state_slot: &self.state_slot,
-            variables: &self.variables,
-            log_std_min: self.log_std.0,
-            log_std_span: self.log_std.1,
-            isa: cdl_nn::Isa::detect(),
+impl FactoredNetwork {
+    /// The shape of every parameter, in the order of `params`.
+    fn shapes(&self) -> Vec<Vec<usize>> {
+        let (j, f) = (self.outputs, self.features);
+        let (k, s) = (self.starts[self.starts.len() - 1], self.starts.len() - 1);
+        let mut shapes = vec![vec![j, k, f], vec![j, s, f]];
+        for &(o, i) in &self.layers {
+            shapes.extend([vec![j, o, i], vec![j, o, 1]]);
         }
+        shapes
     }
-}
 
-/// The network arguments shared by `factored_step` and `factored_cmi`.
-#[allow(clippy::too_many_arguments)]
-fn net_parts<'a>(
-    w: &'a PyReadonlyArray3<'_, f32>,
-    b: &'a PyReadonlyArray3<'_, f32>,
-    slot_start: &PyReadonlyArray1<'_, i64>,
-    layer_w: &'a [PyReadonlyArray3<'_, f32>],
-    layer_b: &'a [PyReadonlyArray3<'_, f32>],
-    state_slot: &PyReadonlyArray1<'_, i64>,
-    classes: &PyReadonlyArray1<'_, i64>,
-    norm: &PyReadonlyArray2<'_, f32>,
-    log_std: (f32, f32),
-) -> PyResult<NetParts<'a>> {
-    let starts = slot_starts(slot_start)?;
-    let (outputs, _, features) = w.as_array().dim();
-    if layer_w.len() != layer_b.len() {
-        return Err(PyValueError::new_err(format!(
-            "layer_w and layer_b must list the same layers, got {} and {}",
-            layer_w.len(),
-            layer_b.len()
-        )));
-    }
-    let mut layers = Vec::with_capacity(layer_w.len());
-    for (l, (lw, lb)) in layer_w.iter().zip(layer_b).enumerate() {
-        let (_, outputs, inputs) = lw.as_array().dim();
-        if lb.shape()[1..] != [outputs, 1] {
+    /// The parameters' data, each checked against its shape in the layout.
+    fn params<'a>(&self, params: &'a [PyReadonlyArrayDyn<'_, f32>]) -> PyResult<Vec<&'a [f32]>> {
+        let want = self.shapes();
+        let shapes: Vec<&[usize]> = params.iter().map(|p| p.shape()).collect();
+        if shapes.len() != want.len() {
             return Err(PyValueError::new_err(format!(
-                "layer_b[{l}] must have shape [J, {outputs}, 1], got {:?}",
-                lb.shape()
+                "params must list {} arrays (w, b, then each layer's weight and bias), got {}",
+                want.len(),
+                shapes.len()
             )));
         }
-        layers.push(Dense {
-            w: slice("layer_w", lw)?,
-            b: slice("layer_b", lb)?,
-            inputs,
-            outputs,
-        });
+        for (i, (got, want)) in shapes.iter().zip(&want).enumerate() {
+            if got != want {
+                return Err(PyValueError::new_err(format!(
+                    "params[{i}] must have shape {want:?}, got {got:?}"
+                )));
+            }
+        }
+        params
+            .iter()
+            .map(|p| contiguous("params", p.as_slice()))
+            .collect()
     }
-    let classes = indices("classes", classes)?;
-    if norm.shape() != [classes.len(), 4] {
-        return Err(PyValueError::new_err(format!(
-            "norm must have shape [d={}, 4], got {:?}",
-            classes.len(),
-            norm.shape()
-        )));
+
+    /// The state variables with the standardisation `norm [d, 4]` = (input loc, input scale,
+    /// target loc, target scale).
+    fn variables(&self, norm: &PyReadonlyArray2<'_, f32>) -> PyResult<Vec<Variable>> {
+        if norm.shape() != [self.classes.len(), 4] {
+            return Err(PyValueError::new_err(format!(
+                "norm must have shape [d={}, 4], got {:?}",
+                self.classes.len(),
+                norm.shape()
+            )));
+        }
+        Ok(self
+            .classes
+            .iter()
+            .zip(slice("norm", norm)?.chunks(4))
+            .map(|(&classes, p)| match classes {
+                0 => Variable::Continuous {
+                    input_loc: p[0],
+                    input_scale: p[1],
+                    target_loc: p[2],
+                    target_scale: p[3],
+                },
+                classes => Variable::Categorical { classes },
+            })
+            .collect())
     }
-    let variables = classes
-        .iter()
-        .zip(slice("norm", norm)?.chunks(4))
-        .map(|(&classes, p)| match classes {
-            0 => Variable::Continuous {
-                input_loc: p[0],
-                input_scale: p[1],
-                target_loc: p[2],
-                target_scale: p[3],
+
+    /// The network of `params` (checked by [`Self::params`]) and `variables`.
+    fn net<'a>(&'a self, params: &[&'a [f32]], variables: &'a [Variable]) -> FactoredNet<'a> {
+        FactoredNet {
+            features: PerInputLinear {
+                w: params[0],
+                b: params[1],
+                slot_start: &self.starts,
+                outputs: self.outputs,
+                features: self.features,
             },
-            classes => Variable::Categorical { classes },
-        })
-        .collect();
-    Ok(NetParts {
-        starts,
-        w: slice("w", w)?,
-        b: slice("b", b)?,
-        dims: (outputs, features),
-        layers,
-        state_slot: indices("state_slot", state_slot)?,
-        variables,
-        log_std,
-    })
-}
-
-type LayerGrads<'py> = Vec<(Bound<'py, PyArray3<f32>>, Bound<'py, PyArray3<f32>>)>;
-type StepOut<'py> = (
-    Bound<'py, PyArray2<f64>>,
-    Bound<'py, PyArray3<f32>>,
-    Bound<'py, PyArray3<f32>>,
-    LayerGrads<'py>,
-);
-
-/// One fused CDL training update (`cdl_nn::FactoredNet`): the `H`-step rollout of `variants`
-/// masked copies of the batch, the negative log-likelihood `[H, V]` and the gradients of its sum
-/// for the extractors `w [J, K, F]`, `b [J, S, F]` and every layer `layer_w[l] [J, out, in]`,
-/// `layer_b[l] [J, out, 1]`, in those shapes.
-///
-/// State variable `i` is categorical with `classes[i]` classes, or continuous where
-/// `classes[i] == 0`, with the standardisation `norm [d, 4]` = (input loc, input scale, target
-/// loc, target scale). `states [B, H + 1, d]` (float32), `actions [B, H]` (int32),
-/// `mask [V * B, J, S]`, `gumbel [H - 1, J, C, V * B]` (`C` = the most classes, at least 1);
-/// `log_std = (min, span)` of the Normal heads.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn factored_step<'py>(
-    py: Python<'py>,
-    w: PyReadonlyArray3<'py, f32>,
-    b: PyReadonlyArray3<'py, f32>,
-    slot_start: PyReadonlyArray1<'py, i64>,
-    layer_w: Vec<PyReadonlyArray3<'py, f32>>,
-    layer_b: Vec<PyReadonlyArray3<'py, f32>>,
-    state_slot: PyReadonlyArray1<'py, i64>,
-    classes: PyReadonlyArray1<'py, i64>,
-    norm: PyReadonlyArray2<'py, f32>,
-    log_std: (f32, f32),
-    states: PyReadonlyArray3<'py, f32>,
-    actions: PyReadonlyArray2<'py, i32>,
-    mask: PyReadonlyArray3<'py, bool>,
-    gumbel: PyReadonlyArray4<'py, f32>,
-    variants: usize,
-) -> PyResult<StepOut<'py>> {
-    let params = NetParams {
-        w: &w,
-        b: &b,
-        layer_w: &layer_w,
-        layer_b: &layer_b,
-    };
-    let batch = StepBatch {
-        states: &states,
-        actions: &actions,
-        mask: &mask,
-        gumbel: &gumbel,
-        variants,
-    };
-    let shared = SharedArgs {
-        slot_start: &slot_start,
-        state_slot: &state_slot,
-        classes: &classes,
-        norm: &norm,
-        log_std,
-    };
-    let result = step_pass(py, &params, &shared, &batch)?;
-    let (j, k, f) = w.as_array().dim();
-    let s = b.as_array().dim().1;
-    let grads = result
-        .layers
-        .into_iter()
-        .zip(&layer_w)
-        .map(|((gw, gb), lw)| {
-            let (_, outputs, inputs) = lw.as_array().dim();
-            (
-                array3(py, (j, outputs, inputs), gw),
-                array3(py, (j, outputs, 1), gb),
-            )
-        })
-        .collect();
-    Ok((
-        nll_array(py, result.nll, &states, variants),
-        array3(py, (j, k, f), result.features_w),
-        array3(py, (j, s, f), result.features_b),
-        grads,
-    ))
-}
-
-/// The parameters of a factored network, borrowed for reading.
-struct NetParams<'a, 'py> {
-    w: &'a PyReadonlyArray3<'py, f32>,
-    b: &'a PyReadonlyArray3<'py, f32>,
-    layer_w: &'a [PyReadonlyArray3<'py, f32>],
-    layer_b: &'a [PyReadonlyArray3<'py, f32>],
-}
-
-/// The arguments of a factored network that are not parameters.
-struct SharedArgs<'a, 'py> {
-    slot_start: &'a PyReadonlyArray1<'py, i64>,
-    state_slot: &'a PyReadonlyArray1<'py, i64>,
-    classes: &'a PyReadonlyArray1<'py, i64>,
-    norm: &'a PyReadonlyArray2<'py, f32>,
-    log_std: (f32, f32),
-}
-
-/// One update's segments, masks and noise.
-struct StepBatch<'a, 'py> {
-    states: &'a PyReadonlyArray3<'py, f32>,
-    actions: &'a PyReadonlyArray2<'py, i32>,
-    mask: &'a PyReadonlyArray3<'py, bool>,
-    gumbel: &'a PyReadonlyArray4<'py, f32>,
-    variants: usize,
-}
-
-/// The fused pass shared by `factored_step` and `factored_update` (GIL released).
-fn step_pass(
-    py: Python<'_>,
-    params: &NetParams<'_, '_>,
-    shared: &SharedArgs<'_, '_>,
-    batch: &StepBatch<'_, '_>,
-) -> PyResult<StepResult> {
-    let parts = net_parts(
-        params.w,
-        params.b,
-        shared.slot_start,
-        params.layer_w,
-        params.layer_b,
-        shared.state_slot,
-        shared.classes,
-        shared.norm,
-        shared.log_std,
-    )?;
-    let (size, steps, _) = batch.states.as_array().dim();
-    if steps < 2 {
-        return Err(PyValueError::new_err(format!(
-            "states must have shape [B, H + 1, d] with H >= 1, got {:?}",
-            batch.states.shape()
-        )));
+            layers: self
+                .layers
+                .iter()
+                .zip(params[2..].chunks(2))
+                .map(|(&(outputs, inputs), p)| Dense {
+                    w: p[0],
+                    b: p[1],
+                    inputs,
+                    outputs,
+                })
+                .collect(),
+            state_slot: &self.state_slot,
+            variables,
+            log_std_min: self.log_std.0,
+            log_std_span: self.log_std.1,
+            isa: self.isa,
+        }
     }
-    let net = parts.net();
-    let seg = Segments {
-        batch: size,
-        horizon: steps - 1,
-        variants: batch.variants,
-        states: slice("states", batch.states)?,
-        actions: slice("actions", batch.actions)?,
-        mask: slice("mask", batch.mask)?,
-        gumbel: slice("gumbel", batch.gumbel)?,
-    };
-    Ok(py
-        .detach(|| net.loss_and_gradients(&seg))
-        .map_err(CoreError::from)?)
+
+    /// The loss terms and gradients of one fused pass (GIL released).
+    #[allow(clippy::too_many_arguments)]
+    fn pass(
+        &self,
+        py: Python<'_>,
+        params: &[&[f32]],
+        norm: &PyReadonlyArray2<'_, f32>,
+        states: &PyReadonlyArray3<'_, f32>,
+        actions: &PyReadonlyArray2<'_, i32>,
+        mask: &PyReadonlyArray3<'_, bool>,
+        gumbel: &PyReadonlyArray4<'_, f32>,
+        variants: usize,
+    ) -> PyResult<StepResult> {
+        let (size, steps, _) = states.as_array().dim();
+        if steps < 2 {
+            return Err(PyValueError::new_err(format!(
+                "states must have shape [B, H + 1, d] with H >= 1, got {:?}",
+                states.shape()
+            )));
+        }
+        let variables = self.variables(norm)?;
+        let net = self.net(params, &variables);
+        let seg = Segments {
+            batch: size,
+            horizon: steps - 1,
+            variants,
+            states: slice("states", states)?,
+            actions: slice("actions", actions)?,
+            mask: slice("mask", mask)?,
+            gumbel: slice("gumbel", gumbel)?,
+        };
+        Ok(py
+            .detach(|| net.loss_and_gradients(&seg))
+            .map_err(CoreError::from)?)
+    }
 }
 
 /// The loss terms `[H, V]` of a pass over `states [B, H + 1, d]`.
@@ -482,177 +384,241 @@ fn nll_array<'py>(
         .into_pyarray(py)
 }
 
-fn read<'py>(
-    name: &str,
-    array: &Bound<'py, PyArray3<f32>>,
-) -> PyResult<PyReadonlyArray3<'py, f32>> {
-    array
-        .try_readonly()
-        .map_err(|e| PyValueError::new_err(format!("{name}: {e}")))
-}
-
-fn write<'py>(
-    name: &str,
-    array: &Bound<'py, PyArray3<f32>>,
-) -> PyResult<PyReadwriteArray3<'py, f32>> {
-    array
-        .try_readwrite()
-        .map_err(|e| PyValueError::new_err(format!("{name} must be a writeable array: {e}")))
-}
-
-/// `factored_step` followed by an Adam step (`adam_step`) of every parameter with its
-/// gradient, in one call: the parameters `w`, `b`, `layer_w`, `layer_b` are updated in place,
-/// and so are their moving averages `exp_avgs` and `exp_avg_sqs`, listed in the order `w`,
-/// `b`, `layer_w[0]`, `layer_b[0]`, `layer_w[1]`, ... Returns the loss terms `[H, V]`.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn factored_update<'py>(
-    py: Python<'py>,
-    w: Bound<'py, PyArray3<f32>>,
-    b: Bound<'py, PyArray3<f32>>,
-    slot_start: PyReadonlyArray1<'py, i64>,
-    layer_w: Vec<Bound<'py, PyArray3<f32>>>,
-    layer_b: Vec<Bound<'py, PyArray3<f32>>>,
-    state_slot: PyReadonlyArray1<'py, i64>,
-    classes: PyReadonlyArray1<'py, i64>,
-    norm: PyReadonlyArray2<'py, f32>,
-    log_std: (f32, f32),
-    states: PyReadonlyArray3<'py, f32>,
-    actions: PyReadonlyArray2<'py, i32>,
-    mask: PyReadonlyArray3<'py, bool>,
-    gumbel: PyReadonlyArray4<'py, f32>,
-    variants: usize,
-    mut exp_avgs: Vec<PyReadwriteArrayDyn<'py, f32>>,
-    mut exp_avg_sqs: Vec<PyReadwriteArrayDyn<'py, f32>>,
-    step: u64,
-    lr: f64,
-    beta1: f64,
-    beta2: f64,
-    eps: f64,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let count = 2 + layer_w.len() + layer_b.len();
-    if exp_avgs.len() != count || exp_avg_sqs.len() != count {
-        return Err(PyValueError::new_err(format!(
-            "exp_avgs and exp_avg_sqs must list one array per parameter (w, b, then each \
-             layer's weight and bias: {count}), got {} and {}",
-            exp_avgs.len(),
-            exp_avg_sqs.len()
-        )));
-    }
-    let result = {
-        let (w_r, b_r) = (read("w", &w)?, read("b", &b)?);
-        let lw = layer_w
-            .iter()
-            .map(|a| read("layer_w", a))
-            .collect::<PyResult<Vec<_>>>()?;
-        let lb = layer_b
-            .iter()
-            .map(|a| read("layer_b", a))
-            .collect::<PyResult<Vec<_>>>()?;
-        let params = NetParams {
-            w: &w_r,
-            b: &b_r,
-            layer_w: &lw,
-            layer_b: &lb,
-        };
-        let shared = SharedArgs {
-            slot_start: &slot_start,
-            state_slot: &state_slot,
-            classes: &classes,
-            norm: &norm,
-            log_std,
-        };
-        let batch = StepBatch {
-            states: &states,
-            actions: &actions,
-            mask: &mask,
-            gumbel: &gumbel,
-            variants,
-        };
-        step_pass(py, &params, &shared, &batch)?
-    };
-    let mut params = vec![write("w", &w)?, write("b", &b)?];
-    let mut grads: Vec<&[f32]> = vec![&result.features_w, &result.features_b];
-    for (i, (lw, lb)) in layer_w.iter().zip(&layer_b).enumerate() {
-        params.push(write("layer_w", lw)?);
-        params.push(write("layer_b", lb)?);
-        grads.push(&result.layers[i].0);
-        grads.push(&result.layers[i].1);
-    }
-    let mut buffers = Vec::with_capacity(count);
-    for (i, ((p, g), (m, v))) in params
-        .iter_mut()
-        .zip(grads)
-        .zip(exp_avgs.iter_mut().zip(exp_avg_sqs.iter_mut()))
-        .enumerate()
-    {
-        if m.shape() != p.shape() || v.shape() != p.shape() {
+#[pymethods]
+impl FactoredNetwork {
+    /// The layout: `slot_start [S + 1]` (slot `s` owns input columns `slot_start[s] ..
+    /// slot_start[s + 1]`), `state_slot [d]` (each state variable's slot; the remaining slot
+    /// is the action's), `classes [d]` (0 = continuous), `features` (`F`), `layers` (each
+    /// layer's `(outputs, inputs)`, first to last), `log_std = (min, span)` of the Normal heads
+    /// and `isa` (`"scalar"`, `"avx2"`, `"avx512"`; None or a set the CPU lacks: the widest
+    /// it has). An inconsistent layout raises ValueError naming the part at fault.
+    #[new]
+    #[pyo3(signature = (slot_start, state_slot, classes, features, layers, log_std, isa=None))]
+    fn new(
+        slot_start: PyReadonlyArray1<'_, i64>,
+        state_slot: PyReadonlyArray1<'_, i64>,
+        classes: PyReadonlyArray1<'_, i64>,
+        features: usize,
+        layers: Vec<(usize, usize)>,
+        log_std: (f32, f32),
+        isa: Option<&str>,
+    ) -> PyResult<Self> {
+        let starts = slot_starts(&slot_start)?;
+        if starts.len() < 2 {
             return Err(PyValueError::new_err(format!(
-                "exp_avgs[{i}] {:?} and exp_avg_sqs[{i}] {:?} must have their parameter's \
-                 shape {:?}",
-                m.shape(),
-                v.shape(),
-                p.shape()
+                "slot_start must list at least 2 column offsets, got {starts:?}"
             )));
         }
-        buffers.push(AdamBuffers {
-            param: contiguous_mut("params", p.as_slice_mut())?,
-            grad: g,
-            exp_avg: contiguous_mut("exp_avgs", m.as_slice_mut())?,
-            exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
-        });
+        let wanted = match isa {
+            None => Isa::detect(),
+            Some("scalar") => Isa::Scalar,
+            Some("avx2") => Isa::Avx2,
+            Some("avx512") => Isa::Avx512,
+            Some(other) => {
+                return Err(PyValueError::new_err(format!(
+                    "isa must be 'scalar', 'avx2', 'avx512' or None, got {other:?}"
+                )));
+            }
+        };
+        let classes = indices("classes", &classes)?;
+        let network = FactoredNetwork {
+            starts,
+            state_slot: indices("state_slot", &state_slot)?,
+            outputs: classes.len(),
+            classes,
+            features,
+            layers,
+            log_std,
+            isa: wanted.min(Isa::detect()),
+        };
+        let zeros: Vec<Vec<f32>> = network
+            .shapes()
+            .iter()
+            .map(|shape| vec![0.0; shape.iter().product()])
+            .collect();
+        let params: Vec<&[f32]> = zeros.iter().map(Vec::as_slice).collect();
+        let unit: Vec<Variable> = network
+            .classes
+            .iter()
+            .map(|&classes| match classes {
+                0 => Variable::Continuous {
+                    input_loc: 0.0,
+                    input_scale: 1.0,
+                    target_loc: 0.0,
+                    target_scale: 1.0,
+                },
+                classes => Variable::Categorical { classes },
+            })
+            .collect();
+        network
+            .net(&params, &unit)
+            .check_layout()
+            .map_err(CoreError::from)?;
+        Ok(network)
     }
-    adam_run(py, buffers, step, (lr, beta1, beta2, eps))?;
-    Ok(nll_array(py, result.nll, &states, variants))
+
+    /// The instruction set the passes run on.
+    #[getter]
+    fn isa(&self) -> &'static str {
+        self.isa.name()
+    }
+
+    /// One fused training pass (`cdl.models.CDL.loss_backward`): the `H`-step rollout of
+    /// `variants` masked copies of the batch `states [B, H + 1, d]` (float32), `actions [B, H]`
+    /// (int32) under `mask [V * B, J, S]` (true = use the slot) with the Gumbel noise `gumbel
+    /// [H - 1, J, C, V * B]` (`C` = the most classes, at least 1). Returns the negative
+    /// log-likelihood `[H, V]` and the gradient of its sum for every parameter, in the order
+    /// and shapes of `params`.
+    #[allow(clippy::too_many_arguments)]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        params: Vec<PyReadonlyArrayDyn<'py, f32>>,
+        norm: PyReadonlyArray2<'py, f32>,
+        states: PyReadonlyArray3<'py, f32>,
+        actions: PyReadonlyArray2<'py, i32>,
+        mask: PyReadonlyArray3<'py, bool>,
+        gumbel: PyReadonlyArray4<'py, f32>,
+        variants: usize,
+    ) -> PyResult<StepOut<'py>> {
+        let params = self.params(&params)?;
+        let result = self.pass(
+            py, &params, &norm, &states, &actions, &mask, &gumbel, variants,
+        )?;
+        let mut grads = vec![result.features_w, result.features_b];
+        for (w, b) in result.layers {
+            grads.extend([w, b]);
+        }
+        let grads = grads
+            .into_iter()
+            .zip(self.shapes())
+            .map(|(g, shape)| {
+                ArrayD::from_shape_vec(IxDyn(&shape), g)
+                    .expect("one gradient per element of its parameter")
+                    .into_pyarray(py)
+            })
+            .collect();
+        Ok((nll_array(py, result.nll, &states, variants), grads))
+    }
+
+    /// :meth:`step` followed by an Adam step (`adam_step`) of every parameter with its gradient,
+    /// in one call (`cdl.models.CDL.update`; the same values bit for bit): `params` (writeable)
+    /// are updated in place, and so are their moving averages `exp_avgs` and `exp_avg_sqs` (in
+    /// the order of `params`). Returns the negative log-likelihood `[H, V]`. Invalid arguments
+    /// raise ValueError before anything is changed.
+    #[allow(clippy::too_many_arguments)]
+    fn update<'py>(
+        &self,
+        py: Python<'py>,
+        params: Vec<Bound<'py, PyArrayDyn<f32>>>,
+        norm: PyReadonlyArray2<'py, f32>,
+        states: PyReadonlyArray3<'py, f32>,
+        actions: PyReadonlyArray2<'py, i32>,
+        mask: PyReadonlyArray3<'py, bool>,
+        gumbel: PyReadonlyArray4<'py, f32>,
+        variants: usize,
+        mut exp_avgs: Vec<PyReadwriteArrayDyn<'py, f32>>,
+        mut exp_avg_sqs: Vec<PyReadwriteArrayDyn<'py, f32>>,
+        step: u64,
+        lr: f64,
+        beta1: f64,
+        beta2: f64,
+        eps: f64,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let count = params.len();
+        if exp_avgs.len() != count || exp_avg_sqs.len() != count {
+            return Err(PyValueError::new_err(format!(
+                "exp_avgs and exp_avg_sqs must list one array per parameter ({count}), got {} \
+                 and {}",
+                exp_avgs.len(),
+                exp_avg_sqs.len()
+            )));
+        }
+        let result = {
+            let read = params
+                .iter()
+                .map(|p| {
+                    p.try_readonly()
+                        .map_err(|e| PyValueError::new_err(format!("params: {e}")))
+                })
+                .collect::<PyResult<Vec<_>>>()?;
+            let params = self.params(&read)?;
+            self.pass(
+                py, &params, &norm, &states, &actions, &mask, &gumbel, variants,
+            )?
+        };
+        let mut params = params
+            .iter()
+            .map(|p| {
+                p.try_readwrite().map_err(|e| {
+                    PyValueError::new_err(format!("params must be writeable arrays: {e}"))
+                })
+            })
+            .collect::<PyResult<Vec<_>>>()?;
+        let mut grads: Vec<&[f32]> = vec![&result.features_w, &result.features_b];
+        for (w, b) in &result.layers {
+            grads.extend([w.as_slice(), b.as_slice()]);
+        }
+        let mut buffers = Vec::with_capacity(count);
+        for (i, ((p, g), (m, v))) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(exp_avgs.iter_mut().zip(exp_avg_sqs.iter_mut()))
+            .enumerate()
+        {
+            if m.shape() != p.shape() || v.shape() != p.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "exp_avgs[{i}] {:?} and exp_avg_sqs[{i}] {:?} must have their parameter's \
+                     shape {:?}",
+                    m.shape(),
+                    v.shape(),
+                    p.shape()
+                )));
+            }
+            buffers.push(AdamBuffers {
+                param: contiguous_mut("params", p.as_slice_mut())?,
+                grad: g,
+                exp_avg: contiguous_mut("exp_avgs", m.as_slice_mut())?,
+                exp_avg_sq: contiguous_mut("exp_avg_sqs", v.as_slice_mut())?,
+            });
+        }
+        adam_run(py, buffers, step, (lr, beta1, beta2, eps))?;
+        Ok(nll_array(py, result.nll, &states, variants))
+    }
+
+    /// CMI estimates `[J, S]` (slot order) on one batch of transitions `states [B, 2, d]`
+    /// (`s`, `s'`), `actions [B]` (int32): the batch mean of `log p(s_j' | all) - log p(s_j' |
+    /// all but slot s)` (paper Eq. 2).
+    fn cmi<'py>(
+        &self,
+        py: Python<'py>,
+        params: Vec<PyReadonlyArrayDyn<'py, f32>>,
+        norm: PyReadonlyArray2<'py, f32>,
+        states: PyReadonlyArray3<'py, f32>,
+        actions: PyReadonlyArray1<'py, i32>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let params = self.params(&params)?;
+        let (batch, steps, _) = states.as_array().dim();
+        if steps != 2 {
+            return Err(PyValueError::new_err(format!(
+                "states must have shape [B, 2, d] (s and s'), got {:?}",
+                states.shape()
+            )));
+        }
+        let variables = self.variables(&norm)?;
+        let net = self.net(&params, &variables);
+        let (states, actions) = (slice("states", &states)?, slice("actions", &actions)?);
+        let cmi = py
+            .detach(|| net.cmi(states, actions, batch))
+            .map_err(CoreError::from)?;
+        let (j, s) = (self.outputs, self.starts.len() - 1);
+        Ok(Array2::from_shape_vec((j, s), cmi)
+            .expect("J * S estimates")
+            .into_pyarray(py))
+    }
 }
 
-/// CMI estimates `[J, S]` (slot order) of the network of `factored_step` on one batch of
-/// transitions `states [B, 2, d]` (`s`, `s'`), `actions [B]` (int32): the batch mean of
-/// `log p(s_j' | all) - log p(s_j' | all but slot s)`.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn factored_cmi<'py>(
-    py: Python<'py>,
-    w: PyReadonlyArray3<'py, f32>,
-    b: PyReadonlyArray3<'py, f32>,
-    slot_start: PyReadonlyArray1<'py, i64>,
-    layer_w: Vec<PyReadonlyArray3<'py, f32>>,
-    layer_b: Vec<PyReadonlyArray3<'py, f32>>,
-    state_slot: PyReadonlyArray1<'py, i64>,
-    classes: PyReadonlyArray1<'py, i64>,
-    norm: PyReadonlyArray2<'py, f32>,
-    log_std: (f32, f32),
-    states: PyReadonlyArray3<'py, f32>,
-    actions: PyReadonlyArray1<'py, i32>,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let parts = net_parts(
-        &w,
-        &b,
-        &slot_start,
-        &layer_w,
-        &layer_b,
-        &state_slot,
-        &classes,
-        &norm,
-        log_std,
-    )?;
-    let (batch, steps, _) = states.as_array().dim();
-    if steps != 2 {
-        return Err(PyValueError::new_err(format!(
-            "states must have shape [B, 2, d] (s and s'), got {:?}",
-            states.shape()
-        )));
-    }
-    let net = parts.net();
-    let (states, actions) = (slice("states", &states)?, slice("actions", &actions)?);
-    let cmi = py
-        .detach(|| net.cmi(states, actions, batch))
-        .map_err(CoreError::from)?;
-    let (j, s) = (parts.dims.0, parts.starts.len() - 1);
-    Ok(Array2::from_shape_vec((j, s), cmi)
-        .expect("J * S estimates")
-        .into_pyarray(py))
-}
+type StepOut<'py> = (Bound<'py, PyArray2<f64>>, Vec<Bound<'py, PyArrayDyn<f32>>>);
 
 /// One Adam step (`cdl_nn::Adam`, the update of `torch.optim.Adam` without weight decay,
 /// AMSGrad or maximisation) of every `params[i]` in place, with its gradient `grads[i]` and the
@@ -735,9 +701,7 @@ fn adam_run(
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(adam_step, m)?)?;
-    m.add_function(wrap_pyfunction!(factored_step, m)?)?;
-    m.add_function(wrap_pyfunction!(factored_update, m)?)?;
-    m.add_function(wrap_pyfunction!(factored_cmi, m)?)?;
+    m.add_class::<FactoredNetwork>()?;
     m.add_function(wrap_pyfunction!(max_features_forward, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_top2, m)?)?;
     m.add_function(wrap_pyfunction!(max_features_dropped, m)?)?;

@@ -25,15 +25,16 @@ iff ``CMI_ij >= threshold`` (``epsilon``); the diagonal is present by Assumption
 feature unless input ``i`` holds it, in which case it is the second largest (top-2 over inputs).
 
 Training updates and CMI estimates run as one fused Rust pass each where the network allows it
-(linear extractors, a discrete action: ``cdl._core.factored_step`` / ``factored_cmi``). They
-return what the tensor formulation here gives with autograd, up to float rounding, from the
-same draws of torch's generator (:meth:`CDL.loss_backward`).
+(linear extractors, a discrete action: the methods of ``cdl._core.FactoredNetwork``, built once
+per model from its layout). They return what the tensor formulation here gives with autograd, up
+to float rounding, from the same draws of torch's generator (:meth:`CDL.loss_backward`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -51,12 +52,15 @@ from cdl.models.layers import (
 )
 from cdl.spec import VariableSpec
 
+if TYPE_CHECKING:
+    from cdl import _core
+
 F32 = npt.NDArray[np.float32]
-I64 = npt.NDArray[np.int64]
-FusedNetwork = tuple[F32, F32, I64, list[F32], list[F32], I64, I64, F32, tuple[float, float]]
-"""The network arguments of the fused passes (:meth:`CDL._fused_network`)."""
+FusedArrays = tuple[list[F32], F32]
+"""The per-call network arrays of the fused passes: the parameters and ``norm``
+(:meth:`CDL._fused_arrays`)."""
 FusedBatch = tuple[F32, npt.NDArray[np.int32], npt.NDArray[np.bool_], F32, int]
-"""The batch arguments of ``factored_step`` / ``factored_update`` (:meth:`CDL._fused_inputs`)."""
+"""The batch arguments of ``FactoredNetwork.step`` / ``update`` (:meth:`CDL._fused_inputs`)."""
 
 __all__ = ["CDL", "PAPER_THRESHOLDS", "AbstractDynamics", "CDLConfig"]
 
@@ -281,8 +285,8 @@ class CDL(DynamicsModel):
     @property
     def fused_step_available(self) -> bool:
         """Whether :meth:`loss_backward` can run as one fused Rust pass
-        (``cdl._core.factored_step``): linear extractors, a discrete action, no residual heads,
-        float32 parameters on the CPU (the chemical and physical environments)."""
+        (``cdl._core.FactoredNetwork.step``): linear extractors, a discrete action, no residual
+        heads, float32 parameters on the CPU (the chemical and physical environments)."""
         w = self.features.weight
         return (
             self.features.linear
@@ -297,43 +301,53 @@ class CDL(DynamicsModel):
         """Whether updates and CMI estimates take the fused Rust passes now."""
         return self.use_fused_step and self.fused_step_available
 
-    def _fused_network(self, params: list[Tensor] | None = None) -> FusedNetwork:
-        """The network arguments of ``_core.factored_step`` / ``factored_cmi`` (numpy views of
-        the parameters and normalisation buffers, no copies). Kept between calls while the
-        tensors are the same objects over the same memory and the normalisation buffers are
-        unchanged (their in-place version counters), since views follow in-place updates.
-        ``params`` is :meth:`_fused_parameters` where the caller has it already."""
-        features, predictor, encoder, heads = (
-            self.features,
-            self.predictor,
-            self.encoder,
-            self.heads,
-        )
+    def _fused_network(self) -> _core.FactoredNetwork:
+        """The fused passes' network (``cdl._core.FactoredNetwork``): the static layout (slot
+        columns, each variable's slot and classes, layer widths, the heads' ``log std`` range)
+        and the instruction set, chosen once, at the first fused call."""
+        network = self.__dict__.get("_core_network")
+        if network is None:
+            from cdl import _core
+
+            network = _core.FactoredNetwork(
+                self.features._slot_start.numpy(),
+                self.encoder._slot_of_input[:-1].numpy(),
+                np.array([v.num_classes for v in self.spec.state], dtype=np.int64),
+                self.features.weight.shape[2],
+                [(w.shape[1], w.shape[2]) for w in self.predictor.weights],
+                (self.heads.log_std_min, self.heads.log_std_span),
+            )
+            self.__dict__["_core_network"] = network
+        return network
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state to copy or pickle: the fused network object is rebuilt on demand."""
+        state = super().__getstate__()
+        state.pop("_core_network", None)
+        state.pop("_fused_cache", None)
+        return state
+
+    def _fused_arrays(self, params: list[Tensor] | None = None) -> FusedArrays:
+        """The per-call arrays of the fused passes: numpy views of the parameters (in
+        :meth:`_fused_parameters` order) and the standardisation ``norm [d, 4]`` (input loc,
+        input scale, target loc, target scale). Kept between calls while the tensors are the
+        same objects over the same memory and the normalisation buffers are unchanged (their
+        in-place version counters), since views follow in-place updates. ``params`` is
+        :meth:`_fused_parameters` where the caller has it already."""
+        encoder, heads = self.encoder, self.heads
         params = self._fused_parameters() if params is None else params
         buffers = (encoder.input_loc, encoder.input_scale, heads.target_loc, heads.target_scale)
         key = (
             tuple((id(t), t.data_ptr()) for t in params),
             tuple((id(t), t.data_ptr(), t._version) for t in buffers),
-            heads.log_std_min,
-            heads.log_std_span,
         )
-        cached = getattr(self, "_network_cache", None)
+        cached = self.__dict__.get("_fused_cache")
         if cached is not None and cached[0] == key:
             return cached[1]
         norm = torch.stack([t if t.ndim == 1 else t[:, 0] for t in buffers], dim=1)
-        network: FusedNetwork = (
-            features.weight.detach().numpy(),
-            features.bias.detach().numpy(),
-            features._slot_start.numpy(),
-            [w.detach().numpy() for w in predictor.weights],
-            [b.detach().numpy() for b in predictor.biases],
-            encoder._slot_of_input[:-1].numpy(),
-            np.array([v.num_classes for v in self.spec.state], dtype=np.int64),
-            norm.numpy(),
-            (heads.log_std_min, heads.log_std_span),
-        )
-        self._network_cache = (key, network)
-        return network
+        arrays: FusedArrays = ([p.detach().numpy() for p in params], norm.numpy())
+        self.__dict__["_fused_cache"] = (key, arrays)
+        return arrays
 
     def _gumbel_noise(self, horizon: int, n: int) -> Tensor:
         """``[H - 1, J, C, N]`` Gumbel noise of the fed-back samples, drawn from torch's
@@ -354,7 +368,7 @@ class CDL(DynamicsModel):
         return noise
 
     def _fused_inputs(self, obs: Tensor, actions: Tensor, step: int) -> tuple[FusedBatch, int, int]:
-        """The batch arguments of ``_core.factored_step`` / ``factored_update`` (segments,
+        """The batch arguments of ``FactoredNetwork.step`` / ``update`` (segments,
         masks, Gumbel noise, number of variants), drawn from torch's generator as :meth:`loss`
         draws them, with the horizon."""
         b, horizon = self._check_segments(obs, actions)
@@ -382,12 +396,11 @@ class CDL(DynamicsModel):
     ) -> tuple[dict[Tensor, npt.NDArray[np.float32]], float, dict[str, float]]:
         """The fused Rust pass of :meth:`loss_backward`: the gradient of every parameter (as
         arrays), the loss value and the scalars to log."""
-        from cdl import _core
-
         batch, horizon, _ = self._fused_inputs(obs, actions, step)
-        nll, grad_w, grad_b, layer_grads = _core.factored_step(*self._fused_network(), *batch)
-        flat = [grad_w, grad_b, *(g for pair in layer_grads for g in pair)]
-        grads = dict(zip(self._fused_parameters(), flat, strict=True))
+        params = self._fused_parameters()
+        arrays, norm = self._fused_arrays(params)
+        nll, flat = self._fused_network().step(arrays, norm, *batch)
+        grads = dict(zip(params, flat, strict=True))
         per_variant = nll.sum(axis=0)
         return grads, float(per_variant.sum()), self._nll_info(per_variant.tolist(), horizon)
 
@@ -414,7 +427,7 @@ class CDL(DynamicsModel):
     ) -> tuple[float, dict[str, float]]:
         """One training update. On the fused path with a plain Adam over the network's
         parameters in one group (:func:`cdl.optim.fused_adam_step`), the Rust pass applies the
-        Adam step itself (``_core.factored_update``: no gradient reaches Python, and
+        Adam step itself (``FactoredNetwork.update``: no gradient reaches Python, and
         ``optimizer.state`` is updated as ``optimizer.step()`` would update it). On the fused
         path otherwise the gradients go from the Rust pass to :func:`cdl.optim.adam_step`
         (``.grad`` and ``optimizer.step()`` for other optimizers); else as
@@ -430,12 +443,12 @@ class CDL(DynamicsModel):
             optimizer.zero_grad(set_to_none=True)
             adam_step(optimizer, grads)
             return loss, info
-        from cdl import _core
-
         batch, horizon, _ = self._fused_inputs(obs, actions, step)
         optimizer.zero_grad(set_to_none=True)
-        nll = _core.factored_update(
-            *self._fused_network(params),
+        arrays, norm = self._fused_arrays(params)
+        nll = self._fused_network().update(
+            arrays,
+            norm,
             *batch,
             plan.exp_avgs,
             plan.exp_avg_sqs,
@@ -453,14 +466,13 @@ class CDL(DynamicsModel):
     @torch.no_grad()
     def cmi_batch(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing). Where the
-        fused update applies, one Rust pass (``_core.factored_cmi``) computes it."""
+        fused update applies, one Rust pass (``FactoredNetwork.cmi``) computes it."""
         self.check_batch(obs, action, next_obs)
         if self._fused and obs.dtype == torch.float32:
-            from cdl import _core
-
             states = torch.stack([obs, next_obs], dim=1).contiguous()
-            cmi = _core.factored_cmi(
-                *self._fused_network(), states.numpy(), action.to(torch.int32).contiguous().numpy()
+            arrays, norm = self._fused_arrays()
+            cmi = self._fused_network().cmi(
+                arrays, norm, states.numpy(), action.to(torch.int32).contiguous().numpy()
             )  # [J, S] in slot order
             return torch.from_numpy(cmi).to(obs.dtype)[:, self.encoder._slot_of_input]
         slots, n = self.encoder.num_slots, obs.shape[0]

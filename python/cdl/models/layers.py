@@ -191,6 +191,13 @@ class PerInputFeatures(nn.Module):
         """True for linear extractors (the paper's ``[]``), which the fused kernel computes."""
         return len(self.hidden_w) == 0
 
+    def _fused(self, x: Tensor) -> bool:
+        """Whether the fused Rust kernel pools these inputs (``x``, one of the groups): linear
+        extractors on float32 CPU tensors. The one test behind :meth:`pool`,
+        :meth:`pool_zeroed` and :meth:`pool_each_dropped`; otherwise they take the tensor
+        formulation."""
+        return self.linear and x.device.type == "cpu" and x.dtype == torch.float32
+
     def pool(
         self, groups: Sequence[Tensor], mask: Tensor | None = None, repeats: int = 1
     ) -> Tensor:
@@ -205,7 +212,7 @@ class PerInputFeatures(nn.Module):
         as the tensor formulation.
         """
         x0 = groups[0]
-        if not self.linear or x0.device.type != "cpu" or x0.dtype != torch.float32:
+        if not self._fused(x0):
             return masked_max(self(groups).repeat(1, 1, 1, repeats), mask)
         if repeats > 1:
             groups = [g.repeat(1, 1, repeats) for g in groups]
@@ -242,7 +249,7 @@ class PerInputFeatures(nn.Module):
         n = x0.shape[-1]
         if mask.ndim == 2:
             mask = mask[:, :, None].expand(*mask.shape, n)
-        if not self.linear or x0.device.type != "cpu" or x0.dtype != torch.float32:
+        if not self._fused(x0):
             return (self(groups) * mask[:, :, None, :]).amax(dim=0)
         x, w, b, slot_start = self._kernel_inputs(groups)
         input_grad = torch.tensor(
@@ -260,7 +267,7 @@ class PerInputFeatures(nn.Module):
         pass gives all ``S + 1`` variants. No gradient flows (this serves CMI estimation).
         """
         with torch.no_grad():
-            if self.linear and groups[0].device.type == "cpu" and groups[0].dtype == torch.float32:
+            if self._fused(groups[0]):
                 from cdl import _core
 
                 x, w, b, slot_start = self._kernel_inputs(groups)
