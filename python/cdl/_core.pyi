@@ -348,3 +348,44 @@ def physical_ground_truth(
     cache_dir: str | None,
 ) -> tuple[npt.NDArray[np.bool_], bool, int]:
     """``(graph, exact, transitions)`` of a board (``method``: auto, exact or sample)."""
+
+@final
+class CemCore:
+    """``B`` cross-entropy-method planning problems (``cdl.plan.CEM`` is the Python API)."""
+
+    def __new__(
+        cls,
+        num_actions: int | None,
+        low: npt.NDArray[np.float32] | None,
+        high: npt.NDArray[np.float32] | None,
+        horizon: int,
+        candidates: int,
+        elites: int,
+        num_problems: int,
+        seed: int,
+        first_index: int,
+        init_mean: npt.NDArray[np.float32] | None,
+        init_std: npt.NDArray[np.float32] | None,
+        min_std: float,
+        noise_std: float,
+        random_prob: float,
+        warm_start: bool,
+    ) -> CemCore: ...
+    @property
+    def num_problems(self) -> int: ...
+    @property
+    def discrete(self) -> bool: ...
+    def sample_discrete(self, out: npt.NDArray[np.int64]) -> None:
+        """Draw the candidates into ``out`` ``[B, J, L]``."""
+    def sample_continuous(self, out: npt.NDArray[np.float32]) -> None:
+        """Draw the candidates into ``out`` ``[B, J, L, dim]``."""
+    def tell(self, returns: npt.NDArray[np.float32]) -> None:
+        """Refit the beliefs to the top-K candidates by ``returns`` ``[B, J]``."""
+    def act_discrete(self, out: npt.NDArray[np.int64]) -> None:
+        """The planned actions into ``out`` ``[B]``; the beliefs move on one step."""
+    def act_continuous(self, out: npt.NDArray[np.float32]) -> None:
+        """The planned actions into ``out`` ``[B, dim]``; the beliefs move on one step."""
+    def reset(self, mask: npt.NDArray[np.bool_] | None = None) -> None:
+        """Reset the beliefs where ``mask`` is true (all with ``None``)."""
+    def belief(self, index: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Problem ``index``'s belief: ``(mean, std)`` or ``(probabilities, empty)``."""

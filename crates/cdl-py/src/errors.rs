@@ -38,3 +38,9 @@ impl From<cdl_physical::PhysicalError> for CoreError {
         CoreError(PyValueError::new_err(err.to_string()))
     }
 }
+
+impl From<cdl_plan::PlanError> for CoreError {
+    fn from(err: cdl_plan::PlanError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}

@@ -11,6 +11,7 @@ mod errors;
 mod graph;
 mod nn;
 mod physical;
+mod plan;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -19,5 +20,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     chemical::register(m)?;
     nn::register(m)?;
     physical::register(m)?;
+    plan::register(m)?;
     Ok(())
 }

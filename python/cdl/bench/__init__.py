@@ -9,7 +9,8 @@ machine kind named there). Tests never time anything.
 * ``env`` (:mod:`cdl.bench.envs`) -- ``cdl bench env chemical|physical|manipulation``;
 * ``kernel`` (:mod:`cdl.bench.kernel`) -- the fused feature kernel vs the tensor formulation;
 * ``train`` (:mod:`cdl.bench.train`) -- CDL training updates/s, fused and autograd;
-* ``methods`` (:mod:`cdl.bench.methods`) -- every method's update and prediction cost.
+* ``methods`` (:mod:`cdl.bench.methods`) -- every method's update and prediction cost;
+* ``plan`` (:mod:`cdl.bench.plan`) -- the CEM in Rust vs torch, the true-simulator planner.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ TARGETS: dict[str, str] = {
     "kernel": "kernel",
     "train": "train",
     "methods": "methods",
+    "plan": "plan",
 }
 """``cdl bench`` target -> module of :mod:`cdl.bench` (imported when the target runs)."""
 
@@ -35,7 +37,8 @@ DESCRIPTION = (
     "process or against the authors' release (figures in cdl.bench.reference). Targets: graph "
     "(causal-graph partition, Rust vs Python), env NAME (env steps/s: chemical, physical, "
     "manipulation), kernel (fused feature kernel vs torch), train (CDL training updates/s), "
-    "methods (every method's update and prediction cost)."
+    "methods (every method's update and prediction cost), plan (the CEM planner, Rust vs torch, "
+    "and the true-simulator planner)."
 )
 
 

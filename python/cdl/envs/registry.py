@@ -10,7 +10,8 @@ which the environment's own folder defines and :mod:`cdl.envs` registers (one li
 * the paper's per-method model defaults (CMI threshold, network sizes, Reg's penalty);
 * its prediction / OOD protocol (:class:`PredictionProtocol`), whether
   :func:`cdl.eval.oracle.cmi_upper_bound` supports it, and its labels;
-* the reproduction grid's variants (chemical: the graphs), budgets and the paper's results.
+* the reproduction grid's variants (chemical: the graphs), budgets and the paper's results;
+* the planner's settings (Table 10) and how to copy the env for the true-simulator planner.
 
 ``train``, ``collect``, the models' defaults, ``eval``, ``reproduce``, the CLI and the benchmarks
 look the family up by name with :func:`get_family`; no module outside :mod:`cdl.envs` compares
@@ -149,6 +150,12 @@ class EnvFamily:
     """``{(variant, method): {"ID": value, "OOD": value}}``: the paper's 1-step prediction."""
     gym_id: str | None = None
     """The gymnasium id registered for this family (``"cdl/Chemical-v0"``), if any."""
+    simulator: Callable[[Any, int, int], Any] | None = None
+    """``simulator(env, num_envs, seed)``: ``num_envs`` copies of ``env``'s mechanism with
+    ``set_state`` and ``set_goal``, for the true-simulator planner
+    (:class:`cdl.plan.SimulatorPlanner`); ``None`` where the family has none."""
+    planner: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """The paper's CEM settings (Table 10): :class:`cdl.plan.CEMConfig` fields."""
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):

@@ -31,6 +31,18 @@ def _rebuild(
     return ChemicalEnv.from_params(dict(params), num_envs=num_envs, seed=seed, **rest)
 
 
+def _simulator(env: ChemicalEnv, num_envs: int, seed: int) -> ChemicalEnv:
+    """``num_envs`` copies of ``env``'s mechanism (its CPTs and position noise)."""
+    return ChemicalEnv.from_params(
+        env.export_params(),
+        num_envs=num_envs,
+        seed=seed,
+        position_std=env.position_std,
+        episode_length=env.episode_length,
+        copy=False,
+    )
+
+
 def _label(kwargs: Mapping[str, Any]) -> str:
     return f"chemical {kwargs.get('graph', 'collider')}{kwargs.get('num_objects', 10)}"
 
@@ -100,4 +112,7 @@ FAMILY = EnvFamily(
     # Sec. 4.3 text: chemical collider 1-step prediction accuracy of CDL on ID and OOD states.
     paper_prediction={("collider", "cdl"): {"ID": 0.973, "OOD": 0.973}},
     gym_id="cdl/Chemical-v0",
+    simulator=_simulator,
+    # Table 10: L = 3, J = 64, K = 32, N = 5; exploration probability 0.2.
+    planner={"horizon": 3, "candidates": 64, "elites": 32, "iterations": 5, "random_prob": 0.2},
 )

@@ -64,4 +64,6 @@ FAMILY = EnvFamily(
     ood_note="OOD start states replace the markers by N(0, sigma^2) draws, the other variables "
     "are scored",
     gym_id="cdl/Manipulation-v0",
+    # Table 10: L = 1, J = 128, K = 32, N = 10; exploration noise 0.03.
+    planner={"horizon": 1, "candidates": 128, "elites": 32, "iterations": 10, "noise_std": 0.03},
 )

@@ -18,6 +18,21 @@ def _make(num_envs: int, seed: int, **kwargs: Any) -> PhysicalEnv:
     return PhysicalEnv(num_envs=num_envs, seed=seed, **kwargs)
 
 
+def _simulator(env: PhysicalEnv, num_envs: int, seed: int) -> PhysicalEnv:
+    """``num_envs`` copies of ``env``'s board (size, objects, weight order)."""
+    return PhysicalEnv(
+        num_envs=num_envs,
+        width=env.width,
+        height=env.height,
+        num_objects=env.num_objects,
+        num_random_objects=env.num_random_objects,
+        weights=env.weights[: env.num_objects],
+        seed=seed,
+        episode_length=env.episode_length,
+        copy=False,
+    )
+
+
 def _model_defaults(method: str, variant: str | None) -> dict[str, Any]:
     if method == "cdl":
         return {**_ARCHITECTURE, "threshold": 0.01}
@@ -49,4 +64,8 @@ FAMILY = EnvFamily(
         for m in ("cdl", "reg")
     },
     gym_id="cdl/Physical-v0",
+    simulator=_simulator,
+    # Table 10's physical column: L = 1, J = 128, K = 32, N = 10 (its exploration noise applies
+    # to continuous actions; the physical actions are discrete and get none).
+    planner={"horizon": 1, "candidates": 128, "elites": 32, "iterations": 10},
 )

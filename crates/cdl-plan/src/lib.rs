@@ -1,0 +1,684 @@
+//! Batched cross-entropy method (CEM) over action sequences (Rubinstein 1997; the planner of
+//! Wang et al., ICML 2022, Sec. 3.5 and App. D.4).
+//!
+//! `B` independent planning problems (one per environment of a vector env) are solved at once.
+//! Each keeps a time-dependent belief over the action sequence `a_{t:t+L}`:
+//!
+//! * continuous actions: `a_t[k] ~ N(mu[t, k], sigma[t, k]^2)`, clipped to `[low[k], high[k]]`,
+//!   starting from the unit normal (the paper) or a given mean and standard deviation;
+//! * discrete actions: `a_t ~ Categorical(alpha[t, :])`, starting uniform.
+//!
+//! One planning step is `N` rounds of ask / tell: [`Cem::sample`] draws `J` candidate sequences
+//! per problem, the caller scores them (a learned model, the true simulator), [`Cem::tell`]
+//! keeps the top `K` candidates of each problem by return (ties to the lower candidate index)
+//! and refits the belief to them: the elites' mean and standard deviation (population,
+//! floored at `min_std`) per step and dimension, or the elites' action frequencies per step.
+//! [`Cem::act`] then returns `mu[0]` (plus Gaussian exploration noise, clipped) or
+//! `argmax alpha[0]` (ties to the lower action; with probability `random_prob` a uniformly
+//! random action instead: the paper's exploration rules), and moves every belief on to the next
+//! environment step: back to the initial belief (the paper), or shifted by one step with the
+//! initial belief appended (`warm_start`).
+//!
+//! Every problem has its own `Pcg64Mcg` stream, seeded from `(seed, problem index)`, and the
+//! work is split over problems with rayon, so results do not depend on the thread count or on
+//! how problems are split into calls.
+
+use rand::{Rng, RngExt};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64Mcg;
+use rayon::prelude::*;
+use thiserror::Error;
+
+/// Errors of the planner; each message names the argument at fault.
+#[derive(Debug, Error, PartialEq)]
+pub enum PlanError {
+    #[error("{name} must be {rule}, got {value}")]
+    Config {
+        name: &'static str,
+        rule: &'static str,
+        value: String,
+    },
+    #[error("{name} must have {expected} elements ({shape}), got {got}")]
+    Size {
+        name: &'static str,
+        shape: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("returns[{problem}, {candidate}] is not finite: {value}")]
+    NotFinite {
+        problem: usize,
+        candidate: usize,
+        value: f32,
+    },
+    #[error("tell() needs the candidates of a sample() call first")]
+    NoSample,
+}
+
+/// The action space of the problems.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActionSpace {
+    /// `n` discrete actions `0 .. n`.
+    Discrete { n: usize },
+    /// Box actions of `low.len()` dimensions.
+    Continuous { low: Vec<f32>, high: Vec<f32> },
+}
+
+impl ActionSpace {
+    /// Values per step of a sequence: 1 for discrete actions, the dimension otherwise.
+    pub fn width(&self) -> usize {
+        match self {
+            ActionSpace::Discrete { .. } => 1,
+            ActionSpace::Continuous { low, .. } => low.len(),
+        }
+    }
+}
+
+/// Sizes and rules of the CEM (the paper's chemical settings by default: `L = 3`, `J = 64`,
+/// `K = 32`, `N = 5` rounds chosen by the caller).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CemConfig {
+    /// Planning length `L`.
+    pub horizon: usize,
+    /// Candidates `J` per problem and round.
+    pub candidates: usize,
+    /// Elites `K` per problem and round.
+    pub elites: usize,
+    /// Initial mean of continuous beliefs, one per action dimension (`None`: 0, the paper).
+    pub init_mean: Option<Vec<f32>>,
+    /// Initial standard deviation of continuous beliefs (`None`: 1, the paper).
+    pub init_std: Option<Vec<f32>>,
+    /// Floor of a refitted standard deviation.
+    pub min_std: f32,
+    /// Standard deviation of the Gaussian noise added to a returned continuous action.
+    pub noise_std: f32,
+    /// Probability of a uniformly random discrete action instead of the planned one.
+    pub random_prob: f32,
+    /// Shift the belief by one step between environment steps instead of resetting it.
+    pub warm_start: bool,
+}
+
+impl Default for CemConfig {
+    fn default() -> Self {
+        CemConfig {
+            horizon: 3,
+            candidates: 64,
+            elites: 32,
+            init_mean: None,
+            init_std: None,
+            min_std: 1e-6,
+            noise_std: 0.0,
+            random_prob: 0.0,
+            warm_start: false,
+        }
+    }
+}
+
+fn config_error(name: &'static str, rule: &'static str, value: impl ToString) -> PlanError {
+    PlanError::Config {
+        name,
+        rule,
+        value: value.to_string(),
+    }
+}
+
+fn check_len(
+    name: &'static str,
+    shape: String,
+    expected: usize,
+    got: usize,
+) -> Result<(), PlanError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(PlanError::Size {
+            name,
+            shape,
+            expected,
+            got,
+        })
+    }
+}
+
+/// The seed of problem `index`'s stream: a SplitMix64 finaliser of both halves, so that
+/// neighbouring seeds and indices give unrelated streams and no `(seed, index)` pair wraps onto
+/// another.
+fn stream_seed(seed: u64, index: u64) -> u128 {
+    fn mix(mut z: u64) -> u64 {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    let hi = mix(seed ^ mix(index));
+    let lo = mix(hi ^ index.rotate_left(32) ^ 0xD1B5_4A32_D192_ED03);
+    ((hi as u128) << 64) | lo as u128
+}
+
+/// One problem's belief and stream.
+#[derive(Debug, Clone)]
+struct Problem {
+    rng: Pcg64Mcg,
+    /// Continuous: `[L, dim]` means; discrete: `[L, n]` probabilities.
+    first: Vec<f32>,
+    /// Continuous: `[L, dim]` standard deviations; discrete: unused.
+    second: Vec<f32>,
+}
+
+/// The batched CEM planner (see the crate documentation).
+#[derive(Debug, Clone)]
+pub struct Cem {
+    space: ActionSpace,
+    config: CemConfig,
+    init_mean: Vec<f32>,
+    init_std: Vec<f32>,
+    problems: Vec<Problem>,
+    /// Continuous candidates `[B, J, L, dim]`.
+    cand_f32: Vec<f32>,
+    /// Discrete candidates `[B, J, L]`.
+    cand_i64: Vec<i64>,
+    sampled: bool,
+    /// Scratch: candidate order per problem `[B, J]`.
+    order: Vec<u32>,
+    /// Scratch: alias tables of discrete beliefs `[B, L, n]`.
+    alias: Vec<AliasEntry>,
+}
+
+impl Cem {
+    /// A planner for `num_problems` problems with global indices `first_index ..`, each
+    /// problem's stream seeded from `(seed, global index)`: planners over consecutive index
+    /// ranges draw exactly what one planner over all of them draws.
+    pub fn new(
+        space: ActionSpace,
+        config: CemConfig,
+        num_problems: usize,
+        seed: u64,
+        first_index: u64,
+    ) -> Result<Cem, PlanError> {
+        if config.horizon == 0 {
+            return Err(config_error("horizon", ">= 1", config.horizon));
+        }
+        if config.candidates == 0 {
+            return Err(config_error("candidates", ">= 1", config.candidates));
+        }
+        if config.elites == 0 || config.elites > config.candidates {
+            return Err(PlanError::Config {
+                name: "elites",
+                rule: "in [1, candidates]",
+                value: format!("{} with candidates = {}", config.elites, config.candidates),
+            });
+        }
+        if num_problems == 0 {
+            return Err(config_error("num_problems", ">= 1", num_problems));
+        }
+        if !(config.min_std.is_finite() && config.min_std >= 0.0) {
+            return Err(config_error("min_std", "finite and >= 0", config.min_std));
+        }
+        if !(config.noise_std.is_finite() && config.noise_std >= 0.0) {
+            return Err(config_error(
+                "noise_std",
+                "finite and >= 0",
+                config.noise_std,
+            ));
+        }
+        if !(0.0..=1.0).contains(&config.random_prob) {
+            return Err(config_error("random_prob", "in [0, 1]", config.random_prob));
+        }
+        let (init_mean, init_std) = match &space {
+            ActionSpace::Discrete { n } => {
+                if *n == 0 {
+                    return Err(config_error("n", ">= 1 discrete actions", n));
+                }
+                if config.init_mean.is_some() || config.init_std.is_some() {
+                    return Err(config_error(
+                        "init_mean",
+                        "unset for discrete actions (their belief starts uniform)",
+                        "a value",
+                    ));
+                }
+                (Vec::new(), Vec::new())
+            }
+            ActionSpace::Continuous { low, high } => {
+                let dim = low.len();
+                if dim == 0 {
+                    return Err(config_error("low", "non-empty", "[]"));
+                }
+                check_len("high", format!("[{dim}]"), dim, high.len())?;
+                for (k, (&lo, &hi)) in low.iter().zip(high).enumerate() {
+                    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                        return Err(PlanError::Config {
+                            name: "low",
+                            rule: "finite and <= high",
+                            value: format!("low[{k}] = {lo}, high[{k}] = {hi}"),
+                        });
+                    }
+                }
+                let mean = config.init_mean.clone().unwrap_or_else(|| vec![0.0; dim]);
+                let std = config.init_std.clone().unwrap_or_else(|| vec![1.0; dim]);
+                check_len("init_mean", format!("[{dim}]"), dim, mean.len())?;
+                check_len("init_std", format!("[{dim}]"), dim, std.len())?;
+                if let Some(k) = mean.iter().position(|m| !m.is_finite()) {
+                    return Err(config_error("init_mean", "finite", mean[k]));
+                }
+                if let Some(k) = std.iter().position(|s| !(s.is_finite() && *s >= 0.0)) {
+                    return Err(config_error("init_std", "finite and >= 0", std[k]));
+                }
+                (mean, std)
+            }
+        };
+        let width = space.width();
+        let l = config.horizon;
+        let (first_len, second_len) = match &space {
+            ActionSpace::Discrete { n } => (l * n, 0),
+            ActionSpace::Continuous { .. } => (l * width, l * width),
+        };
+        let problems = (0..num_problems)
+            .map(|i| Problem {
+                rng: Pcg64Mcg::new(stream_seed(seed, first_index + i as u64)),
+                first: vec![0.0; first_len],
+                second: vec![0.0; second_len],
+            })
+            .collect();
+        let cand = num_problems * config.candidates * l;
+        let (cand_f32, cand_i64) = match &space {
+            ActionSpace::Discrete { .. } => (Vec::new(), vec![0; cand]),
+            ActionSpace::Continuous { .. } => (vec![0.0; cand * width], Vec::new()),
+        };
+        let alias_len = match &space {
+            ActionSpace::Discrete { n } => num_problems * l * n,
+            ActionSpace::Continuous { .. } => 0,
+        };
+        let mut cem = Cem {
+            order: vec![0; num_problems * config.candidates],
+            alias: vec![AliasEntry::default(); alias_len],
+            space,
+            config,
+            init_mean,
+            init_std,
+            problems,
+            cand_f32,
+            cand_i64,
+            sampled: false,
+        };
+        cem.reset_all();
+        Ok(cem)
+    }
+
+    pub fn space(&self) -> &ActionSpace {
+        &self.space
+    }
+
+    pub fn config(&self) -> &CemConfig {
+        &self.config
+    }
+
+    pub fn num_problems(&self) -> usize {
+        self.problems.len()
+    }
+
+    /// Reset the beliefs of the problems where `mask` is true (all when `None`) to the initial
+    /// belief, e.g. after their environment's episode ended.
+    pub fn reset(&mut self, mask: Option<&[bool]>) -> Result<(), PlanError> {
+        if let Some(m) = mask {
+            check_len(
+                "mask",
+                format!("[{}]", self.problems.len()),
+                self.problems.len(),
+                m.len(),
+            )?;
+        }
+        let (space, config) = (&self.space, &self.config);
+        let (mean, std) = (&self.init_mean, &self.init_std);
+        for (i, p) in self.problems.iter_mut().enumerate() {
+            if mask.is_none_or(|m| m[i]) {
+                for t in 0..config.horizon {
+                    init_step(space, mean, std, p, t);
+                }
+            }
+        }
+        self.sampled = false;
+        Ok(())
+    }
+
+    fn reset_all(&mut self) {
+        self.reset(None).expect("no mask to check");
+    }
+
+    /// Draw `J` candidate sequences per problem from the beliefs. Continuous candidates are
+    /// [`Cem::continuous_candidates`] (`[B, J, L, dim]`), discrete ones
+    /// [`Cem::discrete_candidates`] (`[B, J, L]`).
+    pub fn sample(&mut self) {
+        let (j, l, w) = (
+            self.config.candidates,
+            self.config.horizon,
+            self.space.width(),
+        );
+        match &self.space {
+            ActionSpace::Continuous { low, high } => {
+                self.problems
+                    .par_iter_mut()
+                    .zip(self.cand_f32.par_chunks_mut(j * l * w))
+                    .for_each(|(p, out)| {
+                        // Draw all unit normals first (the random stream in a tight loop), then
+                        // scale, shift and clip in a second pass the compiler vectorises.
+                        for x in out.iter_mut() {
+                            *x = p.rng.sample(StandardNormal);
+                        }
+                        for cand in out.chunks_mut(l * w) {
+                            for (k, x) in cand.iter_mut().enumerate() {
+                                let d = k % w;
+                                *x = (p.first[k] + p.second[k] * *x).clamp(low[d], high[d]);
+                            }
+                        }
+                    });
+            }
+            ActionSpace::Discrete { n } => {
+                let n = *n;
+                self.problems
+                    .par_iter_mut()
+                    .zip(self.cand_i64.par_chunks_mut(j * l))
+                    .zip(self.alias.par_chunks_mut(l * n))
+                    .for_each(|((p, out), table)| {
+                        for (t, row) in table.chunks_mut(n).enumerate() {
+                            build_alias(&p.first[t * n..(t + 1) * n], row);
+                        }
+                        for cand in out.chunks_mut(l) {
+                            for (a, row) in cand.iter_mut().zip(table.chunks(n)) {
+                                *a = draw_alias(row, p.rng.next_u64()) as i64;
+                            }
+                        }
+                    });
+            }
+        }
+        self.sampled = true;
+    }
+
+    /// The candidates of the last [`Cem::sample`], `[B, J, L, dim]` (continuous actions).
+    pub fn continuous_candidates(&self) -> &[f32] {
+        &self.cand_f32
+    }
+
+    /// The candidates of the last [`Cem::sample`], `[B, J, L]` (discrete actions).
+    pub fn discrete_candidates(&self) -> &[i64] {
+        &self.cand_i64
+    }
+
+    /// Refit every belief to the top `K` of the last candidates by `returns` (`[B, J]`).
+    pub fn tell(&mut self, returns: &[f32]) -> Result<(), PlanError> {
+        if !self.sampled {
+            return Err(PlanError::NoSample);
+        }
+        let (b, j) = (self.problems.len(), self.config.candidates);
+        check_len("returns", format!("[{b}, {j}]"), b * j, returns.len())?;
+        if let Some(pos) = returns.iter().position(|r| !r.is_finite()) {
+            return Err(PlanError::NotFinite {
+                problem: pos / j,
+                candidate: pos % j,
+                value: returns[pos],
+            });
+        }
+        let (k, l, w) = (self.config.elites, self.config.horizon, self.space.width());
+        let min_std = self.config.min_std;
+        let space = &self.space;
+        let (cand_f32, cand_i64) = (&self.cand_f32, &self.cand_i64);
+        self.problems
+            .par_iter_mut()
+            .zip(self.order.par_chunks_mut(j))
+            .enumerate()
+            .for_each(|(i, (p, order))| {
+                let r = &returns[i * j..(i + 1) * j];
+                top_k(r, k, order);
+                let elites = &order[..k];
+                match space {
+                    ActionSpace::Continuous { .. } => {
+                        let cand = &cand_f32[i * j * l * w..(i + 1) * j * l * w];
+                        refit_gaussian(cand, elites, l * w, min_std, p);
+                    }
+                    ActionSpace::Discrete { n } => {
+                        let cand = &cand_i64[i * j * l..(i + 1) * j * l];
+                        refit_categorical(cand, elites, l, *n, p);
+                    }
+                }
+            });
+        self.sampled = false;
+        Ok(())
+    }
+
+    /// The action of every problem for the current environment step, written to `out`
+    /// (`[B, dim]` for continuous, `[B]` for discrete actions, in `f32` or `i64` per space:
+    /// [`Cem::act_continuous`] / [`Cem::act_discrete`]); then every belief moves on one step.
+    pub fn act_continuous(&mut self, out: &mut [f32]) -> Result<(), PlanError> {
+        let ActionSpace::Continuous { low, high } = &self.space else {
+            return Err(config_error(
+                "out",
+                "an int64 array for discrete actions",
+                "float32",
+            ));
+        };
+        let (b, w) = (self.problems.len(), low.len());
+        check_len("out", format!("[{b}, {w}]"), b * w, out.len())?;
+        let noise = self.config.noise_std;
+        self.problems
+            .par_iter_mut()
+            .zip(out.par_chunks_mut(w))
+            .for_each(|(p, a)| {
+                for d in 0..w {
+                    let mut x = p.first[d];
+                    if noise > 0.0 {
+                        let z: f32 = p.rng.sample(StandardNormal);
+                        x += noise * z;
+                    }
+                    a[d] = x.clamp(low[d], high[d]);
+                }
+            });
+        self.advance();
+        Ok(())
+    }
+
+    /// See [`Cem::act_continuous`]; discrete actions, `out` is `[B]`.
+    pub fn act_discrete(&mut self, out: &mut [i64]) -> Result<(), PlanError> {
+        let ActionSpace::Discrete { n } = &self.space else {
+            return Err(config_error(
+                "out",
+                "a float32 array for continuous actions",
+                "int64",
+            ));
+        };
+        let (b, n) = (self.problems.len(), *n);
+        check_len("out", format!("[{b}]"), b, out.len())?;
+        let p_random = self.config.random_prob;
+        self.problems
+            .par_iter_mut()
+            .zip(out.par_iter_mut())
+            .for_each(|(p, a)| {
+                let probs = &p.first[..n];
+                let mut best = 0;
+                for (c, &v) in probs.iter().enumerate() {
+                    if v > probs[best] {
+                        best = c;
+                    }
+                }
+                *a = best as i64;
+                if p_random > 0.0 && p.rng.random::<f32>() < p_random {
+                    *a = p.rng.random_range(0..n) as i64;
+                }
+            });
+        self.advance();
+        Ok(())
+    }
+
+    /// Move every belief on to the next environment step (reset, or shift with `warm_start`).
+    fn advance(&mut self) {
+        if !self.config.warm_start {
+            self.reset_all();
+            return;
+        }
+        let (l, space) = (self.config.horizon, &self.space);
+        let per = match space {
+            ActionSpace::Discrete { n } => *n,
+            ActionSpace::Continuous { low, .. } => low.len(),
+        };
+        let (mean, std) = (&self.init_mean, &self.init_std);
+        for p in &mut self.problems {
+            p.first.copy_within(per.., 0);
+            if !p.second.is_empty() {
+                p.second.copy_within(per.., 0);
+            }
+            init_step(space, mean, std, p, l - 1);
+        }
+        self.sampled = false;
+    }
+
+    /// The belief of problem `i`: continuous `(mean, std)`, each `[L, dim]`; discrete
+    /// `(probabilities [L, n], [])`.
+    pub fn belief(&self, i: usize) -> (&[f32], &[f32]) {
+        let p = &self.problems[i];
+        (&p.first, &p.second)
+    }
+}
+
+fn init_step(space: &ActionSpace, mean: &[f32], std: &[f32], p: &mut Problem, t: usize) {
+    match space {
+        ActionSpace::Discrete { n } => {
+            p.first[t * n..(t + 1) * n].fill(1.0 / *n as f32);
+        }
+        ActionSpace::Continuous { low, .. } => {
+            let w = low.len();
+            p.first[t * w..(t + 1) * w].copy_from_slice(mean);
+            p.second[t * w..(t + 1) * w].copy_from_slice(std);
+        }
+    }
+}
+
+/// One entry of a Walker / Vose alias table: action `i` is drawn with probability
+/// `threshold / n` directly and otherwise through `alias`.
+#[derive(Debug, Clone, Copy, Default)]
+struct AliasEntry {
+    threshold: u32,
+    alias: u32,
+}
+
+/// The alias table of `probs` (they sum to 1 up to rounding) in `table`, so that a draw costs
+/// one random number whatever the number of actions. Actions of probability 0 are never drawn:
+/// their threshold is 0 and their alias has a positive probability.
+fn build_alias(probs: &[f32], table: &mut [AliasEntry]) {
+    let n = probs.len();
+    let total: f64 = probs.iter().map(|&p| f64::from(p)).sum();
+    let mut scaled: Vec<f64> = probs
+        .iter()
+        .map(|&p| f64::from(p) * n as f64 / total)
+        .collect();
+    let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| scaled[i] < 1.0);
+    let last_positive = probs.iter().rposition(|&p| p > 0.0).unwrap_or(0);
+    while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
+        table[s] = AliasEntry {
+            threshold: (scaled[s] * 4_294_967_296.0).min(4_294_967_295.0) as u32,
+            alias: l as u32,
+        };
+        scaled[l] -= 1.0 - scaled[s];
+        if scaled[l] < 1.0 {
+            large.pop();
+            small.push(l);
+        }
+    }
+    // What rounding leaves: a full entry if it has probability, else a pointer to one that has.
+    for i in large.into_iter().chain(small) {
+        let positive = probs[i] > 0.0;
+        table[i] = AliasEntry {
+            threshold: if positive { u32::MAX } else { 0 },
+            alias: if positive {
+                i as u32
+            } else {
+                last_positive as u32
+            },
+        };
+    }
+}
+
+/// An action from an alias table and 64 random bits (the high half picks the entry, the low
+/// half decides between it and its alias).
+fn draw_alias(table: &[AliasEntry], bits: u64) -> usize {
+    let i = (((bits >> 32) * table.len() as u64) >> 32) as usize;
+    let e = table[i];
+    if (bits as u32) < e.threshold {
+        i
+    } else {
+        e.alias as usize
+    }
+}
+
+/// The indices of the `k` largest `returns` (ties to the lower index) in `order[..k]`, sorted
+/// by index.
+fn top_k(returns: &[f32], k: usize, order: &mut [u32]) {
+    for (c, o) in order.iter_mut().enumerate() {
+        *o = c as u32;
+    }
+    let better = |a: &u32, b: &u32| {
+        let (ra, rb) = (returns[*a as usize], returns[*b as usize]);
+        rb.total_cmp(&ra).then(a.cmp(b))
+    };
+    if k < order.len() {
+        order.select_nth_unstable_by(k - 1, better);
+    }
+    order[..k].sort_unstable();
+}
+
+fn refit_gaussian(cand: &[f32], elites: &[u32], len: usize, min_std: f32, p: &mut Problem) {
+    let k = elites.len() as f32;
+    p.first.fill(0.0);
+    for &e in elites {
+        let seq = &cand[e as usize * len..(e as usize + 1) * len];
+        for (m, &x) in p.first.iter_mut().zip(seq) {
+            *m += x;
+        }
+    }
+    p.first.iter_mut().for_each(|m| *m /= k);
+    p.second.fill(0.0);
+    for &e in elites {
+        let seq = &cand[e as usize * len..(e as usize + 1) * len];
+        for ((v, &m), &x) in p.second.iter_mut().zip(&p.first).zip(seq) {
+            *v += (x - m) * (x - m);
+        }
+    }
+    p.second
+        .iter_mut()
+        .for_each(|v| *v = (*v / k).sqrt().max(min_std));
+}
+
+fn refit_categorical(cand: &[i64], elites: &[u32], l: usize, n: usize, p: &mut Problem) {
+    p.first.fill(0.0);
+    for &e in elites {
+        let seq = &cand[e as usize * l..(e as usize + 1) * l];
+        for (t, &a) in seq.iter().enumerate() {
+            p.first[t * n + a as usize] += 1.0;
+        }
+    }
+    let k = elites.len() as f32;
+    p.first.iter_mut().for_each(|c| *c /= k);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_breaks_ties_to_the_lower_index() {
+        let mut order = vec![0; 6];
+        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 3, &mut order);
+        assert_eq!(&order[..3], &[1, 2, 4]);
+        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 2, &mut order);
+        assert_eq!(&order[..2], &[1, 2]);
+        top_k(&[5.0, 1.0], 2, &mut order[..2]);
+        assert_eq!(&order[..2], &[0, 1]);
+    }
+
+    #[test]
+    fn stream_seeds_differ_for_neighbours() {
+        let mut seen = std::collections::HashSet::new();
+        for seed in [0u64, 1, u64::MAX] {
+            for i in 0..100 {
+                assert!(seen.insert(stream_seed(seed, i)));
+            }
+        }
+    }
+}

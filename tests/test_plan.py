@@ -1,0 +1,157 @@
+"""The batched CEM (``cdl.plan``): convergence, the torch reference, determinism, errors, and
+the true-simulator planner on the chemical Match task (statistically against random actions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cdl.envs import ChemicalEnv, get_family
+from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM, plan
+from cdl.spec import ActionSpec
+
+BOX = ActionSpec("continuous", 2, -1.0, 1.0)
+FIVE = ActionSpec("discrete", 5)
+
+
+def quadratic(cand: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return -((cand - target) ** 2).sum(axis=(2, 3))
+
+
+def test_cem_and_torch_cem_converge_to_the_optimum() -> None:
+    target = np.array([0.4, -0.7], dtype=np.float32)
+    config = CEMConfig(horizon=2, candidates=128, elites=16, iterations=10)
+    cem = CEM(BOX, 4, config, seed=0)
+    action = cem.optimize(lambda c: quadratic(c, target))
+    np.testing.assert_allclose(action, np.tile(target, (4, 1)), atol=0.02)
+    ref = TorchCEM(BOX, 4, config, seed=0)
+    for _ in range(config.iterations):
+        cand = ref.sample()
+        ref.tell(torch.from_numpy(quadratic(cand.numpy(), target)))
+    np.testing.assert_allclose(ref.act().numpy(), np.tile(target, (4, 1)), atol=0.02)
+    # Discrete: the sequence (2, 0) by counts of matching steps.
+    best = np.array([2, 0])
+    config = CEMConfig(horizon=2, candidates=64, elites=16, iterations=5)
+    for planner in (CEM(FIVE, 3, config, seed=1), TorchCEM(FIVE, 3, config, seed=1)):
+        for _ in range(config.iterations):
+            cand = planner.sample()
+            arr = cand.numpy() if isinstance(cand, torch.Tensor) else cand
+            returns = (arr == best).sum(axis=2).astype(np.float32)
+            planner.tell(torch.from_numpy(returns) if isinstance(planner, TorchCEM) else returns)
+        out = planner.act()
+        assert list(np.asarray(out)) == [2, 2, 2]
+
+
+def test_cem_first_round_matches_the_torch_reference_in_distribution() -> None:
+    """Uniform categorical draws of both: chi-square of each against uniform, and of the two
+    against each other (99.9% quantiles: 9 dof 27.88)."""
+    config = CEMConfig(horizon=3, candidates=400, elites=10)
+    ten = ActionSpec("discrete", 10)
+    ours = np.bincount(CEM(ten, 20, config, seed=5).sample().ravel(), minlength=10)
+    theirs = np.bincount(TorchCEM(ten, 20, config, seed=5).sample().numpy().ravel(), minlength=10)
+    expected = ours.sum() / 10
+    for counts in (ours, theirs):
+        assert ((counts - expected) ** 2 / expected).sum() < 27.88
+    pooled = (ours + theirs) / 2
+    assert (((ours - pooled) ** 2 + (theirs - pooled) ** 2) / pooled).sum() < 27.88
+
+
+def test_cem_is_deterministic_and_split_independent() -> None:
+    config = CEMConfig(horizon=2, candidates=16, elites=4, iterations=3, noise_std=0.1)
+    target = np.array([0.2, 0.1], dtype=np.float32)
+
+    def actions(b: int, first: int, seed: int = 3) -> np.ndarray:
+        return (
+            CEM(BOX, b, config, seed=seed, first_index=first)
+            .optimize(lambda c: quadratic(c, target))
+            .copy()
+        )
+
+    whole = actions(6, 0)
+    np.testing.assert_array_equal(whole, actions(6, 0))
+    np.testing.assert_array_equal(whole, np.concatenate([actions(2, 0), actions(4, 2)]))
+    assert not np.array_equal(whole, actions(6, 0, seed=4))
+
+
+def test_cem_errors_name_the_argument() -> None:
+    with pytest.raises(ValueError, match="elites must be <= candidates"):
+        CEM(FIVE, 1, CEMConfig(candidates=8, elites=9))
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1"):
+        CEM(FIVE, 1, CEMConfig(horizon=0))
+    with pytest.raises(ValueError, match=r"low\[0\] = 1, high\[0\] = -1"):
+        CEM(ActionSpec("continuous", 1, 1.0, -1.0), 1)
+    with pytest.raises(ValueError, match="num_problems"):
+        CEM(FIVE, 0)
+    with pytest.raises(ValueError, match="random_prob"):
+        CEM(FIVE, 1, CEMConfig(random_prob=1.5))
+    cem = CEM(FIVE, 2, CEMConfig(candidates=8, elites=2))
+    with pytest.raises(ValueError, match="needs the candidates of a sample"):
+        cem.tell(np.zeros((2, 8)))
+    cem.sample()
+    with pytest.raises(ValueError, match=r"returns must have shape \(2, 8\)"):
+        cem.tell(np.zeros((2, 7)))
+    bad = np.zeros((2, 8))
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError, match=r"returns\[1, 3\] is not finite"):
+        cem.tell(bad)
+    with pytest.raises(ValueError, match="mask must have shape"):
+        cem.reset(np.ones(3, dtype=bool))
+    with pytest.raises(ValueError, match="apply to continuous actions only"):
+        CEM(FIVE, 1, CEMConfig(init_std=(1.0,)))
+
+
+def _episode_rewards(env: ChemicalEnv, act, steps: int) -> np.ndarray:
+    total = np.zeros(env.num_envs)
+    for _ in range(steps):
+        _, reward, _, _, _ = env.step(act())
+        total += reward * env.num_objects  # Match: the count of objects on their goal colors
+    return total / steps
+
+
+def test_the_simulator_planner_beats_random_actions_on_match() -> None:
+    """Chemical collider4 Match: mean reward per step of the true-simulator CEM against
+    uniformly random actions on the same 64 start states and goals. The difference must exceed
+    its 99.9% confidence bound (normal approximation over the 64 envs) and be at least 1 object
+    on average."""
+    family = get_family("chemical")
+    steps, b = 10, 64
+    env = ChemicalEnv(num_envs=b, num_objects=4, graph="collider", seed=0)
+    env.reset(seed=1)
+    start, goal = env.observation(), env.goal
+    planner = SimulatorPlanner(env, family, seed=2)
+    planned = _episode_rewards(env, lambda: planner.act(), steps)
+    rng = np.random.default_rng(3)
+    env.set_state(start)
+    env.set_goal(goal)
+    randomly = _episode_rewards(env, lambda: rng.integers(0, 20, b), steps)
+    diff = planned - randomly
+    bound = 3.29 * diff.std(ddof=1) / np.sqrt(b)
+    assert diff.mean() > max(bound, 1.0), (planned.mean(), randomly.mean())
+    assert planner.simulated_steps == steps * 5 * b * 64 * 3
+
+
+def test_plan_scores_candidates_with_a_model() -> None:
+    """With a model that knows the mechanism exactly (the action sets one coordinate), planning
+    reaches the goal in one step."""
+
+    class SetModel:
+        def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            states, state = [], obs
+            for t in range(actions.shape[1]):
+                state = state.clone()
+                state[torch.arange(len(state)), actions[:, t] // 2] = (actions[:, t] % 2).float()
+                states.append(state)
+            return torch.stack(states, 1)
+
+    def reward(obs, action, next_obs, goal):
+        return (next_obs == goal).float().sum(dim=1)
+
+    cem = CEM(ActionSpec("discrete", 6), 8, CEMConfig(horizon=1, candidates=32, elites=4))
+    obs = torch.zeros(8, 3)
+    goal = torch.zeros(8, 3)
+    goal[:, 1] = 1.0
+    actions = plan(SetModel(), reward, obs, goal, cem)
+    assert list(actions) == [3] * 8  # coordinate 1 set to 1
+    with pytest.raises(ValueError, match="one state per problem"):
+        plan(SetModel(), reward, obs[:3], goal, cem)
