@@ -62,16 +62,7 @@ FusedArrays = tuple[list[F32], F32]
 FusedBatch = tuple[F32, npt.NDArray[np.int32], npt.NDArray[np.bool_], F32, int]
 """The batch arguments of ``FactoredNetwork.step`` / ``update`` (:meth:`CDL._fused_inputs`)."""
 
-__all__ = ["CDL", "PAPER_THRESHOLDS", "AbstractDynamics", "CDLConfig"]
-
-PAPER_THRESHOLDS: dict[str, float] = {
-    "collider": 0.02,
-    "chain": 0.05,
-    "full": 0.01,
-    "physical": 0.01,
-    "manipulation": 0.002,
-}
-"""The paper's CMI thresholds epsilon (App. C.2, Table 4), by chemical graph or environment."""
+__all__ = ["CDL", "AbstractDynamics", "CDLConfig"]
 
 
 @dataclasses.dataclass
@@ -94,17 +85,6 @@ class CDLConfig(ModelConfig):
     """Discount of the CMI exponential moving average (per evaluation)."""
     causal_every: int = 10
     """Train the parents-only model every this many updates (update index % causal_every == 0)."""
-
-    @classmethod
-    def for_env(cls, env_name: str, graph_name: str | None = None) -> CDLConfig:
-        if env_name == "chemical":
-            key = graph_name if graph_name in PAPER_THRESHOLDS else "collider"
-            return cls(threshold=PAPER_THRESHOLDS[key])
-        if env_name == "physical":
-            return cls(feature_dim=128, predictor_hidden=(128, 128), threshold=0.01)
-        if env_name == "manipulation":
-            return cls(feature_dim=128, predictor_hidden=(128, 64), threshold=0.002, residual=True)
-        return cls()
 
     def validate(self) -> None:
         if self.feature_dim < 1:
