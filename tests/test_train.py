@@ -36,7 +36,12 @@ def test_collect_records_true_successors_grouped_by_episode(tmp_path: Path) -> N
     for key in ("obs", "action", "next_obs", "episode"):
         np.testing.assert_array_equal(getattr(loaded, key), getattr(data, key))
     names = sorted(p.name for p in tmp_path.iterdir())
+    assert names[0] == ".lock"  # the collection's lock file (cdl._io.DirLock), left in place
+    names = names[1:]
     assert names[-1] == "spec.json" and len(names) == 9 and not any("tmp" in n for n in names)
+    spec = json.loads((tmp_path / "spec.json").read_text())
+    assert spec["complete"] is True and [c["file"] for c in spec["chunks"]] == names[:-1]
+    assert sum(c["rows"] for c in spec["chunks"]) == 500
     assert loaded.spec == env.variables and loaded.env == "chemical"
 
 
@@ -212,7 +217,9 @@ def test_cli_train_prints_graph_partition_and_f1(tmp_path: Path, capsys) -> None
     text = capsys.readouterr().out
     assert "learned causal graph" in text and "controllable:" in text and "F1" in text
     assert "abstraction: phi(s) = (" in text
-    with pytest.raises(SystemExit, match="--resume"):
+    with pytest.raises(
+        SystemExit, match="already holds a run of this config: continue it with --resume"
+    ):
         cli_main(argv)
     assert cli_main(["train", "--resume", str(out), "--steps", "16", "--no-progress"]) == 0
     assert json.loads((out / "result.json").read_text())["steps"] == 16

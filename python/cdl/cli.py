@@ -227,10 +227,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command. Errors end it with one line on stderr, never a traceback: exit status
+    2 for invalid arguments or files (``ValueError``, ``TypeError``: the message names the
+    argument or the file), 1 for failures while running (``OSError``, ``MemoryError``, a run
+    directory locked by another process, other ``RuntimeError``), 130 on Ctrl-C."""
+    import sys
+
     args = build_parser().parse_args(argv)
     handler: Handler = args.func
-    return handler(args)
+    name = f"cdl {args.command}"
+    try:
+        return handler(args)
+    except (ValueError, TypeError) as exc:
+        print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except (OSError, MemoryError, RuntimeError) as exc:
+        print(f"{name}: failed: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
+from cdl._io import check_allocation
 
 __all__ = [
     "Abstraction",
@@ -36,6 +37,9 @@ __all__ = [
     "paper_example",
     "partition",
 ]
+
+MAX_INFLUENCE_ENTRIES = 2**31
+"""Largest output of :func:`influence` (``steps * d * (d + 1)`` booleans)."""
 
 CONTROLLABLE = "controllable"
 ACTION_RELEVANT = "action_relevant"
@@ -59,13 +63,17 @@ def as_graph(graph: npt.ArrayLike, threshold: float | None = None) -> npt.NDArra
         if threshold is not None:
             raise ValueError("threshold= only applies to float score matrices, got a boolean graph")
         return np.ascontiguousarray(array)
-    if not (np.issubdtype(array.dtype, np.number)):
-        raise TypeError(f"graph must be boolean or numeric, got dtype {array.dtype}")
+    if not (np.issubdtype(array.dtype, np.number)) or np.iscomplexobj(array):
+        raise TypeError(f"graph must be boolean or real numeric, got dtype {array.dtype}")
     if threshold is None:
         raise ValueError(
             f"a numeric score matrix of shape {array.shape} needs threshold= "
             "(edges are scores >= threshold); pass a boolean matrix otherwise"
         )
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.number)):
+        raise TypeError(f"threshold must be a number, got {type(threshold).__name__}")
+    if not np.isfinite(threshold):
+        raise ValueError(f"threshold must be a finite number, not NaN or infinite: {threshold}")
     return _core.graph_from_scores(np.ascontiguousarray(array, dtype=np.float64), float(threshold))
 
 
@@ -134,6 +142,8 @@ def influence(
 ) -> npt.NDArray[np.bool_]:
     """Multi-step influence, shape ``(steps, d, d + 1)``.
 
+    ``steps * d * (d + 1)`` may be at most :data:`MAX_INFLUENCE_ENTRIES` (and must fit in
+    memory): larger sizes are refused before anything is allocated.
     ``out[k - 1, j, i]`` says that ``s_i(t)`` (``a(t)`` for ``i == d``) can affect
     ``s_j(t + k)``: the unrolled graph has a path of exactly ``k`` steps. Self-loops are used as
     given; set the diagonal first to apply Assumption A3 (then "exactly k" means "within k").
@@ -142,7 +152,17 @@ def influence(
         raise TypeError(f"steps must be an int, got {type(steps).__name__}")
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    return _core.graph_influence(as_graph(graph, threshold), int(steps))
+    g = as_graph(graph, threshold)
+    d = g.shape[0]
+    # The output and the engine's working copy: two bytes per entry.
+    check_allocation(
+        "steps",
+        int(steps),
+        2 * int(steps) * d * (d + 1),
+        f"{steps:,} x {d} x {d + 1} influence entries",
+        MAX_INFLUENCE_ENTRIES // (d * (d + 1)),
+    )
+    return _core.graph_influence(g, int(steps))
 
 
 def paper_example() -> tuple[npt.NDArray[np.bool_], tuple[str, ...]]:

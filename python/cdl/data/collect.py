@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from cdl.data.dataset import TransitionDataset, write_chunk, write_spec
+from cdl._io import DirLock
+from cdl.data.dataset import CHUNK_PATTERN, TransitionDataset, write_chunk, write_spec
 from cdl.spec import VariableSpec
 
 __all__ = ["collect", "make_env"]
@@ -63,24 +64,51 @@ def collect(
     chunk_size: int = 100_000,
     env_name: str = "",
     env_kwargs: Mapping[str, Any] | None = None,
+    run: Mapping[str, Any] | None = None,
 ) -> TransitionDataset:
     """Collect ``num_transitions`` transitions from the batched ``env``.
 
     ``seed`` seeds the env reset and the random policy. With ``out_dir`` the dataset is also
-    written there (``spec.json`` first, then chunks of at most ``chunk_size`` rows).
+    written there: ``spec.json`` first (marked incomplete; chunk files of an earlier collection
+    there are removed), then chunks of at most ``chunk_size`` rows, then ``spec.json`` with the
+    chunk manifest. The directory is locked (:class:`cdl._io.DirLock`) while collecting, so a
+    second collection into it fails with an error naming the holder's PID. ``run`` is stored in
+    ``spec.json`` as the writer's metadata.
     """
+    for name, value in (("num_transitions", num_transitions), ("chunk_size", chunk_size)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if num_transitions < 1:
         raise ValueError(f"num_transitions must be >= 1, got {num_transitions}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if out_dir is None:
+        return _collect(env, num_transitions, policy, seed, None, chunk_size, env_name, env_kwargs)
+    with DirLock(out_dir, "dataset"):
+        return _collect(
+            env, num_transitions, policy, seed, Path(out_dir), chunk_size, env_name, env_kwargs, run
+        )
+
+
+def _collect(
+    env: Any,
+    num_transitions: int,
+    policy: str | Policy,
+    seed: int,
+    out: Path | None,
+    chunk_size: int,
+    env_name: str,
+    env_kwargs: Mapping[str, Any] | None,
+    run: Mapping[str, Any] | None = None,
+) -> TransitionDataset:
     spec: VariableSpec = env.variables
     act_fn = _policy_fn(env, policy)
     rng = np.random.default_rng(seed)
     b = env.num_envs
-    out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        write_spec(out, spec, env_name, env_kwargs or {})
+        write_spec(out, spec, env_name, env_kwargs or {}, run=run)
+        for stale in out.glob("chunk-*.npz"):
+            stale.unlink()
 
     columns: dict[str, list[npt.NDArray[Any]]] = {
         k: [] for k in ("obs", "action", "next_obs", "episode")
@@ -140,5 +168,8 @@ def collect(
         if out is not None:
             write_chunk(out, len(chunks), **part)
         chunks.append(part)
+    if out is not None:
+        manifest = [(CHUNK_PATTERN.format(i), len(c["episode"])) for i, c in enumerate(chunks)]
+        write_spec(out, spec, env_name, env_kwargs or {}, chunks=manifest, run=run)
     data = {k: np.concatenate([c[k] for c in chunks]) for k in columns}
     return TransitionDataset(spec, **data, env=env_name, env_kwargs=dict(env_kwargs or {}))

@@ -2,13 +2,23 @@
 
 On disk a dataset is a directory::
 
-    DIR/spec.json         {"variables": VariableSpec.to_dict(), "env": NAME, "env_kwargs": {}}
+    DIR/spec.json         {"variables": VariableSpec.to_dict(), "env": NAME, "env_kwargs": {},
+                           "complete": true, "chunks": [{"file": "chunk-000000.npz",
+                           "rows": n}, ...], "run": {...}}
     DIR/chunk-000000.npz  obs float32 [n, d]; action int64 [n] (discrete) or float32 [n, n_a];
                           next_obs float32 [n, d]; episode int64 [n]
 
 ``episode`` is a globally unique episode id; the rows of one episode are consecutive and in time
 order, and ``next_obs`` is always the true successor of ``obs``. Chunks are written to a temporary
 name and ``os.replace``-d into place, so a crash loses at most the chunk being written.
+
+``spec.json`` is written with ``"complete": false`` when a collection starts and rewritten with
+the list of chunks and their row counts when it ends; :meth:`TransitionDataset.load` refuses an
+incomplete collection, a listed chunk that is missing or has other rows, a chunk file that is
+not listed (no mixing of two collections), unreadable files and non-finite observations, each
+with a one-line ``ValueError`` naming the file. (A ``spec.json`` without ``"complete"``, as other
+writers produce, lists no chunks: every ``chunk-*.npz`` is read.) ``"run"`` is optional metadata
+of the writer (:mod:`cdl.train` stores the identity of the run that collected the data).
 
 Training samples ``H``-step segments ``s_t, a_t, ..., a_{t+H-1}, s_{t+H}`` from single episodes
 (:class:`SegmentSampler`): the valid start rows are computed once, and a batch is one fancy-index
@@ -19,7 +29,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +41,7 @@ import torch
 from cdl._io import atomic_json, atomic_savez
 from cdl.spec import VariableSpec
 
-__all__ = ["SegmentSampler", "TransitionDataset", "write_chunk"]
+__all__ = ["SegmentSampler", "TransitionDataset", "read_spec", "write_chunk", "write_spec"]
 
 CHUNK_PATTERN = "chunk-{:06d}.npz"
 
@@ -47,12 +57,60 @@ def write_spec(
     spec: VariableSpec,
     env: str,
     env_kwargs: Mapping[str, Any],
+    *,
+    chunks: Sequence[tuple[str, int]] | None = None,
+    run: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write ``spec.json`` atomically."""
-    atomic_json(
-        Path(directory) / "spec.json",
-        {"variables": spec.to_dict(), "env": env, "env_kwargs": dict(env_kwargs)},
-    )
+    """Write ``spec.json`` atomically: ``"complete": false`` without ``chunks``; with the
+    ``(file name, rows)`` of every chunk, the finished dataset's manifest. ``run``: metadata of
+    the writer, stored as ``"run"``."""
+    meta: dict[str, Any] = {"variables": spec.to_dict(), "env": env, "env_kwargs": dict(env_kwargs)}
+    meta["complete"] = chunks is not None
+    if chunks is not None:
+        meta["chunks"] = [{"file": name, "rows": int(rows)} for name, rows in chunks]
+    if run is not None:
+        meta["run"] = dict(run)
+    atomic_json(Path(directory) / "spec.json", meta)
+
+
+def read_spec(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ``spec.json`` of a dataset directory as a dict; ``ValueError`` naming the file when
+    it is missing, unreadable or not a dataset description."""
+    path = Path(directory) / "spec.json"
+    if not path.exists():
+        raise ValueError(f"{Path(directory)} is not a transition dataset: {path} does not exist")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not readable as a dataset description (JSON: {exc})") from exc
+    if not isinstance(meta, dict) or "variables" not in meta:
+        raise ValueError(f"{path}: not a dataset description (no 'variables')")
+    return meta
+
+
+def _read_chunk(chunk: Path) -> dict[str, npt.NDArray[Any]]:
+    keys = ("obs", "action", "next_obs", "episode")
+    try:
+        with np.load(chunk, allow_pickle=False) as data:
+            missing = [k for k in keys if k not in data.files]
+            if missing:
+                raise ValueError(f"{chunk} has no array(s) {missing}")
+            arrays = {k: data[k] for k in keys}
+    except ValueError as exc:
+        if str(exc).startswith(str(chunk)):
+            raise
+        raise ValueError(f"{chunk}: not a readable dataset chunk ({exc})") from exc
+    except Exception as exc:  # BadZipFile (bad CRC, truncation), EOFError, OSError, ...
+        raise ValueError(f"{chunk}: not a readable dataset chunk ({exc})") from exc
+    rows = {k: len(v) if v.ndim else -1 for k, v in arrays.items()}
+    if len(set(rows.values())) != 1:
+        raise ValueError(f"{chunk}: arrays of different lengths {rows}")
+    for key in ("obs", "next_obs"):
+        if not np.issubdtype(arrays[key].dtype, np.number):
+            raise ValueError(f"{chunk}: {key} is not numeric (dtype {arrays[key].dtype})")
+        if not np.isfinite(arrays[key]).all():
+            raise ValueError(f"{chunk}: {key} holds NaN or infinite values")
+    return arrays
 
 
 @dataclass
@@ -130,13 +188,15 @@ class TransitionDataset:
 
     # ------------------------------------------------------------------ disk format
     def save(self, directory: str | os.PathLike[str], chunk_size: int = 100_000) -> None:
-        """Write ``spec.json`` and ``chunk-*.npz`` files of at most ``chunk_size`` rows."""
+        """Write ``spec.json`` and ``chunk-*.npz`` files of at most ``chunk_size`` rows
+        (``spec.json`` first as incomplete, then with the chunk manifest)."""
         path = Path(directory)
         path.mkdir(parents=True, exist_ok=True)
         write_spec(path, self.spec, self.env, self.env_kwargs)
+        written: list[tuple[str, int]] = []
         for index, start in enumerate(range(0, max(1, len(self)), chunk_size)):
             rows = slice(start, start + chunk_size)
-            write_chunk(
+            chunk = write_chunk(
                 path,
                 index,
                 obs=self.obs[rows],
@@ -144,40 +204,72 @@ class TransitionDataset:
                 next_obs=self.next_obs[rows],
                 episode=self.episode[rows],
             )
+            written.append((chunk.name, len(self.episode[rows])))
+        write_spec(path, self.spec, self.env, self.env_kwargs, chunks=written)
 
     @classmethod
     def load(cls, directory: str | os.PathLike[str]) -> TransitionDataset:
         """Read a dataset directory (all ``chunk-*.npz`` in order)."""
         path = Path(directory)
         spec_path = path / "spec.json"
-        if not spec_path.exists():
-            raise ValueError(f"{path} is not a transition dataset: {spec_path} does not exist")
-        meta = json.loads(spec_path.read_text())
-        spec = VariableSpec.from_dict(meta["variables"])
-        chunks = sorted(path.glob("chunk-*.npz"))
-        if not chunks:
+        meta = read_spec(path)
+        try:
+            spec = VariableSpec.from_dict(meta["variables"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{spec_path}: invalid variables ({exc})") from exc
+        if meta.get("complete") is False:
+            raise ValueError(
+                f"{path} is an incomplete collection ({spec_path} says complete: false): "
+                "collect it again"
+            )
+        found = sorted(path.glob("chunk-*.npz"))
+        manifest = meta.get("chunks")
+        if manifest is not None:
+            try:
+                listed = [(str(c["file"]), int(c["rows"])) for c in manifest]
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"{spec_path}: invalid chunk list ({exc})") from exc
+            names = {name for name, _ in listed}
+            missing = [name for name in sorted(names) if not (path / name).is_file()]
+            if missing:
+                raise ValueError(f"{path} misses chunk(s) {missing} listed in {spec_path}")
+            extra = [p.name for p in found if p.name not in names]
+            if extra:
+                raise ValueError(
+                    f"{path} holds chunk(s) {extra} that {spec_path} does not list: files of "
+                    "another collection; refusing to mix them in"
+                )
+        else:
+            listed = [(p.name, -1) for p in found]
+        if not listed:
             raise ValueError(f"{path} has no chunk-*.npz files")
         parts: dict[str, list[npt.NDArray[Any]]] = {
             k: [] for k in ("obs", "action", "next_obs", "episode")
         }
-        for chunk in chunks:
-            with np.load(chunk) as data:
-                for key, values in parts.items():
-                    if key not in data:
-                        raise ValueError(f"{chunk} has no array {key!r}")
-                    values.append(data[key])
-        obs, action, next_obs, episode = (
-            np.concatenate(parts[k]) for k in ("obs", "action", "next_obs", "episode")
-        )
-        return cls(
-            spec,
-            obs,
-            action,
-            next_obs,
-            episode,
-            env=meta.get("env", ""),
-            env_kwargs=meta.get("env_kwargs", {}),
-        )
+        for name, rows in listed:
+            arrays = _read_chunk(path / name)
+            if rows >= 0 and len(arrays["episode"]) != rows:
+                raise ValueError(
+                    f"{path / name} has {len(arrays['episode'])} rows, {spec_path} lists {rows}"
+                )
+            for key, values in parts.items():
+                values.append(arrays[key])
+        try:
+            obs, action, next_obs, episode = (
+                np.concatenate(parts[k]) for k in ("obs", "action", "next_obs", "episode")
+            )
+            return cls(
+                spec,
+                obs,
+                action,
+                next_obs,
+                episode,
+                env=meta.get("env", ""),
+                env_kwargs=meta.get("env_kwargs", {}),
+            )
+        except ValueError as exc:
+            reason = f"chunks do not form a dataset of {spec_path} ({exc})"
+            raise ValueError(f"{path}: {reason}") from exc
 
 
 class SegmentSampler:

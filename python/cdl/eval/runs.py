@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from cdl._io import atomic_json
+from cdl._io import DirLock, atomic_json
 from cdl.data import TransitionDataset
 from cdl.eval.metrics import graph_metrics, off_diagonal_mask, score_metrics
 from cdl.eval.prediction import evaluate_prediction, protocol_for, sample_segments
@@ -56,8 +56,21 @@ def _train_config(run_dir: Path) -> Any:
 
 
 def _run_dataset(run: Path, config: Any) -> TransitionDataset:
-    """The whole dataset a run trained on (``--data``, or the one it collected into DIR/data)."""
-    return TransitionDataset.load(Path(config.data) if config.data else run / "data")
+    """The whole dataset a run trained on (``--data``, or the one it collected into DIR/data,
+    which must carry the run's identity)."""
+    if config.data:
+        return TransitionDataset.load(config.data)
+    from cdl.data.dataset import read_spec
+    from cdl.train.run_dir import read_identity
+
+    recorded = read_identity(run)
+    found = read_spec(run / "data").get("run")
+    if recorded is not None and found != recorded:
+        raise ValueError(
+            f"{run / 'data'} was collected for another run (identity {found}, the run "
+            f"directory's {recorded})"
+        )
+    return TransitionDataset.load(run / "data")
 
 
 def heldout_data(run_dir: str | os.PathLike[str]) -> TransitionDataset:
@@ -69,10 +82,25 @@ def heldout_data(run_dir: str | os.PathLike[str]) -> TransitionDataset:
 
 def _read_result(run: Path) -> dict[str, Any]:
     """A finished run's ``result.json``; ValueError when it has none."""
+    from cdl.models.base import read_json
+    from cdl.train.run_dir import read_identity, run_id
+
     path = run / "result.json"
     if not path.exists():
         raise ValueError(f"{run} has no result.json: train it first (cdl train --out {run})")
-    result: dict[str, Any] = json.loads(path.read_text())
+    result = read_json(path, "a training result")
+    stored = result.get("run")
+    if stored is not None:
+        recorded = read_identity(run)
+        expected = recorded or {
+            "run_id": run_id(_train_config(run)),
+            "env_params": stored.get("env_params"),
+        }
+        if stored != expected:
+            raise ValueError(
+                f"{path} belongs to another run (identity {stored}, the run directory's "
+                f"{expected}): train the run again"
+            )
     return result
 
 
@@ -93,11 +121,22 @@ def evaluate(
 
     With ``cmi_bound_samples`` > 0 the section also gets ``"cmi_bound"``
     (:func:`cmi_bound_section`). Returns the ``"evaluation"`` section. Raises ``ValueError`` when
-    ``run_dir`` is not a finished run (no ``result.json`` or checkpoint).
+    ``run_dir`` is not a finished run (no ``result.json`` or checkpoint) or one of its files is
+    unreadable, non-finite or of another run. The run directory is locked while evaluating
+    (:class:`cdl._io.DirLock`).
     """
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise ValueError(f"{run} is not a run directory (it does not exist)")
+    with DirLock(run, "run directory"):
+        return _evaluate(run, num_starts, horizon, seed, cmi_bound_samples)
+
+
+def _evaluate(
+    run: Path, num_starts: int, horizon: int, seed: int, cmi_bound_samples: int
+) -> dict[str, Any]:
     from cdl.train import load_run
 
-    run = Path(run_dir)
     result = _read_result(run)
     config = _train_config(run)
     model = load_run(run)

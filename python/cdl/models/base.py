@@ -13,14 +13,18 @@ Methods that learn a causal graph return ``(d, d + 1)`` edge scores from :meth:`
 methods below, so every model in :data:`cdl.models.METHODS` is trained and evaluated the same way.
 
 Models are saved as two files: ``<stem>.safetensors`` (parameters and buffers) and
-``<stem>.json`` (method name, variable spec and config), see :meth:`DynamicsModel.save`.
+``<stem>.json`` (method name, variable spec, config and the SHA-256 of the weights file), see
+:meth:`DynamicsModel.save`; :meth:`DynamicsModel.load` verifies the digest and refuses
+non-finite weights.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
+import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -34,7 +38,7 @@ from cdl._config_fields import check_fields as check_config_fields
 from cdl._io import atomic_json, atomic_write
 from cdl.spec import VariableSpec
 
-__all__ = ["DynamicsModel", "ModelConfig", "check_config_fields"]
+__all__ = ["DynamicsModel", "ModelConfig", "check_config_fields", "check_finite", "read_json"]
 
 C = TypeVar("C", bound="ModelConfig")
 M = TypeVar("M", bound="DynamicsModel")
@@ -255,7 +259,9 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
             "threshold": self.threshold,
         }
         weights = _with(stem, ".safetensors")
-        atomic_write(weights, save(tensors))
+        data = save(tensors)
+        meta["weights_sha256"] = hashlib.sha256(data).hexdigest()
+        atomic_write(weights, data)
         atomic_json(_with(stem, ".json"), meta)
 
     @classmethod
@@ -263,10 +269,11 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         """Load a model written by :meth:`save`.
 
         Called on :class:`DynamicsModel` it dispatches on the saved method name; called on a
-        subclass it checks the name. Raises ``ValueError`` for a missing file, another method or
-        weights that do not fit the saved spec and config.
+        subclass it checks the name. Raises ``ValueError`` naming the file for a missing or
+        unreadable file, another method, NaN or infinite weights, or weights that do not fit the
+        saved spec and config.
         """
-        from safetensors.torch import load_file
+        from safetensors.torch import load
 
         from cdl.models import METHODS
 
@@ -275,20 +282,44 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         for p in (meta_path, weights):
             if not p.exists():
                 raise ValueError(f"no saved model at {stem}: {p} does not exist")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path, "a saved model's metadata")
         method = meta.get("method")
         if method not in METHODS:
             raise ValueError(f"{meta_path}: unknown method {method!r}; known: {sorted(METHODS)}")
         klass = METHODS[method]
         if cls is not DynamicsModel and not issubclass(klass, cls):
             raise ValueError(f"{meta_path} holds a {method!r} model, not a {cls.__name__}")
-        spec = VariableSpec.from_dict(meta["spec"])
-        model = klass(spec, klass.Config.from_dict(meta["config"]))
         try:
-            model.load_state_dict(load_file(str(weights)))
+            spec = VariableSpec.from_dict(meta["spec"])
+            model = klass(spec, klass.Config.from_dict(meta["config"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{meta_path}: not a valid model description ({exc})") from exc
+        threshold = meta.get("threshold")
+        if threshold is not None and not (
+            isinstance(threshold, (int, float))
+            and not isinstance(threshold, bool)
+            and math.isfinite(threshold)
+        ):
+            raise ValueError(f"{meta_path}: threshold must be a finite number, got {threshold!r}")
+        try:
+            data = weights.read_bytes()
+            tensors = load(data)
+        except Exception as exc:  # safetensors raises its own SafetensorError, or OSError
+            raise ValueError(f"{weights}: not a readable safetensors file ({exc})") from exc
+        check_finite(tensors, weights)
+        try:
+            model.load_state_dict(tensors)
         except RuntimeError as exc:
-            raise ValueError(f"{weights} does not fit the saved spec and config: {exc}") from exc
-        model.threshold = meta.get("threshold")
+            first = str(exc).strip().splitlines()
+            reason = " ".join(line.strip() for line in first[:3])
+            raise ValueError(f"{weights} does not fit the saved spec and config: {reason}") from exc
+        digest = meta.get("weights_sha256")
+        if digest is not None and hashlib.sha256(data).hexdigest() != digest:
+            raise ValueError(
+                f"{weights}: its SHA-256 does not match the one {meta_path} records (the file "
+                "was changed or corrupted)"
+            )
+        model.threshold = None if threshold is None else float(threshold)
         return model  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ input checks
@@ -312,6 +343,29 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
             raise ValueError(
                 f"next_obs must have the shape of obs {tuple(obs.shape)}, "
                 f"got {tuple(next_obs.shape)}"
+            )
+
+
+def read_json(path: Path, what: str) -> dict[str, Any]:
+    """The JSON object in ``path``; ``ValueError`` naming the file when it is not readable or
+    not a JSON object (``what`` says what the file should hold)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not readable as {what} (JSON: {exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected {what} (a JSON object), got {type(data).__name__}")
+    return data
+
+
+def check_finite(tensors: dict[str, Tensor], path: str | os.PathLike[str]) -> None:
+    """``ValueError`` naming ``path`` and the tensor when a floating tensor holds NaN or inf."""
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise ValueError(
+                f"{path}: tensor {name!r} holds {bad} NaN or infinite value(s); "
+                "refusing to load non-finite weights"
             )
 
 

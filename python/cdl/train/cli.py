@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from cdl._config_fields import add_fields, flag_of, given_fields
-from cdl.train.config import FAST_SETTINGS, RESUMABLE, TrainConfig
+from cdl.train.config import RESUMABLE, TrainConfig, fast_settings
 
 __all__ = ["add_arguments", "config_from_args", "main"]
 
@@ -17,12 +17,23 @@ __all__ = ["add_arguments", "config_from_args", "main"]
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Declare ``cdl train``'s flags on ``p``."""
     run = p.add_argument_group("run")
-    run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    run.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the run in DIR: from its checkpoint, or from step 0 on its dataset when "
+        "it stopped before the first checkpoint",
+    )
+    run.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start the run in --out again even if it holds a run (of this or another config): "
+        "its run files are removed first",
+    )
     run.add_argument(
         "--fast",
         action="store_true",
-        help="short-run settings: batch 128, lr 3e-3 with cosine decay, CMI EMA 0.95 every 5 "
-        "updates on 128 held-out transitions (explicit flags override them)",
+        help="short-run settings: batch 128, lr 3e-3 with cosine decay, eval every 5 updates on "
+        "128 held-out transitions, and for CDL a CMI EMA of 0.95 (explicit flags override them)",
     )
     run.add_argument("--threshold", type=float, help="CDL's CMI edge threshold (a model field)")
     run.add_argument(
@@ -34,6 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
     """The :class:`TrainConfig` of parsed ``cdl train`` arguments, and whether to resume."""
     given = given_fields(args, TrainConfig)
+    if args.resume and getattr(args, "overwrite", False):
+        raise SystemExit(
+            "cdl train: --resume continues a run and --overwrite starts it again: give one of them"
+        )
     if args.resume:
         try:
             config = TrainConfig.from_run(args.resume)
@@ -52,7 +67,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
         given.pop("out", None)
         config = dataclasses.replace(config, out=str(args.resume), **given)
         return config, True
-    fields: dict[str, Any] = dict(FAST_SETTINGS) if args.fast else {"model": {}}
+    method = given.get("method", TrainConfig.method)
+    fields: dict[str, Any] = fast_settings(method) if args.fast else {"model": {}}
     model = dict(fields.pop("model"))
     model.update(given.pop("model", {}))
     for key in ("threshold", "ema_discount"):
@@ -62,10 +78,22 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
     if config.out is None:
         label = config.label().replace(" ", "-")
         config.out = str(Path("runs") / f"{label}-{config.method}-seed{config.seed}")
-    if (Path(config.out) / "train_config.json").exists():
+    out = Path(config.out)
+    if (out / "train_config.json").exists() and not getattr(args, "overwrite", False):
+        from cdl.train.run_dir import config_difference
+
+        try:
+            diff = config_difference(TrainConfig.from_run(out), config)
+        except ValueError as exc:
+            raise SystemExit(f"cdl train: {exc}; start again with --overwrite") from exc
+        if diff:
+            raise SystemExit(
+                f"cdl train: {out} holds a run of another config ({'; '.join(diff)}): choose "
+                "another --out, or replace it with --overwrite"
+            )
         raise SystemExit(
-            f"{config.out} already holds a run: continue it with --resume {config.out}, "
-            "or choose another --out"
+            f"cdl train: {out} already holds a run of this config: continue it with --resume "
+            f"{out}, start it again with --overwrite, or choose another --out"
         )
     return config, False
 
@@ -77,11 +105,8 @@ def main(args: argparse.Namespace) -> int:
     from cdl import graph as cgraph
     from cdl.train.loop import train
 
-    try:
-        config, resume = config_from_args(args)
-        result = train(config, resume=resume)
-    except ValueError as exc:
-        raise SystemExit(f"cdl train: {exc}") from exc
+    config, resume = config_from_args(args)
+    result = train(config, resume=resume, overwrite=bool(getattr(args, "overwrite", False)))
     s = result.summary
     names = s["variables"]
     print(

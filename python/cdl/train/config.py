@@ -5,13 +5,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import types
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from cdl._config_fields import check_fields
 
-__all__ = ["FAST_SETTINGS", "RESUMABLE", "TrainConfig"]
+__all__ = ["FAST_SETTINGS", "RESUMABLE", "TrainConfig", "check_dataclass", "fast_settings"]
 
 FAST_SETTINGS: dict[str, Any] = {
     "batch_size": 128,
@@ -24,7 +29,100 @@ FAST_SETTINGS: dict[str, Any] = {
 """``cdl train --fast`` (and the short budgets of ``cdl reproduce``): for short runs on small
 instances. Larger batches and learning rate than the paper's (32, 3e-4) with a cosine decay, and
 a CMI moving average over ~20 evaluations of 128 held-out transitions instead of the paper's
-~1000 of 32 (which suits 500K updates). ``model`` applies to CDL only."""
+~1000 of 32 (which suits 500K updates). ``model`` holds settings of the model's ``Config``:
+:func:`fast_settings` keeps those the method's ``Config`` has (CDL: ``ema_discount``; the
+baselines have no CMI moving average, so only the training part applies to them)."""
+
+
+def fast_settings(method: str) -> dict[str, Any]:
+    """:data:`FAST_SETTINGS` for ``method``: the ``model`` part restricted to the fields of
+    the method's ``Config`` (each method declares, through its ``Config``'s fields, which
+    short-run model settings apply to it)."""
+    from cdl.models import METHODS
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+    fields = {f.name for f in dataclasses.fields(METHODS[method].Config)}
+    settings = {k: v for k, v in FAST_SETTINGS.items() if k != "model"}
+    settings["model"] = {k: v for k, v in FAST_SETTINGS["model"].items() if k in fields}
+    return settings
+
+
+MAX_SEED = 2**32 - 1
+"""Largest ``seed``: the env's per-environment seeds are ``seed + i`` (env ``i`` of the
+``collect_envs``), the samplers' ``seed + 1`` and ``seed + 2``, all far from wrapping at 64 bits."""
+
+MAX_THREADS = 1024
+"""Largest ``num_threads`` (torch intra-op threads)."""
+
+MAX_ENVS = 2**24
+"""Largest ``collect_envs``."""
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_number(value: Any) -> bool:
+    return _is_int(value) or isinstance(value, (float, np.floating))
+
+
+def check_value(owner: str, name: str, value: Any, annotation: Any) -> None:
+    """``TypeError`` naming ``owner.name`` unless ``value`` fits ``annotation`` (int, float,
+    str, bool, ``X | None``, ``Literal``, ``tuple[int, ...]``, ``dict``, ``list``); floats must
+    be finite. Other annotations are not checked."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(annotation)
+        if value is None and type(None) in args:
+            return
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            check_value(owner, name, value, rest[0])
+        return
+    if origin is typing.Literal:
+        if value not in typing.get_args(annotation):
+            raise ValueError(
+                f"{owner}.{name} must be one of {list(typing.get_args(annotation))}, got {value!r}"
+            )
+        return
+    where = f"{owner}.{name}"
+    if annotation is bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{where} must be True or False, got {type(value).__name__} {value!r}")
+    elif annotation is int:
+        if not _is_int(value):
+            raise TypeError(f"{where} must be an int, got {type(value).__name__} {value!r}")
+    elif annotation is float:
+        if not _is_number(value):
+            raise TypeError(f"{where} must be a number, got {type(value).__name__} {value!r}")
+        if not math.isfinite(float(value)):
+            raise ValueError(f"{where} must be a finite number, got {value}")
+    elif annotation is str:
+        if not isinstance(value, str):
+            raise TypeError(f"{where} must be a string, got {type(value).__name__} {value!r}")
+    elif origin in (tuple, list):
+        if not isinstance(value, (tuple, list)):
+            raise TypeError(f"{where} must be a sequence, got {type(value).__name__} {value!r}")
+        args = typing.get_args(annotation)
+        inner = args[0] if args else None
+        if inner in (int, float, str, bool):
+            for i, item in enumerate(value):
+                check_value(owner, f"{name}[{i}]", item, inner)
+    elif origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"{where} must be a dict, got {type(value).__name__} {value!r}")
+
+
+def check_dataclass(obj: Any, only: Any = None) -> None:
+    """:func:`check_value` of every field of dataclass instance ``obj`` (or of the names in
+    ``only``)."""
+    cls = type(obj)
+    hints = typing.get_type_hints(cls)
+    names = set(only) if only is not None else None
+    for f in dataclasses.fields(cls):
+        if names is None or f.name in names:
+            check_value(cls.__name__, f.name, getattr(obj, f.name), hints[f.name])
 
 
 RESUMABLE = ("steps", "max_minutes", "progress", "out", "checkpoint_minutes", "checkpoint_every")
@@ -58,7 +156,9 @@ class TrainConfig:
     model: dict[str, Any] = dataclasses.field(default_factory=dict, metadata=_flag("--model-arg"))
     """Overrides of the method's ``Config`` fields (defaults: the env's, ``Config.for_env``)."""
     seed: int = 0
-    """Seeds the env, the data, the model and training."""
+    """Seeds the env, the data, the model and training, in ``[0, 2**32 - 1]``: env ``i`` of the
+    ``collect_envs`` starts from ``seed + i``, the train / held-out samplers from ``seed + 1`` /
+    ``seed + 2``, torch and the split from ``seed``."""
     out: str | None = None
     """Run directory; None trains in memory without files (the CLI's default:
     runs/ENV-METHOD-seedS)."""
@@ -115,6 +215,9 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
 
+    def __post_init__(self) -> None:
+        check_dataclass(self)
+
     def family(self) -> Any:
         """The registry record of :attr:`env` (:func:`cdl.envs.get_family`)."""
         from cdl.envs import get_family
@@ -122,9 +225,12 @@ class TrainConfig:
         return get_family(self.env)
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first invalid field."""
+        """Raise ``ValueError`` (``TypeError`` for a wrong type) naming the first invalid
+        field: types, finiteness and ranges of every number (the model's ``Config`` fields
+        included), before anything is allocated."""
         from cdl.models import METHODS
 
+        check_dataclass(self)
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {sorted(METHODS)}, got {self.method!r}")
         family = self.family()
@@ -136,6 +242,12 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_transitions is not None and self.num_transitions < 2:
             raise ValueError(f"num_transitions must be >= 2, got {self.num_transitions}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
+        if self.num_threads > MAX_THREADS:
+            raise ValueError(f"num_threads must be <= {MAX_THREADS}, got {self.num_threads}")
+        if self.collect_envs > MAX_ENVS:
+            raise ValueError(f"collect_envs must be <= {MAX_ENVS:,}, got {self.collect_envs:,}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(
                 f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}"
@@ -177,6 +289,12 @@ class TrainConfig:
         variant = family.variant(self.env_arguments())
         base = cls.for_env(self.env, variant).to_dict()
         cfg = cls.from_dict({**base, **self.model})
+        # Types and finiteness of the overridden fields first, so that a string or a NaN is
+        # named here rather than failing a comparison inside the Config's own checks.
+        try:
+            check_dataclass(cfg, only=self.model)
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"model field: {exc}") from exc
         cfg.validate()
         return cfg
 
@@ -189,7 +307,13 @@ class TrainConfig:
         path = Path(run_dir) / "train_config.json"
         if not path.exists():
             raise ValueError(f"{run_dir} is not a training run: {path} does not exist")
-        return cls.from_dict(json.loads(path.read_text()))
+        try:
+            data = json.loads(path.read_text())
+            if not isinstance(data, dict):
+                raise ValueError(f"expected a JSON object, got {type(data).__name__}")
+            return cls.from_dict(data)
+        except (OSError, UnicodeDecodeError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a valid training config ({exc})") from exc
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

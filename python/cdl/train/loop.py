@@ -14,28 +14,31 @@ reads top to bottom:
    its moving average); log to TensorBoard and the progress bar (steps/s, losses, graph F1);
    checkpoint every ``checkpoint_minutes``; with ``average_weights_from``, add the weights to
    their running average (Polyak averaging) over the last part of the run;
-5. at the end (with averaging: on a copy with the averaged weights, for CDL its CMI
-   estimated on all held-out transitions) write the final checkpoint, ``result.json`` and
-   ``graph.png``.
+5. at the end write the final checkpoint of the trained weights; then (with averaging: on a
+   copy with the averaged weights, for CDL its CMI estimated on all held-out transitions,
+   stored in the final checkpoint too) ``result.json`` and ``graph.png``.
 
-Run directory ``DIR`` (``config.out``)::
+Run directory ``DIR`` (``config.out``), locked for the run's life (``DIR/.lock``, one writer)::
 
-    DIR/train_config.json      the TrainConfig
+    DIR/train_config.json      the TrainConfig (written first)
     DIR/env_params.npz         the env's exported parameters (chemical CPTs), to rebuild it
+    DIR/run.json               the run's identity: digests of the config and of env_params.npz
     DIR/data/                  the transition dataset (cdl.data format; collected into
-                               data.partial/ and renamed when complete)
+                               data.partial/ and renamed when complete; carries the identity)
     DIR/checkpoints/step-N/    model.safetensors + model.json, state.pt (optimizer, RNG states,
-                               sampler states, step, wall time, the weights' running average);
-                               a finished run that averaged its weights also has
+                               sampler states, step, wall time, the weights' running average,
+                               the identity); a finished run that averaged its weights also has
                                final_model.safetensors + .json, the returned model
     DIR/checkpoint             name of the newest complete checkpoint (written last, atomically)
     DIR/tb/                    TensorBoard logs
-    DIR/result.json, graph.png
+    DIR/result.json, graph.png (written after the final checkpoint; result.json carries the
+                               identity)
 
 A checkpoint holds everything the loop's future depends on, and it is taken between updates, so
 ``train_dynamics(config, resume=True)`` continues exactly where the checkpoint left off: an
 interrupted and resumed run ends with the same weights and graph as an uninterrupted run with
-the same seed and thread count.
+the same seed and thread count. A run interrupted before its first checkpoint resumes from step
+0 on its dataset (collected again if collection had not finished), which is the same run.
 """
 
 from __future__ import annotations
@@ -53,14 +56,14 @@ import numpy.typing as npt
 import torch
 
 from cdl._alloc import keep_freed_memory
-from cdl._io import atomic_json
+from cdl._io import DirLock, atomic_json
 from cdl.data import SegmentSampler, TransitionDataset
 from cdl.models import METHODS, DynamicsModel
 from cdl.models.cdl import CDL
 from cdl.optim import WeightAverage
 from cdl.train.checkpoint import restore, save_checkpoint
 from cdl.train.config import TrainConfig
-from cdl.train.run_dir import build_env, check_resume, load_or_collect
+from cdl.train.run_dir import Identity, build_env, load_or_collect, prepare
 
 __all__ = ["Callback", "TrainResult", "train", "train_dynamics"]
 
@@ -124,30 +127,57 @@ def _versions() -> dict[str, str]:
 
 
 def train(
-    config: TrainConfig, resume: bool = False, callback: Callback | None = None
+    config: TrainConfig,
+    resume: bool = False,
+    callback: Callback | None = None,
+    *,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train as described in the module docstring and return the model and the summary.
 
-    With ``resume=True``, ``config.out`` must hold a run; its newest checkpoint is continued
-    (``config.steps`` / ``max_minutes`` may differ from the original run; other settings must
-    match the stored ones). ``callback(step, model, info)`` runs after every update.
+    With ``resume=True``, ``config.out`` must hold a run; it continues from its newest
+    checkpoint, or from step 0 on its dataset (collected first if collection had not finished)
+    when it has none yet (``config.steps`` / ``max_minutes`` may differ from the original run;
+    other settings must match the stored ones). Without it, a ``config.out`` that holds a run
+    of another config is refused unless ``overwrite``; a run of the same config starts again
+    from step 0 (see :mod:`cdl.train.run_dir`). The run directory is locked for the whole run
+    (:class:`cdl._io.DirLock`): a second process gets an error naming the holder's PID.
+    ``callback(step, model, info)`` runs after every update.
     """
     config.validate()
-    run_dir = Path(config.out) if config.out is not None else None
-    if resume:
-        if run_dir is None:
-            raise ValueError("resume=True needs config.out, the run directory")
-        check_resume(config, run_dir)
+    if config.out is None:
+        if resume or overwrite:
+            raise ValueError("resume and overwrite need config.out, the run directory")
+        return _train(config, None, False, False, callback)
+    run_dir = Path(config.out)
+    if resume and not (run_dir / "train_config.json").exists():
+        raise ValueError(
+            f"{run_dir} is not a training run: {run_dir / 'train_config.json'} does not exist"
+        )
+    with DirLock(run_dir, "run directory"):
+        return _train(config, run_dir, resume, overwrite, callback)
 
+
+def _train(
+    config: TrainConfig,
+    run_dir: Path | None,
+    resume: bool,
+    overwrite: bool,
+    callback: Callback | None,
+) -> TrainResult:
     # 1. Seeding: the one place.
     torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
     keep_freed_memory()
 
-    # 2. Environment and data.
-    env = build_env(config, run_dir)
+    # 2. Run directory (its identity first), environment and data.
+    ident: Identity | None = None
+    if run_dir is not None:
+        env, ident = prepare(config, run_dir, resume, overwrite)
+    else:
+        env = build_env(config, None)
     truth = env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
-    dataset = load_or_collect(config, env, run_dir)
+    dataset = load_or_collect(config, env, run_dir, ident)
     if dataset.spec != env.variables:
         raise ValueError(
             f"the dataset's variables ({len(dataset.spec)}) do not match the env "
@@ -168,15 +198,14 @@ def train(
     averager = WeightAverage(weights) if config.average_weights_from is not None else None
     average_after = round((config.average_weights_from or 0.0) * config.steps)
     start, wall_time = 0, 0.0
+    restored = None
     if resume:
         assert run_dir is not None
-        restored = restore(run_dir, model, optimizer, samplers, averager)
+        restored = restore(run_dir, model, optimizer, samplers, averager, ident)
+    if restored is not None:
         start, wall_time = restored.step, restored.wall_time
-    else:
+    else:  # a new run, or one resumed before its first checkpoint: step 0
         model.fit_normalization(train_data.obs, train_data.next_obs)
-        if run_dir is not None:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            atomic_json(run_dir / "train_config.json", config.to_dict())
 
     writer = None
     if run_dir is not None:
@@ -193,6 +222,7 @@ def train(
     step = start
     begin = time.perf_counter() - wall_time
     last_checkpoint = time.perf_counter()
+    last_saved = start if restored is not None else -1
     metrics: dict[str, float] = {}
     model.train()
     while step < config.steps:
@@ -225,8 +255,11 @@ def train(
             time.perf_counter() - last_checkpoint > 60 * config.checkpoint_minutes
             or (config.checkpoint_every and step % config.checkpoint_every == 0)
         ):
-            save_checkpoint(run_dir, model, optimizer, samplers, step, wall_time, averager)
+            save_checkpoint(
+                run_dir, model, optimizer, samplers, step, wall_time, averager, identity=ident
+            )
             last_checkpoint = time.perf_counter()
+            last_saved = step
         if callback is not None:
             callback(step, model, info)
         if config.max_minutes is not None and wall_time > 60 * config.max_minutes:
@@ -234,10 +267,19 @@ def train(
     bar.close()
     model.eval()
 
-    # 5. Final checkpoint and results.
+    # 5. Final checkpoint, then the results: the trained weights are on disk before anything
+    # after training can fail, and result.json is written only after the final checkpoint.
+    if run_dir is not None and last_saved != step:
+        save_checkpoint(
+            run_dir, model, optimizer, samplers, step, wall_time, averager, identity=ident
+        )
     final = model
     if averager is not None and averager.count > 0:
         final = _averaged_model(model, averager, heldout)
+        if run_dir is not None:
+            save_checkpoint(
+                run_dir, model, optimizer, samplers, step, wall_time, averager, final, ident
+            )
     summary = _summary(config, final, truth, step, wall_time, env)
     if averager is not None and final is not model:
         summary["weight_average"] = {
@@ -246,16 +288,7 @@ def train(
             "last_weights_metrics": _graph_metrics(model, truth),
         }
     if run_dir is not None:
-        save_checkpoint(
-            run_dir,
-            model,
-            optimizer,
-            samplers,
-            step,
-            wall_time,
-            averager,
-            final if final is not model else None,
-        )
+        summary["run"] = ident
         atomic_json(run_dir / "result.json", summary)
         scores = final.graph_scores()
         if scores is not None and final.threshold is not None:

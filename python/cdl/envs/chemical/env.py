@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
+from cdl._io import check_allocation
 from cdl.envs._checks import int_arg
 from cdl.envs._vector import RustVectorEnv, SingleEnv, make_single_env
 from cdl.spec import ActionSpec, Variable, VariableSpec
@@ -62,12 +63,42 @@ MAX_PARAMETERS = 2**28
 """Cap on the CPT weights ``4 N^3 C`` (1 GiB of float32): larger sizes are rejected up front."""
 
 
+MAX_ENVS = 2**24
+"""Largest ``num_envs`` (the memory it needs is also checked against what the process may
+allocate, about ``160 + 24 d`` bytes per env for ``d = 3N`` state variables)."""
+
+MAX_GOAL_INTERVENTIONS = 10_000
+"""Largest ``goal_interventions`` (each reset applies that many interventions per env)."""
+
+MAX_THREADS = 1024
+"""Largest ``num_threads`` of a private thread pool."""
+
+MAX_STD = 1e12
+"""Largest ``position_std`` / ``ood_position_std``: draws (and their squares, in the models'
+statistics) stay finite in float32."""
+
+
+def _envs_arg(num_envs: Any) -> int:
+    return int_arg("num_envs", num_envs, 1, 2**64 - 1)
+
+
+def _check_env_memory(num_envs: int, num_objects: int) -> None:
+    d = 3 * num_objects
+    check_allocation(
+        "num_envs",
+        num_envs,
+        num_envs * (160 + 24 * d),
+        f"the state of {d} variables per env",
+        MAX_ENVS,
+    )
+
+
 def _std_arg(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
-    if not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+    if not (np.isfinite(value) and 0 <= value <= MAX_STD):
+        raise ValueError(f"{name} must be a finite number in [0, {MAX_STD:g}], got {value}")
     return value
 
 
@@ -78,7 +109,7 @@ def _optional_std(name: str, value: Any) -> float | None:
 def _threads_arg(num_threads: int | None) -> int | None:
     if num_threads is None:
         return None
-    return int_arg("num_threads", num_threads, 1)
+    return int_arg("num_threads", num_threads, 1, MAX_THREADS)
 
 
 class ChemicalEnv(RustVectorEnv):
@@ -93,7 +124,7 @@ class ChemicalEnv(RustVectorEnv):
             between two sets only lower -> higher pairs are linked), or an ``(N, N)`` bool
             adjacency matrix (row = child, column = parent). ``"random"`` draws one from ``seed``.
         seed: seeds the DAG (for ``"random"``), the CPT MLPs and the envs (env ``i`` starts
-            from ``seed + i``).
+            from ``seed + i``; at most ``2**64 - num_envs``, so ``seed + i`` never wraps).
         position_std: std of the i.i.d. Gaussian positions (paper 0.01; the release uses 1).
         episode_length: steps per episode.
         ood_position_std: if set, positions are drawn with this std instead (out-of-distribution
@@ -126,7 +157,7 @@ class ChemicalEnv(RustVectorEnv):
         _core_env: Any = None,
     ) -> None:
         if _core_env is None:
-            num_envs = int_arg("num_envs", num_envs, 1)
+            num_envs = _envs_arg(num_envs)
             num_objects = int_arg("num_objects", num_objects, 1)
             num_colors = int_arg("num_colors", num_colors, 2)
             if 4 * num_objects**3 * num_colors > MAX_PARAMETERS:
@@ -135,7 +166,8 @@ class ChemicalEnv(RustVectorEnv):
                     f"4 N^3 C = {4 * num_objects**3 * num_colors:,} CPT weights, more than "
                     f"{MAX_PARAMETERS:,}"
                 )
-            seed = int_arg("seed", seed, 0, 2**64 - 1)
+            _check_env_memory(num_envs, num_objects)
+            seed = int_arg("seed", seed, 0, 2**64 - num_envs)
             text, adjacency = self._graph_arg(graph, num_objects)
             _core_env = _core.ChemicalCore(
                 num_envs,
@@ -147,7 +179,7 @@ class ChemicalEnv(RustVectorEnv):
                 _std_arg("position_std", position_std),
                 _optional_std("ood_position_std", ood_position_std),
                 int_arg("episode_length", episode_length, 1),
-                int_arg("goal_interventions", goal_interventions, 0),
+                int_arg("goal_interventions", goal_interventions, 0, MAX_GOAL_INTERVENTIONS),
                 _threads_arg(num_threads),
             )
         self._chem = _core_env
@@ -192,6 +224,7 @@ class ChemicalEnv(RustVectorEnv):
         missing = [k for k in _PARAM_KEYS if k not in params]
         if missing:
             raise ValueError(f"params is missing {missing} (needs {list(_PARAM_KEYS)})")
+        num_envs = _envs_arg(num_envs)
         arrays: dict[str, npt.NDArray[Any]] = {}
         for key in _PARAM_KEYS:
             a = np.asarray(params[key])
@@ -205,18 +238,29 @@ class ChemicalEnv(RustVectorEnv):
             if a.ndim != ndim:
                 raise ValueError(f"params[{key!r}] must have {ndim} dimensions, got {a.shape}")
             arrays[key] = np.ascontiguousarray(a, dtype=want)
+        n, c = arrays["dag"].shape[0], arrays["w2"].shape[1]
+        if arrays["dag"].shape != (n, n):
+            raise ValueError(f"params['dag'] must be square [N, N], got {arrays['dag'].shape}")
+        shapes = {"w1": (n, 4 * n, n * c), "b1": (n, 4 * n), "w2": (n, c, 4 * n), "b2": (n, c)}
+        for key, shape in shapes.items():
+            if arrays[key].shape != shape:
+                raise ValueError(
+                    f"{key} must have shape {list(shape)} (N = {n} objects from the dag, "
+                    f"C = {c} colors from w2), got {list(arrays[key].shape)}"
+                )
+        _check_env_memory(num_envs, n)
         core = _core.ChemicalCore.from_params(
             arrays["w1"],
             arrays["b1"],
             arrays["w2"],
             arrays["b2"],
             arrays["dag"],
-            int_arg("num_envs", num_envs, 1),
-            int_arg("seed", seed, 0, 2**64 - 1),
+            num_envs,
+            int_arg("seed", seed, 0, 2**64 - num_envs),
             _std_arg("position_std", position_std),
             _optional_std("ood_position_std", ood_position_std),
             int_arg("episode_length", episode_length, 1),
-            int_arg("goal_interventions", goal_interventions, 0),
+            int_arg("goal_interventions", goal_interventions, 0, MAX_GOAL_INTERVENTIONS),
             _threads_arg(num_threads),
         )
         return cls(graph="custom", seed=seed, copy=copy, _core_env=core)

@@ -51,6 +51,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl import _core
+from cdl._io import check_allocation
 from cdl.envs._checks import int_arg
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.spec import ActionSpec, Variable, VariableSpec
@@ -73,6 +74,17 @@ occupied), ``blocked_edge`` (occupant's target cell is off the grid)."""
 
 BLOCKED: tuple[str, ...] = ("wall", "blocked_heavier", "blocked_double", "blocked_edge")
 """The outcomes in which a move was attempted and nothing moved."""
+
+
+MAX_ENVS = 2**24
+"""Largest ``num_envs`` (the memory it needs is also checked against what the process may
+allocate, about ``160 + 24 d`` bytes per env for ``d`` state variables)."""
+
+MAX_GOAL_STEPS = 10_000
+"""Largest ``goal_steps`` (each reset takes that many random actions per env)."""
+
+MAX_THREADS = 1024
+"""Largest ``num_threads`` of a private thread pool."""
 
 
 def physical_variables(
@@ -207,17 +219,19 @@ class PhysicalEnv(RustVectorEnv):
     """``num_envs`` physical environments stepped together in Rust (a gymnasium ``VectorEnv``).
 
     Args:
-        num_envs: batch size ``B``.
+        num_envs: batch size ``B`` (at most :data:`MAX_ENVS`, and what fits in memory: the
+            error gives the size needed).
         width, height: grid size (paper: 5 x 5).
         num_objects: controllable objects ``N`` (paper: 5).
         num_random_objects: randomly moving distractors, heavier than every controllable object.
         weights: distinct weights of the controllable objects (only their order matters);
             None means object ``k`` is the ``k``-th lightest.
-        seed: env ``i`` starts from ``seed + i`` (its dynamics and its policy streams).
+        seed: env ``i`` starts from ``seed + i`` (its dynamics and its policy streams); at most
+            ``2**32 - 1``, so ``seed + i`` never wraps.
         episode_length: steps per episode (100).
-        goal_steps: random actions that make the goal (30).
-        num_threads: a private thread pool of this size; None uses rayon's global pool (sized by
-            ``RAYON_NUM_THREADS``). Results never depend on it.
+        goal_steps: random actions that make the goal (30; at most :data:`MAX_GOAL_STEPS`).
+        num_threads: a private thread pool of this size (at most :data:`MAX_THREADS`); None uses
+            rayon's global pool (sized by ``RAYON_NUM_THREADS``). Results never depend on it.
         copy: return fresh arrays (True) or the env's own buffers (False, the fast path; they
             are overwritten by the next call).
 
@@ -241,17 +255,27 @@ class PhysicalEnv(RustVectorEnv):
         copy: bool = True,
     ) -> None:
         num_objects = int_arg("num_objects", num_objects, 1)
+        num_random_objects = int_arg("num_random_objects", num_random_objects, 0)
+        num_envs = int_arg("num_envs", num_envs, 1, 2**64 - 1)
+        d = 2 * (num_objects + num_random_objects)
+        check_allocation(
+            "num_envs",
+            num_envs,
+            num_envs * (160 + 24 * d),
+            f"the state of {d} variables per env",
+            MAX_ENVS,
+        )
         core = _core.PhysicalCore(
-            int_arg("num_envs", num_envs, 1),
+            num_envs,
             int_arg("width", width, 2),
             int_arg("height", height, 2),
             num_objects,
-            int_arg("num_random_objects", num_random_objects, 0),
+            num_random_objects,
             _weight_ranks(weights, num_objects),
             int_arg("seed", seed, 0),
             int_arg("episode_length", episode_length, 1),
-            int_arg("goal_steps", goal_steps, 0),
-            None if num_threads is None else int_arg("num_threads", num_threads, 1),
+            int_arg("goal_steps", goal_steps, 0, MAX_GOAL_STEPS),
+            None if num_threads is None else int_arg("num_threads", num_threads, 1, MAX_THREADS),
         )
         self._phys = core
         self.seed = int(seed)
