@@ -205,6 +205,44 @@ def _run_train(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def _add_task(sub: argparse._SubParsersAction) -> None:
+    from cdl._config_fields import add_fields
+    from cdl.tasks.agent import TaskConfig
+
+    p = sub.add_parser(
+        "task",
+        help="learn a downstream task with a trained model: reward predictor + CEM planning",
+        description="Load the model of a finished `cdl train` run (frozen), learn the task's "
+        "reward predictor online in the model's abstract state while planning with the CEM "
+        "(Table 10 settings of the environment), then evaluate on in-distribution and "
+        "out-of-distribution episodes beside the true-simulator planner (the ceiling) and "
+        "random actions. Writes DIR/result.json, DIR/curve.png, DIR/rewards.png and the agent.",
+    )
+    add_fields(p, TaskConfig)
+    p.set_defaults(func=_run_task)
+
+
+def _run_task(args: argparse.Namespace) -> int:
+    from cdl._config_fields import given_fields
+    from cdl.tasks.agent import TaskConfig, learn_task
+
+    config = TaskConfig(**given_fields(args, TaskConfig))
+    try:
+        result = learn_task(config)
+    except ValueError as exc:
+        raise SystemExit(f"cdl task: {exc}") from exc
+    s = result.summary
+    print(f"\n{s['method']} on {s['env']}, task {s['task']} ({s['task_description']})")
+    print(f"abstraction: {len(s['kept'])} of {len(s['variables'])} variables")
+    for cond in ("id", "ood"):
+        row = s["evaluation"][cond]
+        text = ", ".join(f"{who} {v['mean']:.2f}" for who, v in row.items())
+        print(f"{cond.upper()} episode reward: {text}")
+    if config.out:
+        print(f"results: {config.out}/result.json, curve.png, rewards.png")
+    return 0
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_graph,
     _add_train,
@@ -212,6 +250,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_collect,
     _add_eval,
     _add_reproduce,
+    _add_task,
 ]
 
 

@@ -32,6 +32,7 @@ from cdl.envs.physical import PhysicalEnv
 from cdl.envs.registry import (
     EnvFamily,
     PredictionProtocol,
+    TaskSpec,
     families,
     get_family,
     register_family,
@@ -77,6 +78,7 @@ __all__ = [
     "PredictionProtocol",
     "RustVectorEnv",
     "SingleEnv",
+    "TaskSpec",
     "families",
     "get_family",
     "register_family",

@@ -33,6 +33,7 @@ from cdl.spec import VariableSpec
 __all__ = [
     "EnvFamily",
     "PredictionProtocol",
+    "TaskSpec",
     "families",
     "get_family",
     "register_family",
@@ -68,6 +69,26 @@ class PredictionProtocol:
             "sigmas": list(self.sigmas),
             "figure_sigma": self.figure_sigma,
         }
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """A downstream task of an environment family (paper Sec. 4.4, App. D.4): its reward is the
+    env's own reward times :attr:`reward_scale`, its goal the env's ``goal``."""
+
+    name: str
+    description: str
+    reward_scale: Callable[[Any], float]
+    """``reward_scale(env)``: the factor from the env's reward to the task's (chemical Match:
+    the number of objects, so the task reward counts the objects on their goal colors)."""
+    goal_classes: Callable[[Any], tuple[int, ...]]
+    """``goal_classes(env)``: the number of classes of each goal entry (one-hot encoded for the
+    reward predictor)."""
+    reward_hidden: tuple[int, ...] = (64, 64)
+    """The reward predictor's hidden widths (Table 10)."""
+    ood_reset: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """``reset(options=...)`` of out-of-distribution episodes (chemical: positions from the far
+    distribution of the prediction evaluation)."""
 
 
 def in_distribution_protocol(spec: VariableSpec) -> PredictionProtocol:
@@ -156,6 +177,8 @@ class EnvFamily:
     (:class:`cdl.plan.SimulatorPlanner`); ``None`` where the family has none."""
     planner: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """The paper's CEM settings (Table 10): :class:`cdl.plan.CEMConfig` fields."""
+    tasks: Mapping[str, TaskSpec] = dataclasses.field(default_factory=dict)
+    """The family's downstream tasks by name (:mod:`cdl.tasks`)."""
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):

@@ -8,7 +8,7 @@ from typing import Any
 import numpy.typing as npt
 
 from cdl.envs.chemical.env import ChemicalEnv
-from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol
+from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol, TaskSpec
 from cdl.spec import VariableSpec
 
 __all__ = ["FAMILY", "PAPER_THRESHOLDS"]
@@ -90,6 +90,16 @@ PAPER_RESULTS: dict[tuple[str | None, str], PaperMetrics] = {
     ),
 }
 
+MATCH = TaskSpec(
+    name="match",
+    description="Match (App. D.4): r_t = the number of objects whose color equals its goal color",
+    reward_scale=lambda env: float(env.num_objects),
+    goal_classes=lambda env: (env.num_colors,) * env.num_objects,
+    reward_hidden=(64, 64),
+    # OOD episodes: positions from N(0, 1000^2), the far end of the prediction evaluation.
+    ood_reset={"ood_position_std": 1000.0},
+)
+
 FAMILY = EnvFamily(
     name="chemical",
     make=_make,
@@ -115,4 +125,5 @@ FAMILY = EnvFamily(
     simulator=_simulator,
     # Table 10: L = 3, J = 64, K = 32, N = 5; exploration probability 0.2.
     planner={"horizon": 3, "candidates": 64, "elites": 32, "iterations": 5, "random_prob": 0.2},
+    tasks={"match": MATCH},
 )

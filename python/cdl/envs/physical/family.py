@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from cdl.envs.physical.env import PhysicalEnv
-from cdl.envs.registry import EnvFamily, PredictionProtocol
+from cdl.envs.registry import EnvFamily, PredictionProtocol, TaskSpec
 from cdl.spec import VariableSpec
 
 __all__ = ["FAMILY"]
@@ -48,6 +48,15 @@ def _protocol(spec: VariableSpec) -> PredictionProtocol:
     return PredictionProtocol(tuple(range(len(spec))), "accuracy")
 
 
+GOAL = TaskSpec(
+    name="goal",
+    description="Goal reaching (the release's physical task): the env's dense reward, width + "
+    "height - 2 minus the mean L1 distance of the controllable objects to their goal cells",
+    reward_scale=lambda env: 1.0,
+    goal_classes=lambda env: (env.width, env.height) * env.num_objects,
+    reward_hidden=(64, 64, 64),
+)
+
 FAMILY = EnvFamily(
     name="physical",
     make=_make,
@@ -68,4 +77,5 @@ FAMILY = EnvFamily(
     # Table 10's physical column: L = 1, J = 128, K = 32, N = 10 (its exploration noise applies
     # to continuous actions; the physical actions are discrete and get none).
     planner={"horizon": 1, "candidates": 128, "elites": 32, "iterations": 10},
+    tasks={"goal": GOAL},
 )

@@ -1,0 +1,399 @@
+"""Downstream task learning (paper Sec. 3.5, 4.4): a frozen dynamics model from a finished
+``cdl train`` run, a reward predictor learned online, and CEM planning over both.
+
+:func:`learn_task` reads the run's config and model (frozen), builds ``num_envs`` environments
+with the run's mechanism, and repeats: plan every env's action with the CEM over the model's
+(abstract) rollouts scored by the current :class:`~cdl.tasks.RewardPredictor`, step, store
+``(phi(s_t), a_t, g, r_t)`` and take ``reward_updates`` Adam steps of the L1 loss on batches of
+``batch_size`` stored transitions. ``abstraction`` chooses the state the agent plans and learns
+in: ``"learned"`` (the model's causal graph, Definitions 1-3: CDL, Reg), ``"full"`` (every
+variable: the dense models) or ``"true"`` (the environment's ground-truth graph, a reference).
+Variables outside the abstraction are given to the model as zeros: a causal model never reads
+them when predicting the kept ones.
+
+The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and
+as many out-of-distribution ones (the task's ``ood_reset``: chemical positions from
+``N(0, 1000^2)``, as in the prediction evaluation), without exploration, beside the
+true-simulator planner (:class:`cdl.plan.SimulatorPlanner`, the ceiling) and uniformly random
+actions on the same episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor
+
+from cdl import graph as cgraph
+from cdl._config_fields import check_fields
+from cdl._io import atomic_json
+from cdl.envs.registry import load_params
+from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
+from cdl.spec import VariableSpec
+from cdl.tasks.reward import RewardPredictor
+
+__all__ = ["TaskAgent", "TaskConfig", "TaskResult", "learn_task"]
+
+
+@dataclasses.dataclass
+class TaskConfig:
+    """Every setting of a task-learning run (defaults: Table 10's, but for the step budgets)."""
+
+    model: str = ""
+    """The finished ``cdl train`` run directory whose model is used (frozen)."""
+    task: str = "match"
+    """A task of the run's environment family (chemical: match; physical: goal)."""
+    abstraction: Literal["learned", "full", "true"] = "learned"
+    """The state the agent plans and learns in: the model's causal abstraction, every
+    variable, or the ground truth's abstraction."""
+    num_envs: int = 16
+    """Environments stepped (and planned for) together."""
+    env_steps: int = 200
+    """Batched environment steps of learning (each steps every env once)."""
+    reward_updates: int = 1
+    """Reward-predictor updates per batched environment step."""
+    batch_size: int = 32
+    """Stored transitions per reward-predictor update (Table 10)."""
+    lr: float = 3e-4
+    """Adam learning rate of the reward predictor (Table 10)."""
+    eval_episodes: int = 100
+    """Episodes of each evaluation (ID and OOD)."""
+    curve_every: int = 20
+    """Batched environment steps between learning-curve points."""
+    seed: int = 0
+    """Seeds the environments, the planner and the reward predictor."""
+    out: str | None = None
+    """Directory for result.json and the figures; None keeps everything in memory."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first invalid field."""
+        if not self.model:
+            raise ValueError("model must name a finished `cdl train` run directory")
+        for name in (
+            "num_envs",
+            "env_steps",
+            "reward_updates",
+            "batch_size",
+            "eval_episodes",
+            "curve_every",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.abstraction not in ("learned", "full", "true"):
+            raise ValueError(
+                f"abstraction must be 'learned', 'full' or 'true', got {self.abstraction!r}"
+            )
+        if not (np.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TaskConfig:
+        check_fields(cls, data)
+        return cls(**data)
+
+
+class _Restricted(torch.nn.Module):
+    """A dynamics model on the kept variables: the dropped ones are given as zeros."""
+
+    def __init__(self, model: Any, kept: npt.NDArray[np.int64], d: int) -> None:
+        super().__init__()
+        self.model, self.kept, self.d = model, torch.as_tensor(kept), d
+
+    def rollout(self, obs: Tensor, actions: Tensor) -> Tensor:
+        full = obs.new_zeros(obs.shape[0], self.d)
+        full[:, self.kept] = obs
+        return self.model.rollout(full, actions)[:, :, self.kept]
+
+
+class TaskAgent:
+    """A learned task policy: CEM over the frozen dynamics and the reward predictor, in the
+    abstraction ``kept`` (state indices)."""
+
+    def __init__(
+        self,
+        dynamics: Any,
+        predictor: RewardPredictor,
+        kept: npt.NDArray[np.int64],
+        planner: CEMConfig,
+        *,
+        seed: int = 0,
+    ) -> None:
+        self.dynamics, self.predictor = dynamics, predictor
+        self.kept = np.asarray(kept, dtype=np.int64)
+        self.planner = planner
+        self.seed = seed
+        self._cem: CEM | None = None
+
+    def _reward(self, obs: Tensor, action: Tensor, next_obs: Tensor, goal: Tensor) -> Tensor:
+        return self.predictor(obs, action, goal)
+
+    def act(self, obs: npt.ArrayLike, goal: npt.ArrayLike, *, explore: bool = True) -> Any:
+        """The actions of ``B`` environments in states ``obs [B, d]`` with goals ``goal``."""
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32))[:, self.kept]
+        g = torch.as_tensor(np.asarray(goal))
+        config = self.planner if explore else _without_exploration(self.planner)
+        if self._cem is None or self._cem.num_problems != len(o) or self._cem.config != config:
+            self._cem = CEM(self.dynamics_action, len(o), config, seed=self.seed)
+        with torch.no_grad():
+            return plan(self.dynamics, self._reward, o, g, self._cem).copy()
+
+    @property
+    def dynamics_action(self) -> Any:
+        return self.predictor.spec.action
+
+    def save(self, path: str | Path) -> None:
+        """The reward predictor's weights (safetensors) and the agent's settings (JSON)."""
+        from safetensors.torch import save
+
+        from cdl._io import atomic_write
+
+        stem = Path(path)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(stem.with_suffix(".safetensors"), save(self.predictor.state_dict()))
+        atomic_json(
+            stem.with_suffix(".json"),
+            {
+                "kept": self.kept.tolist(),
+                "planner": dataclasses.asdict(self.planner),
+                "goal_classes": list(self.predictor.goal_classes),
+                "seed": self.seed,
+            },
+        )
+
+    def load_predictor(self, path: str | Path) -> None:
+        """Load reward-predictor weights written by :meth:`save` (no code is unpickled)."""
+        from safetensors.torch import load_file
+
+        self.predictor.load_state_dict(load_file(str(Path(path).with_suffix(".safetensors"))))
+
+
+def _without_exploration(config: CEMConfig) -> CEMConfig:
+    return dataclasses.replace(config, noise_std=0.0, random_prob=0.0)
+
+
+@dataclasses.dataclass
+class TaskResult:
+    """What :func:`learn_task` produced (also written to ``result.json``)."""
+
+    agent: TaskAgent
+    summary: dict[str, Any]
+
+
+def _kept(config: TaskConfig, model: Any, env: Any, d: int) -> npt.NDArray[np.int64]:
+    if config.abstraction == "full":
+        return np.arange(d, dtype=np.int64)
+    g = model.causal_graph() if config.abstraction == "learned" else env.ground_truth_graph()
+    if g is None:
+        raise ValueError(
+            f"abstraction={config.abstraction!r} needs a causal graph, and the model "
+            f"{model.name!r} has none: use abstraction='full'"
+        )
+    return cgraph.abstraction(g).kept.astype(np.int64)
+
+
+def _run_episodes(
+    make_env: Any,
+    episodes: int,
+    num_envs: int,
+    options: dict[str, Any],
+    seed: int,
+    act: Any,
+    scale: float,
+) -> list[float]:
+    """Total task rewards of ``episodes`` episodes (``num_envs`` at a time, reset with
+    ``options`` and seeds from ``seed``) under ``act(env, obs, goal)``."""
+    totals: list[float] = []
+    batch = 0
+    while len(totals) < episodes:
+        env = make_env()
+        obs, _ = env.reset(seed=seed + 7919 * batch, options=dict(options))
+        total = np.zeros(num_envs)
+        for _ in range(env.episode_length):
+            obs, reward, _, _, _ = env.step(act(env, obs, env.goal))
+            total += reward * scale
+        totals += total.tolist()
+        batch += 1
+    return totals[:episodes]
+
+
+def learn_task(config: TaskConfig) -> TaskResult:
+    """Learn the task's reward predictor online and evaluate the agent (module docstring)."""
+    from tqdm import tqdm
+
+    from cdl.train import TrainConfig, load_run
+
+    config.validate()
+    run = Path(config.model)
+    train_config = TrainConfig.from_run(run)
+    family = train_config.family()
+    if config.task not in family.tasks:
+        raise ValueError(
+            f"task must be one of {sorted(family.tasks)} for env {family.name!r}, got "
+            f"{config.task!r}"
+        )
+    task = family.tasks[config.task]
+    params_path = run / "env_params.npz"
+    params = load_params(params_path) if params_path.exists() else None
+    kwargs = train_config.env_arguments()
+
+    def make_env(n: int = config.num_envs) -> Any:
+        """``n`` envs with the run's mechanism (the run's seed fixes it where no parameters
+        are stored); episodes are seeded at reset."""
+        return family.build(n, train_config.seed, kwargs, params)
+
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(1)  # the sizes are small: more threads contend (see TrainConfig)
+    model = load_run(run)
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    env = make_env()
+    spec: VariableSpec = env.variables
+    d = len(spec)
+    kept = _kept(config, model, env, d)
+    kept_spec = VariableSpec([spec.state[i] for i in kept], spec.action)
+    dynamics = model if len(kept) == d else _Restricted(model, kept, d)
+    scale = task.reward_scale(env)
+    predictor = RewardPredictor(kept_spec, task.goal_classes(env), task.reward_hidden)
+    optimizer = torch.optim.Adam(predictor.parameters(), lr=config.lr)
+    planner = CEMConfig(**dict(family.planner))
+    agent = TaskAgent(dynamics, predictor, kept, planner, seed=config.seed)
+
+    rng = np.random.default_rng(config.seed)
+    store: dict[str, list[Tensor]] = {"obs": [], "action": [], "goal": [], "reward": []}
+    obs, _ = env.reset(seed=config.seed)
+    fresh = np.zeros(config.num_envs, dtype=bool)  # this step only resets (NEXT_STEP)
+    episode = np.zeros(config.num_envs)
+    finished: list[float] = []
+    curve: list[dict[str, float]] = []
+    losses: list[float] = []
+    begin = time.perf_counter()
+    bar = tqdm(total=config.env_steps, disable=not config.progress, unit="step")
+    for step in range(1, config.env_steps + 1):
+        goal = env.goal
+        actions = agent.act(obs, goal)
+        next_obs, reward, terminated, truncated, _ = env.step(actions)
+        keep = ~fresh
+        store["obs"].append(torch.from_numpy(np.asarray(obs)[keep][:, kept]))
+        store["action"].append(torch.as_tensor(np.asarray(actions)[keep]))
+        store["goal"].append(torch.as_tensor(np.asarray(goal)[keep]))
+        store["reward"].append(torch.as_tensor(reward[keep] * scale, dtype=torch.float32))
+        episode[keep] += reward[keep] * scale
+        ended = np.asarray(terminated) | np.asarray(truncated)
+        finished += episode[ended].tolist()
+        episode[ended] = 0.0
+        fresh = ended
+        obs = next_obs
+        data = {k: torch.cat(v) for k, v in store.items()}
+        store = {k: [v] for k, v in data.items()}
+        for _ in range(config.reward_updates):
+            rows = torch.from_numpy(rng.integers(0, len(data["reward"]), config.batch_size))
+            loss = predictor.loss(
+                data["obs"][rows], data["action"][rows], data["goal"][rows], data["reward"][rows]
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+        if step % config.curve_every == 0 or step == config.env_steps:
+            point = {
+                "env_steps": step * config.num_envs,
+                "reward_loss": float(np.mean(losses[-config.curve_every :])),
+            }
+            if finished:
+                point["episode_reward"] = float(np.mean(finished[-config.num_envs :]))
+            curve.append(point)
+            bar.set_postfix({k: f"{v:.3g}" for k, v in point.items() if k != "env_steps"})
+        bar.update(1)
+    bar.close()
+    learn_s = time.perf_counter() - begin
+
+    summary: dict[str, Any] = {
+        "config": config.to_dict(),
+        "env": train_config.label(),
+        "method": model.name,
+        "task": task.name,
+        "task_description": task.description,
+        "kept": kept.tolist(),
+        "variables": list(spec.names),
+        "curve": curve,
+        "learn_time_s": round(learn_s, 3),
+    }
+    n, b = config.eval_episodes, config.num_envs
+    seed = config.seed + 1_000_003
+    ceiling_planner: dict[int, SimulatorPlanner] = {}
+
+    def ceiling(env_: Any, o: Any, g: Any) -> Any:
+        key = id(env_)
+        if key not in ceiling_planner:
+            ceiling_planner.clear()
+            ceiling_planner[key] = SimulatorPlanner(
+                env_, family, _without_exploration(planner), seed=config.seed
+            )
+        return ceiling_planner[key].act(o, g)
+
+    random_rng = np.random.default_rng(config.seed + 2)
+
+    def random_actions(env_: Any, o: Any, g: Any) -> Any:
+        a = spec.action
+        if a.is_discrete:
+            return random_rng.integers(0, a.n, len(o))
+        return random_rng.uniform(a.low, a.high, (len(o), a.n)).astype(np.float32)
+
+    evaluation: dict[str, Any] = {}
+    for cond, options in (("id", {}), ("ood", dict(task.ood_reset))):
+        row: dict[str, Any] = {}
+        row["agent"] = _run_episodes(
+            make_env, n, b, options, seed, lambda e, o, g: agent.act(o, g, explore=False), scale
+        )
+        if family.simulator is not None:
+            row["ceiling"] = _run_episodes(make_env, n, b, options, seed, ceiling, scale)
+        row["random"] = _run_episodes(make_env, n, b, options, seed, random_actions, scale)
+        evaluation[cond] = {k: {"mean": float(np.mean(v)), "episodes": v} for k, v in row.items()}
+    summary["evaluation"] = evaluation
+    if config.out:
+        out = Path(config.out)
+        out.mkdir(parents=True, exist_ok=True)
+        agent.save(out / "agent")
+        atomic_json(out / "result.json", summary)
+        _figures(summary, out)
+    return TaskResult(agent, summary)
+
+
+def _figures(summary: dict[str, Any], out: Path) -> None:
+    """``curve.png`` (episode reward against environment steps) and ``rewards.png`` (ID and
+    OOD episode rewards of the agent, the ceiling and random actions)."""
+    from matplotlib import pyplot as plt
+    from matplotlib.figure import Figure
+
+    from cdl import plots
+
+    points = [p for p in summary["curve"] if "episode_reward" in p]
+    fig = Figure(figsize=(4.8, 3.2))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot([p["env_steps"] for p in points], [p["episode_reward"] for p in points], marker="o")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode reward")
+    ax.set_title(f"{summary['method']} on {summary['env']}, {summary['task']}")
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=120)
+    bars = {
+        who: {cond.upper(): summary["evaluation"][cond][who]["episodes"] for cond in ("id", "ood")}
+        for who in summary["evaluation"]["id"]
+    }
+    fig2 = plots.prediction_bars(
+        bars, ylabel="episode reward", title=summary["task"], path=out / "rewards.png"
+    )
+    plt.close(fig2)

@@ -1,0 +1,75 @@
+"""The reward predictor ``R(phi(s), a, g)`` of downstream task learning (paper Sec. 3.5, Eq. 7,
+App. D.4, Table 10): an MLP over the abstract state (categorical variables one-hot, continuous
+ones as values), the action (one-hot or its values) and the goal (each entry one-hot), trained
+with the L1 loss."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from cdl.models.predictor import check_widths
+from cdl.spec import VariableSpec
+
+__all__ = ["RewardPredictor"]
+
+
+class RewardPredictor(torch.nn.Module):
+    """``R(phi(s), a, g)`` over the variables of ``spec`` (the kept ones of an abstraction) and
+    a goal whose entry ``i`` has ``goal_classes[i]`` classes; ReLU between the ``hidden`` layers
+    (Table 10)."""
+
+    def __init__(
+        self, spec: VariableSpec, goal_classes: Sequence[int], hidden: Sequence[int] = (64, 64)
+    ) -> None:
+        super().__init__()
+        check_widths("hidden", hidden, allow_empty=False)
+        if any(int(c) < 1 for c in goal_classes):
+            raise ValueError(f"goal_classes must be >= 1 each, got {tuple(goal_classes)}")
+        self.spec = spec
+        self.goal_classes = tuple(int(c) for c in goal_classes)
+        self._classes = [v.num_classes if v.is_categorical else 0 for v in spec.state]
+        width = sum(c or 1 for c in self._classes) + spec.action.input_size + sum(self.goal_classes)
+        layers: list[torch.nn.Module] = []
+        for w_in, w_out in zip((width, *hidden), hidden, strict=False):
+            layers += [torch.nn.Linear(w_in, w_out), torch.nn.ReLU()]
+        layers.append(torch.nn.Linear(hidden[-1], 1))
+        self.net = torch.nn.Sequential(*layers)
+
+    def encode(self, obs: Tensor, action: Tensor, goal: Tensor) -> Tensor:
+        """The network input ``[N, width]`` of ``obs [N, k]``, ``action [N]`` (or ``[N, n]``) and
+        ``goal [N, g]``."""
+        n = obs.shape[0]
+        if obs.ndim != 2 or obs.shape[1] != len(self._classes):
+            raise ValueError(
+                f"obs must have shape [N, {len(self._classes)}], got {tuple(obs.shape)}"
+            )
+        if goal.shape != (n, len(self.goal_classes)):
+            raise ValueError(
+                f"goal must have shape [{n}, {len(self.goal_classes)}], got {tuple(goal.shape)}"
+            )
+        parts = []
+        for j, classes in enumerate(self._classes):
+            x = obs[:, j]
+            parts.append(
+                torch.nn.functional.one_hot(x.long(), classes).float()
+                if classes
+                else x[:, None].float()
+            )
+        if self.spec.action.is_discrete:
+            parts.append(torch.nn.functional.one_hot(action.long(), self.spec.action.n).float())
+        else:
+            parts.append(action.reshape(n, -1).float())
+        for i, classes in enumerate(self.goal_classes):
+            parts.append(torch.nn.functional.one_hot(goal[:, i].long(), classes).float())
+        return torch.cat(parts, dim=1)
+
+    def forward(self, obs: Tensor, action: Tensor, goal: Tensor) -> Tensor:
+        """Predicted rewards ``[N]``."""
+        return self.net(self.encode(obs, action, goal))[:, 0]
+
+    def loss(self, obs: Tensor, action: Tensor, goal: Tensor, reward: Tensor) -> Tensor:
+        """The L1 loss of Eq. 7, averaged over the batch."""
+        return (self(obs, action, goal) - reward).abs().mean()
