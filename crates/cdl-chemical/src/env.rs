@@ -590,6 +590,61 @@ impl ChemicalEnv {
     }
 }
 
+impl cdl_engine::BatchedEngine for ChemicalEnv {
+    type Error = ChemicalError;
+
+    fn num_envs(&self) -> usize {
+        self.num_envs
+    }
+
+    fn num_variables(&self) -> usize {
+        self.obs_dim()
+    }
+
+    fn goal_size(&self) -> usize {
+        self.model.n()
+    }
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> Result<(), ChemicalError> {
+        ChemicalEnv::reset(self, seeds, mask)
+    }
+
+    fn observe(&self, obs: &mut [f32]) -> Result<(), ChemicalError> {
+        ChemicalEnv::observe(self, obs)
+    }
+
+    fn step(
+        &mut self,
+        actions: &[i64],
+        out: cdl_engine::StepOutput<'_>,
+    ) -> Result<(), ChemicalError> {
+        ChemicalEnv::step(
+            self,
+            actions,
+            out.obs,
+            out.reward,
+            out.terminated,
+            out.truncated,
+        )
+    }
+
+    fn set_state(&mut self, obs: &[f32]) -> Result<(), ChemicalError> {
+        ChemicalEnv::set_state(self, obs)
+    }
+
+    fn goals(&self) -> Vec<i64> {
+        ChemicalEnv::goals(self)
+    }
+
+    fn set_goals(&mut self, goals: &[i64]) -> Result<(), ChemicalError> {
+        ChemicalEnv::set_goals(self, goals)
+    }
+
+    fn elapsed_steps(&self) -> Vec<u32> {
+        ChemicalEnv::elapsed_steps(self)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -65,14 +65,7 @@ impl MoveCounts {
     }
 }
 
-/// Output buffers of one batched step; every slice has `num_envs` rows.
-pub struct StepOutput<'a> {
-    /// `[num_envs, num_variables]` observations.
-    pub obs: &'a mut [f32],
-    pub reward: &'a mut [f64],
-    pub terminated: &'a mut [bool],
-    pub truncated: &'a mut [bool],
-}
+pub use cdl_engine::StepOutput;
 
 /// SplitMix64 finaliser: a bijective 64-bit mixer.
 fn splitmix64(mut z: u64) -> u64 {
@@ -663,5 +656,49 @@ impl PhysicalEnv {
         };
         self.pool.for_each(items, work);
         Ok(())
+    }
+}
+
+impl cdl_engine::BatchedEngine for PhysicalEnv {
+    type Error = PhysicalError;
+
+    fn num_envs(&self) -> usize {
+        self.num_envs
+    }
+
+    fn num_variables(&self) -> usize {
+        self.board.num_variables()
+    }
+
+    fn goal_size(&self) -> usize {
+        2 * self.board.num_objects()
+    }
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> Result<(), PhysicalError> {
+        PhysicalEnv::reset(self, seeds, mask)
+    }
+
+    fn observe(&self, obs: &mut [f32]) -> Result<(), PhysicalError> {
+        PhysicalEnv::observe(self, obs)
+    }
+
+    fn step(&mut self, actions: &[i64], out: StepOutput<'_>) -> Result<(), PhysicalError> {
+        PhysicalEnv::step(self, actions, out)
+    }
+
+    fn set_state(&mut self, obs: &[f32]) -> Result<(), PhysicalError> {
+        PhysicalEnv::set_state(self, obs)
+    }
+
+    fn goals(&self) -> Vec<i64> {
+        PhysicalEnv::goals(self)
+    }
+
+    fn set_goals(&mut self, goals: &[i64]) -> Result<(), PhysicalError> {
+        PhysicalEnv::set_goals(self, goals)
+    }
+
+    fn elapsed_steps(&self) -> Vec<u32> {
+        PhysicalEnv::elapsed_steps(self).to_vec()
     }
 }

@@ -202,11 +202,7 @@ impl CemCore {
 
     /// The belief of problem `index`: continuous `(mean, std)`, each float32 `[L, dim]`;
     /// discrete `(probabilities [L, n], empty [L, 0])`.
-    fn belief<'py>(
-        &self,
-        py: Python<'py>,
-        index: usize,
-    ) -> PyResult<(Belief<'py>, Belief<'py>)> {
+    fn belief<'py>(&self, py: Python<'py>, index: usize) -> PyResult<(Belief<'py>, Belief<'py>)> {
         if index >= self.cem.num_problems() {
             return Err(PyValueError::new_err(format!(
                 "index must be < num_problems = {}, got {index}",
