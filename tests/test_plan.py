@@ -155,3 +155,15 @@ def test_plan_scores_candidates_with_a_model() -> None:
     assert list(actions) == [3] * 8  # coordinate 1 set to 1
     with pytest.raises(ValueError, match="one state per problem"):
         plan(SetModel(), reward, obs[:3], goal, cem)
+
+
+def test_the_docs_planning_example_runs() -> None:
+    """The Python block of docs/planning.md, as written."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "planning.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    scope: dict[str, object] = {}
+    exec(compile(code, "docs/planning.md", "exec"), scope)
+    np.testing.assert_allclose(scope["action"], np.tile([0.4, -0.7], (4, 1)), atol=0.02)
+    assert float(np.mean(scope["reward"])) > 0.6

@@ -95,10 +95,13 @@ class SimulatorPlanner:
         """Candidate-steps simulated so far (one copy stepped once)."""
 
     def score(self, obs: npt.NDArray[Any], goal: npt.NDArray[Any], candidates: Any) -> Any:
-        """Summed env rewards ``[B, J]`` of ``candidates`` from ``obs`` with ``goal``."""
+        """Summed env rewards ``[B, J]`` of ``candidates`` from ``obs`` with ``goal`` (each
+        ``[B, ...]``, or already repeated ``J`` times per problem: ``[B J, ...]``)."""
         b, j, h = candidates.shape[:3]
-        self.copies.set_state(np.repeat(obs, j, axis=0))
-        self.copies.set_goal(np.repeat(goal, j, axis=0))
+        if len(obs) != b * j:
+            obs, goal = np.repeat(obs, j, axis=0), np.repeat(goal, j, axis=0)
+        self.copies.set_state(obs)
+        self.copies.set_goal(goal)
         total = np.zeros(b * j, dtype=np.float64)
         flat = candidates.reshape(b * j, h, *candidates.shape[3:])
         for t in range(h):
@@ -112,4 +115,6 @@ class SimulatorPlanner:
         default: the env's current observation and goal)."""
         o = np.asarray(self.env.observation() if obs is None else obs, dtype=np.float32)
         g = np.asarray(self.env.goal if goal is None else goal)
+        j = self.config.candidates
+        o, g = np.repeat(o, j, axis=0), np.repeat(g, j, axis=0)
         return self.cem.optimize(lambda cand: self.score(o, g, cand)).copy()
