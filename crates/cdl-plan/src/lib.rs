@@ -163,6 +163,8 @@ struct Problem {
     first: Vec<f32>,
     /// Continuous: `[L, dim]` standard deviations; discrete: unused.
     second: Vec<f32>,
+    /// Discrete: the alias-table construction's work lists.
+    scratch: AliasScratch,
 }
 
 /// The batched CEM planner (see the crate documentation).
@@ -277,6 +279,7 @@ impl Cem {
                 rng: Pcg64Mcg::new(stream_seed(seed, first_index + i as u64)),
                 first: vec![0.0; first_len],
                 second: vec![0.0; second_len],
+                scratch: AliasScratch::default(),
             })
             .collect();
         let cand = num_problems * config.candidates * l;
@@ -365,9 +368,11 @@ impl Cem {
                             *x = p.rng.sample(StandardNormal);
                         }
                         for cand in out.chunks_mut(l * w) {
-                            for (k, x) in cand.iter_mut().enumerate() {
-                                let d = k % w;
-                                *x = (p.first[k] + p.second[k] * *x).clamp(low[d], high[d]);
+                            let steps = cand.chunks_mut(w).zip(p.first.chunks(w));
+                            for ((x, mean), std) in steps.zip(p.second.chunks(w)) {
+                                for d in 0..w {
+                                    x[d] = (mean[d] + std[d] * x[d]).clamp(low[d], high[d]);
+                                }
                             }
                         }
                     });
@@ -380,7 +385,7 @@ impl Cem {
                     .zip(self.alias.par_chunks_mut(l * n))
                     .for_each(|((p, out), table)| {
                         for (t, row) in table.chunks_mut(n).enumerate() {
-                            build_alias(&p.first[t * n..(t + 1) * n], row);
+                            build_alias(&p.first[t * n..(t + 1) * n], row, &mut p.scratch);
                         }
                         for cand in out.chunks_mut(l) {
                             for (a, row) in cand.iter_mut().zip(table.chunks(n)) {
@@ -558,17 +563,36 @@ struct AliasEntry {
     alias: u32,
 }
 
+/// Work lists of [`build_alias`], kept between calls so that building allocates nothing.
+#[derive(Debug, Clone, Default)]
+struct AliasScratch {
+    scaled: Vec<f64>,
+    small: Vec<usize>,
+    large: Vec<usize>,
+}
+
 /// The alias table of `probs` (they sum to 1 up to rounding) in `table`, so that a draw costs
 /// one random number whatever the number of actions. Actions of probability 0 are never drawn:
 /// their threshold is 0 and their alias has a positive probability.
-fn build_alias(probs: &[f32], table: &mut [AliasEntry]) {
+fn build_alias(probs: &[f32], table: &mut [AliasEntry], scratch: &mut AliasScratch) {
     let n = probs.len();
     let total: f64 = probs.iter().map(|&p| f64::from(p)).sum();
-    let mut scaled: Vec<f64> = probs
-        .iter()
-        .map(|&p| f64::from(p) * n as f64 / total)
-        .collect();
-    let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| scaled[i] < 1.0);
+    let AliasScratch {
+        scaled,
+        small,
+        large,
+    } = scratch;
+    scaled.clear();
+    scaled.extend(probs.iter().map(|&p| f64::from(p) * n as f64 / total));
+    small.clear();
+    large.clear();
+    for (i, &q) in scaled.iter().enumerate() {
+        if q < 1.0 {
+            small.push(i)
+        } else {
+            large.push(i)
+        }
+    }
     let last_positive = probs.iter().rposition(|&p| p > 0.0).unwrap_or(0);
     while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
         table[s] = AliasEntry {
@@ -582,7 +606,7 @@ fn build_alias(probs: &[f32], table: &mut [AliasEntry]) {
         }
     }
     // What rounding leaves: a full entry if it has probability, else a pointer to one that has.
-    for i in large.into_iter().chain(small) {
+    for &i in large.iter().chain(small.iter()) {
         let positive = probs[i] > 0.0;
         table[i] = AliasEntry {
             threshold: if positive { u32::MAX } else { 0 },
