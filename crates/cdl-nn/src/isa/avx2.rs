@@ -2,9 +2,7 @@
 
 use super::Simd;
 use super::registers::{GROUP, Ymm, chunk};
-use crate::adam::Coefficients;
-use crate::backward::{DX_LANES, RouteTables};
-use crate::gemm::Operands;
+use crate::backward::DX_LANES;
 use crate::pool::{LANES, RowInputs, RowOutputs};
 
 /// The token of AVX2 + FMA.
@@ -35,35 +33,6 @@ impl Simd for Avx2 {
     }
 
     #[inline(always)]
-    fn route(
-        self,
-        _: &[f32],
-        _: &[i32],
-        _: &RouteTables,
-        _: usize,
-        _: usize,
-        _: &mut [f32],
-        _: &mut [f32],
-    ) -> bool {
-        false
-    }
-
-    #[inline(always)]
-    fn dx_columns(
-        self,
-        _: &[f32],
-        _: &[i32],
-        _: usize,
-        _: &[f32],
-        _: &[usize],
-        _: &[u8],
-        _: &mut [f32],
-        _: &mut [f32],
-    ) -> bool {
-        false
-    }
-
-    #[inline(always)]
     fn dx_column(
         self,
         gr: &[f32],
@@ -76,23 +45,6 @@ impl Simd for Avx2 {
     ) -> bool {
         unsafe { dx_column(gr, ar, wf, starts, masks, lanes, dx) };
         true
-    }
-
-    #[inline(always)]
-    unsafe fn product(self, _: usize, _: Operands) -> bool {
-        false
-    }
-
-    #[inline(always)]
-    fn adam(
-        self,
-        _: &Coefficients,
-        _: &mut [f32],
-        _: &[f32],
-        _: &mut [f32],
-        _: &mut [f32],
-    ) -> bool {
-        false
     }
 }
 

@@ -92,7 +92,8 @@ pub(crate) trait Stage {
 }
 
 /// The explicit vector loops of one instruction set (see the module docs); each returns
-/// whether it did the work.
+/// whether it did the work. The defaults do none: an instruction set implements the loops it
+/// has.
 pub(crate) trait Simd: Copy + Send + Sync {
     /// Whether the set has vector loops (every one below returns true then, bar `route`,
     /// `dx_columns`, `product` and `adam`, which need AVX-512): stages build the layouts those
@@ -106,7 +107,10 @@ pub(crate) trait Simd: Copy + Send + Sync {
         inputs: &RowInputs<'_>,
         f: usize,
         out: &mut RowOutputs<'_>,
-    ) -> usize;
+    ) -> usize {
+        let _ = (inputs, f, out);
+        0
+    }
 
     /// Routes the pooled gradient of every column to its arg-max slots' bias and weight rows
     /// (the plain loop of [`crate::backward`]).
@@ -120,7 +124,10 @@ pub(crate) trait Simd: Copy + Send + Sync {
         f: usize,
         gw: &mut [f32],
         gb: &mut [f32],
-    ) -> bool;
+    ) -> bool {
+        let _ = (g, arg, tables, s, f, gw, gb);
+        false
+    }
 
     /// The input gradient of every column at once, with lane masks `masks[slot]` (the slot's
     /// first `width` bits).
@@ -135,7 +142,10 @@ pub(crate) trait Simd: Copy + Send + Sync {
         masks: &[u8],
         lanes: &mut [f32],
         dx: &mut [f32],
-    ) -> bool;
+    ) -> bool {
+        let _ = (g, arg, f, wf, starts, masks, lanes, dx);
+        false
+    }
 
     /// The input gradient of one column, with lane masks `masks[slot]` (`-1` in the slot's
     /// first `width` lanes).
@@ -149,14 +159,20 @@ pub(crate) trait Simd: Copy + Send + Sync {
         masks: &[[i32; crate::backward::DX_LANES]],
         lanes: &mut [f32],
         dx: &mut [f32],
-    ) -> bool;
+    ) -> bool {
+        let _ = (gr, ar, wf, starts, masks, lanes, dx);
+        false
+    }
 
     /// The product of [`crate::gemm`] in its register-tiled form.
     ///
     /// # Safety
     /// `ops`' pointers must cover `m` rows of the shapes [`crate::gemm`] checks, and `ops.c`
     /// be valid for writes (and reads where it accumulates).
-    unsafe fn product(self, m: usize, ops: crate::gemm::Operands) -> bool;
+    unsafe fn product(self, m: usize, ops: crate::gemm::Operands) -> bool {
+        let _ = (m, ops);
+        false
+    }
 
     /// One chunk of an Adam step ([`crate::adam`]) compiled for wide registers.
     fn adam(
@@ -166,7 +182,10 @@ pub(crate) trait Simd: Copy + Send + Sync {
         g: &[f32],
         m: &mut [f32],
         v: &mut [f32],
-    ) -> bool;
+    ) -> bool {
+        let _ = (c, p, g, m, v);
+        false
+    }
 }
 
 /// A test body run with the token of each set the CPU has ([`check_every_set`]).
