@@ -377,6 +377,8 @@ def test_bad_actions_and_states_name_the_env() -> None:
         env.step(np.array([0, 20, 1]))
     with pytest.raises(ValueError, match="action -1 of env 2"):
         env.step([0, 1, -1])
+    with pytest.raises(ValueError, match="action 18446744073709551615 of env 1 is out of range"):
+        env.step(np.array([0, 2**64 - 1, 1], dtype=np.uint64))  # not wrapped to -1
     np.testing.assert_array_equal(env.observation(), before)  # nothing moved
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
         env.step(np.array([0, 1]))

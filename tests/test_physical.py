@@ -419,23 +419,35 @@ def test_sampled_ground_truth_is_flagged_and_a_subgraph():
     assert g.shape == (12, 13) and g.all()
 
 
+def _fnv1a(text: str) -> str:
+    h = 0xCBF29CE484222325
+    for b in text.encode():
+        h = ((h ^ b) * 0x100000001B3) % 2**64
+    return f"{h:016x}"
+
+
 def test_ground_truth_disk_cache(tmp_path):
     cache = tmp_path / "cache"  # CDL_CACHE_DIR, see _private_cache
     truth = ground_truth(4, 2, 2, 0, weights=[3.0, 1.0])
     files = list(cache.iterdir())
-    assert len(files) == 1 and files[0].name == "physical-truth-v1-4x2-n2-r0-w1.0.txt"
+    assert len(files) == 1 and files[0].name == "physical-truth-v2-4x2-n2-r0-w1.0.txt"
     lines = files[0].read_text().splitlines()
-    assert lines[2] == "exact 1" and len(lines) == 4 + 4
-    # A new process reads the file: emulate with a board not yet in memory, from a hand-edited file.
-    name = "physical-truth-v1-3x2-n1-r0-w0.txt"
-    (cache / name).write_text(
-        "cdl physical ground truth v1\nboard 3x2-n1-r0-w0\nexact 0\ntransitions 5\n111\n111\n"
-    )
+    assert lines[2] == "exact 1" and len(lines) == 4 + 4 + 1
+    assert lines[-1] == f"checksum {_fnv1a(chr(10).join(lines[:-1]) + chr(10))}"
+    # A new process reads the file: emulate with a board not yet in memory. A file with its
+    # checksum is trusted (the hand-made one says "not exact", and so does the result) ...
+    body = "cdl physical ground truth v2\nboard 3x2-n1-r0-w0\nexact 0\ntransitions 5\n111\n111\n"
+    (cache / "physical-truth-v2-3x2-n1-r0-w0.txt").write_text(body + f"checksum {_fnv1a(body)}\n")
     cached = ground_truth(3, 2, 1, 0)
     assert cached.graph.all() and not cached.exact and cached.transitions == 5
-    (cache / "physical-truth-v1-2x3-n1-r0-w0.txt").write_text("garbage")
+    # ... an edited one (one digit changed after writing) is recomputed, as is garbage.
+    body = body.replace("3x2", "2x3").replace("111\n111\n", "101\n011\n")
+    edited = body + f"checksum {_fnv1a(body)}\n"
+    (cache / "physical-truth-v2-2x3-n1-r0-w0.txt").write_text(edited.replace("101", "111"))
     fresh = ground_truth(2, 3, 1, 0)
     assert fresh.exact and fresh.graph.tolist() == [[True, False, True], [False, True, True]]
+    (cache / "physical-truth-v2-3x3-n1-r0-w0.txt").write_text("garbage")
+    assert ground_truth(3, 3, 1, 0).exact
     assert truth.exact
 
 

@@ -42,8 +42,8 @@ pub const EXACT_LIMIT: u64 = 1 << 30;
 pub const DEFAULT_SAMPLES: u64 = 1 << 21;
 /// Samples per independently seeded work item (results do not depend on the thread count).
 const SAMPLE_CHUNK: u64 = 1 << 14;
-/// Version of the on-disk cache format.
-const CACHE_VERSION: u32 = 1;
+/// Version of the on-disk cache format (2: a checksum line closes the file).
+const CACHE_VERSION: u32 = 2;
 
 /// How to compute the graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -394,7 +394,8 @@ fn sample(board: &Board, samples: u64, seed: u64, prune: bool) -> Vec<u64> {
 /// The graph of `board` by [`TruthMethod::Auto`] with pruning, computed once per board and
 /// process (concurrent callers wait for one computation) and, when `cache_dir` is given, stored
 /// there as a small text file that later processes read instead of recomputing. The disk cache is
-/// best-effort: an unreadable or stale file is recomputed and rewritten, a failed write ignored.
+/// best-effort: a file that is unreadable, of another board or format, or whose checksum line
+/// does not match its content is recomputed and rewritten; a failed write is ignored.
 pub fn cached(board: &Board, cache_dir: Option<&Path>) -> Arc<GroundTruth> {
     type Cells = Mutex<HashMap<Board, Arc<OnceLock<Arc<GroundTruth>>>>>;
     static MEMORY: OnceLock<Cells> = OnceLock::new();
@@ -450,12 +451,27 @@ fn format_cache(board: &Board, truth: &GroundTruth) -> String {
         text.extend(row.iter().map(|&e| if e { '1' } else { '0' }));
         text.push('\n');
     }
+    let sum = checksum(&text);
+    text.push_str(&format!("checksum {sum:016x}\n"));
     text
+}
+
+/// FNV-1a (64 bits) of `text`: the cache's integrity check, so that a file edited or damaged
+/// after it was written is recomputed instead of trusted.
+fn checksum(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 fn read_cache(board: &Board, path: &Path) -> Option<GroundTruth> {
     let text = std::fs::read_to_string(path).ok()?;
-    let mut lines = text.lines();
+    // The last line holds the checksum of everything before it.
+    let body_end = text.trim_end_matches('\n').rfind('\n')? + 1;
+    let (body, last) = text.split_at(body_end);
+    let sum = u64::from_str_radix(last.trim_end().strip_prefix("checksum ")?, 16).ok()?;
+    (sum == checksum(body)).then_some(())?;
+    let mut lines = body.lines();
     let d = board.num_variables();
     (lines.next()? == format!("cdl physical ground truth v{CACHE_VERSION}")).then_some(())?;
     (lines.next()? == format!("board {}", board_key(board))).then_some(())?;
@@ -496,5 +512,37 @@ fn write_cache(board: &Board, path: &Path, truth: &GroundTruth) {
         && std::fs::write(&tmp, format_cache(board, truth)).is_ok();
     if !ok || std::fs::rename(&tmp, path).is_err() {
         let _ = std::fs::remove_file(&tmp);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cache_files_verify_their_checksum() {
+        let board = Board::new(3, 2, 1, 0, None).unwrap();
+        let truth = GroundTruth {
+            num_variables: 2,
+            graph: vec![true, false, true, false, true, true],
+            exact: true,
+            transitions: 42,
+        };
+        let dir = std::env::temp_dir().join(format!("cdl-truth-test-{}", std::process::id()));
+        let path = dir.join(cache_file_name(&board));
+        write_cache(&board, &path, &truth);
+        assert_eq!(read_cache(&board, &path), Some(truth.clone()));
+        // One digit changed (a graph entry): the checksum no longer matches.
+        let text = std::fs::read_to_string(&path).unwrap();
+        let edited = text.replacen("101\n", "111\n", 1);
+        assert_ne!(edited, text);
+        std::fs::write(&path, edited).unwrap();
+        assert_eq!(read_cache(&board, &path), None);
+        // Another board's file is not read for this one, nor is a file without its checksum.
+        let other = Board::new(2, 3, 1, 0, None).unwrap();
+        assert_eq!(read_cache(&other, &path), None);
+        std::fs::write(&path, &text[..text.rfind("checksum").unwrap()]).unwrap();
+        assert_eq!(read_cache(&board, &path), None);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

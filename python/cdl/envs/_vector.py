@@ -284,6 +284,9 @@ class RustVectorEnv(VectorEnv):
         if arr.shape != self._action_shape:
             raise ValueError(f"actions must have shape {self._action_shape}, got {arr.shape}")
         if self._discrete:
+            if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:
+                i = int(np.argmax(arr))
+                raise ValueError(f"action {arr.flat[i]} of env {i} is out of range")
             return np.ascontiguousarray(arr, dtype=np.int64)
         arr = np.ascontiguousarray(arr, dtype=np.float32)
         finite = np.isfinite(arr).all(axis=1)
