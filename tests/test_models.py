@@ -246,6 +246,12 @@ def test_predict_rollout_and_abstraction() -> None:
             torch.testing.assert_close(states[:, t], step)
         abstract = model.abstract_model()
         np.testing.assert_array_equal(abstract.kept, [0, 2, 3])
+        # The abstract model is a CDL of its own over the 3 kept variables (4 input slots).
+        assert abstract.sub is not None and len(abstract.sub.spec) == 3
+        assert abstract.sub.features.weight.shape[0] == 3
+        assert sum(p.numel() for p in abstract.sub.parameters()) < sum(
+            p.numel() for p in model.parameters()
+        )
         kept = torch.from_numpy(abstract.kept)
         torch.testing.assert_close(
             abstract.rollout(obs[:, kept], actions), states[:, :, kept], rtol=0, atol=0

@@ -1,6 +1,7 @@
 """``cdl bench plan``: the CEM's sampling and update (Rust vs batched torch vs the release's
-one-problem-at-a-time torch loop, in the same process) at the paper's sizes, and the
-true-simulator planner's candidate-steps per second on chemical full10."""
+one-problem-at-a-time torch loop, in the same process) at the paper's sizes, a whole planning
+step with a CDL model in the abstract and in the full state, and the true-simulator planner's
+candidate-steps per second on chemical full10."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import torch
 
 from cdl.bench.timing import best_time
 from cdl.envs import ChemicalEnv, get_family
-from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM
+from cdl.models import CDL
+from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM, plan
 from cdl.spec import ActionSpec
 
 __all__ = ["run"]
@@ -86,6 +88,51 @@ def _cem_rows(b: int, action: ActionSpec, config: CEMConfig) -> list[tuple[str, 
     return rows
 
 
+def _model_rows() -> None:
+    """A planning step of B = 64 collider10 problems with a paper-size CDL whose graph is the
+    ground truth (phi: the 10 colors of 30 variables), full model against abstract model on the
+    same candidates; the reward counts the colors on their goals."""
+    family = get_family("chemical")
+    env = ChemicalEnv(num_envs=64, num_objects=10, graph="collider", seed=0)
+    env.reset(seed=0)
+    torch.manual_seed(0)
+    model = CDL(env.variables, CDL.Config.for_env("chemical", "collider"))
+    model.cmi_ema.copy_(torch.from_numpy(env.ground_truth_graph().astype(np.float32)))
+    model.eval()
+    abstract = model.abstract_model()
+    kept = torch.from_numpy(abstract.kept)
+    obs = torch.from_numpy(env.observation())
+    goal = torch.from_numpy(env.goal)
+    colors = torch.arange(0, 30, 3)
+
+    def full_reward(o: torch.Tensor, a: Any, n: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return (n[:, colors] == g).sum(dim=1).float()
+
+    def abstract_reward(o: torch.Tensor, a: Any, n: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return (n == g).sum(dim=1).float()
+
+    config = CEMConfig(**dict(family.planner))
+    action = env.variables.action
+
+    def full_step() -> Any:
+        return plan(model, full_reward, obs, goal, CEM(action, 64, config, seed=0))
+
+    def abstract_step() -> Any:
+        return plan(abstract, abstract_reward, obs[:, kept], goal, CEM(action, 64, config, seed=0))
+
+    rows = [
+        ("full model (30 variables)", full_step),
+        (f"abstract model ({len(kept)} variables)", abstract_step),
+    ]
+    print("\nplanning step with a CDL model, collider10, B = 64, Table 10 CEM (torch 1 thread)")
+    base = None
+    for label, fn in rows:
+        t = best_time(fn, repeats=3)
+        base = base or t
+        print(f"{label:>28} {1e3 * t:>9.1f} ms/step {base / t:>6.2f}x  {1 / t:>6.1f} steps/s")
+    print(f"(target: abstract >= 0.8 x d / |phi| = {0.8 * 30 / len(kept):.1f}x the full model)")
+
+
 def run(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     print("CEM sampling + update of one planning step (N rounds of sample / tell, then act),")
@@ -97,6 +144,7 @@ def run(args: argparse.Namespace) -> None:
             base = rows[0][1]
             for label, t in rows:
                 print(f"{name:>13} {b:>5} {label:>20} {1e3 * t:>9.3f} {t / base:>7.1f}x")
+    _model_rows()
     print("\ntrue-simulator planner, chemical full10 Match, B = 64 problems (Table 10 CEM)")
     env = ChemicalEnv(num_envs=64, num_objects=10, graph="full", seed=0)
     env.reset(seed=0)

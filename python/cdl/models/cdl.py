@@ -513,8 +513,14 @@ class AbstractDynamics(torch.nn.Module):
 
     The kept set is closed under parents (parents of controllable and action-relevant variables
     are themselves controllable or action-relevant), so the causal model of a kept variable reads
-    only kept inputs: the other inputs are masked and never evaluated for their value. ``obs`` and
-    predictions are ``[B, k]`` over ``kept`` (ascending state indices).
+    only kept inputs. With linear feature extractors (the paper's) the abstract model is a CDL of
+    its own over the kept variables (:attr:`sub`): its weights are the full model's rows of the
+    kept outputs and columns of the kept inputs, so it evaluates only ``k`` of the ``d``
+    predictors, each over ``k + 1`` inputs, and a rollout costs in proportion to the
+    abstraction's size. Its predictions equal the full model's on the kept variables (tested).
+    With non-linear extractors the full model runs on states whose dropped variables are zero
+    (the same predictions, at the full model's cost). ``obs`` and predictions are ``[B, k]``
+    over ``kept`` (ascending state indices).
     """
 
     _kept: Tensor
@@ -530,6 +536,7 @@ class AbstractDynamics(torch.nn.Module):
         cols = np.append(self.kept, d)
         self.graph = graph_now[np.ix_(self.kept, cols)]
         self.register_buffer("_kept", torch.as_tensor(self.kept), persistent=False)
+        self.sub: CDL | None = _restricted(model, self.kept) if model.features.linear else None
 
     def _full(self, obs: Tensor) -> Tensor:
         if obs.ndim != 2 or obs.shape[1] != len(self.kept):
@@ -539,12 +546,60 @@ class AbstractDynamics(torch.nn.Module):
         return full
 
     def predict(self, obs: Tensor, action: Tensor) -> Tensor:
+        if self.sub is not None:
+            return self.sub.predict(obs, action)
         return self.model.predict(self._full(obs), action)[:, self._kept]
 
     def log_prob(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        if self.sub is not None:
+            return self.sub.log_prob(obs, action, next_obs)
         full = self._full(obs)
         return self.model.log_prob(full, action, self._full(next_obs))[:, self._kept]
 
     def rollout(self, obs: Tensor, actions: Tensor) -> Tensor:
+        if self.sub is not None:
+            return self.sub.rollout(obs, actions)
         full = self.model.rollout(self._full(obs), actions)
         return full[:, :, self._kept]
+
+
+def _restricted(model: CDL, kept: npt.NDArray[np.int64]) -> CDL:
+    """The CDL over the ``kept`` variables whose every weight is the full model's weight of the
+    same output and input (linear extractors): the kept outputs' rows, the kept inputs' columns
+    and biases, the CMI of the kept edges, the normalisation of the kept variables."""
+    spec = VariableSpec([model.spec.state[i] for i in kept], model.spec.action)
+    sub = CDL(spec, model.config)
+    sub.use_fused_step = model.use_fused_step
+    d, k = len(model.spec), len(kept)
+    inputs = [*kept.tolist(), d]  # sub input i' is full input inputs[i'] (the action last)
+    full_slot = model.encoder._slot_of_input.tolist()
+    sub_slot = sub.encoder._slot_of_input.tolist()
+    full_start = model.features._slot_start.tolist()
+    sub_start = sub.features._slot_start.tolist()
+    rows = torch.as_tensor(kept)
+    with torch.no_grad():
+        weight, bias = model.features.weight[rows], model.features.bias[rows]
+        for i_sub, i_full in enumerate(inputs):
+            fs, ss = full_slot[i_full], sub_slot[i_sub]
+            sub.features.weight[:, sub_start[ss] : sub_start[ss + 1]] = weight[
+                :, full_start[fs] : full_start[fs + 1]
+            ]
+            sub.features.bias[:, ss] = bias[:, fs]
+        out_dim = sub.heads.out_dim
+        layers = list(zip(model.predictor.weights, model.predictor.biases, strict=True))
+        targets = list(zip(sub.predictor.weights, sub.predictor.biases, strict=True))
+        for n, ((w, b), (sw, sb)) in enumerate(zip(layers, targets, strict=True)):
+            last = n == len(layers) - 1
+            sw.copy_(w[rows][:, :out_dim] if last else w[rows])
+            sb.copy_(b[rows][:, :out_dim] if last else b[rows])
+        sub.encoder.set_normalization(
+            model.encoder.input_loc[rows], model.encoder.input_scale[rows]
+        )
+        sub.heads.set_normalization(model.heads.target_loc[rows], model.heads.target_scale[rows])
+        columns = torch.as_tensor(inputs)
+        sub.cmi_ema.copy_(model.cmi_ema[rows][:, columns])
+        sub.cmi_last.copy_(model.cmi_last[rows][:, columns])
+        sub.num_evals.copy_(model.num_evals)
+    assert sub.features.weight.shape[0] == k
+    sub.eval()
+    return sub

@@ -8,8 +8,10 @@ with the run's mechanism, and repeats: plan every env's action with the CEM over
 ``batch_size`` stored transitions. ``abstraction`` chooses the state the agent plans and learns
 in: ``"learned"`` (the model's causal graph, Definitions 1-3: CDL, Reg), ``"full"`` (every
 variable: the dense models) or ``"true"`` (the environment's ground-truth graph, a reference).
-Variables outside the abstraction are given to the model as zeros: a causal model never reads
-them when predicting the kept ones.
+With CDL's own abstraction the agent plans with :meth:`cdl.models.CDL.abstract_model`, which
+evaluates only the kept variables' predictors; otherwise the variables outside the abstraction
+are given to the model as zeros (a causal model never reads them when predicting the kept
+ones).
 
 The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and
 as many out-of-distribution ones (the task's ``ood_reset``: chemical positions from
@@ -264,7 +266,10 @@ def learn_task(config: TaskConfig) -> TaskResult:
     d = len(spec)
     kept = _kept(config, model, env, d)
     kept_spec = VariableSpec([spec.state[i] for i in kept], spec.action)
-    dynamics = model if len(kept) == d else _Restricted(model, kept, d)
+    dynamics: Any = model if len(kept) == d else _Restricted(model, kept, d)
+    abstract_model = getattr(model, "abstract_model", None)
+    if config.abstraction == "learned" and abstract_model is not None and len(kept) < d:
+        dynamics = abstract_model()  # CDL: evaluates only the kept variables' predictors
     scale = task.reward_scale(env)
     predictor = RewardPredictor(kept_spec, task.goal_classes(env), task.reward_hidden)
     optimizer = torch.optim.Adam(predictor.parameters(), lr=config.lr)
