@@ -49,6 +49,7 @@ def test_a_learned_agent_beats_random_actions_on_match(collider3: Path, tmp_path
     assert (
         saved["evaluation"]["ood"]["agent"]["mean"] == summary["evaluation"]["ood"]["agent"]["mean"]
     )
+    assert any((tmp_path / "task" / "tb").iterdir())  # TensorBoard logs of the curve
     for name in ("curve.png", "rewards.png", "agent.safetensors", "agent.json"):
         assert (tmp_path / "task" / name).stat().st_size > 100
 

@@ -71,7 +71,8 @@ class TaskConfig:
     seed: int = 0
     """Seeds the environments, the planner and the reward predictor."""
     out: str | None = None
-    """Directory for result.json and the figures; None keeps everything in memory."""
+    """Directory for result.json, the figures, the agent and TensorBoard logs (``tb/``); None
+    keeps everything in memory."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -286,6 +287,11 @@ def learn_task(config: TaskConfig) -> TaskResult:
     losses: list[float] = []
     begin = time.perf_counter()
     bar = tqdm(total=config.env_steps, disable=not config.progress, unit="step")
+    writer = None
+    if config.out:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(Path(config.out) / "tb"))
     for step in range(1, config.env_steps + 1):
         goal = env.goal
         actions = agent.act(obs, goal)
@@ -320,9 +326,15 @@ def learn_task(config: TaskConfig) -> TaskResult:
             if finished:
                 point["episode_reward"] = float(np.mean(finished[-config.num_envs :]))
             curve.append(point)
+            if writer is not None:
+                for key, value in point.items():
+                    if key != "env_steps":
+                        writer.add_scalar(f"task/{key}", value, int(point["env_steps"]))
             bar.set_postfix({k: f"{v:.3g}" for k, v in point.items() if k != "env_steps"})
         bar.update(1)
     bar.close()
+    if writer is not None:
+        writer.close()
     learn_s = time.perf_counter() - begin
 
     summary: dict[str, Any] = {
