@@ -403,3 +403,28 @@ def test_cli_flags_are_the_config_fields() -> None:
     for field in dataclasses.fields(TrainConfig):
         assert flag_of(field) in flags, field.name
         assert docs.get(field.name), f"{field.name} has no docstring"
+
+
+def test_progress_is_plain_lines_in_a_log_and_off_with_tqdm_disable(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
+    """Under pytest stderr is not a terminal: a run writes at most 11 plain lines (one per tenth
+    of the updates), no carriage returns; ``TQDM_DISABLE=1`` writes none. result.json states
+    its schema, the graph convention, when and from which code it was made, and the real number
+    of transitions."""
+    config = small_config(tmp_path / "p", 20, progress=True)
+    summary = train(config).summary
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("train: ")]
+    assert "\r" not in err and 2 <= len(lines) <= 11 and lines[-1].startswith("train: 20/20")
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    train(small_config(tmp_path / "q", 20, progress=True))
+    assert "train: " not in capsys.readouterr().err
+    assert summary["schema_version"] == 1 and "row = effect" in summary["graph_convention"]
+    assert summary["created_utc"].endswith("+00:00") and "commit" in summary["versions"]
+    assert summary["num_transitions"] == config.num_transitions
+    from cdl.cli import main as cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["--version"])
+    assert exit_info.value.code == 0 and capsys.readouterr().out.startswith("cdl ")

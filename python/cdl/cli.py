@@ -260,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Causal Dynamics Learning: learn causal dynamics models, their causal graph "
         "and state abstraction, on fast benchmark environments.",
     )
+    from cdl import __version__
+
+    parser.add_argument("--version", action="version", version=f"cdl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in COMMANDS:
         add(sub)

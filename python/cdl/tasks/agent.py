@@ -35,6 +35,7 @@ from torch import Tensor
 from cdl import graph as cgraph
 from cdl._config_fields import check_fields
 from cdl._io import atomic_json
+from cdl._progress import progress
 from cdl.envs.registry import load_params
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
 from cdl.spec import VariableSpec
@@ -233,8 +234,6 @@ def _run_episodes(
 
 def learn_task(config: TaskConfig) -> TaskResult:
     """Learn the task's reward predictor online and evaluate the agent (module docstring)."""
-    from tqdm import tqdm
-
     from cdl.train import TrainConfig, load_run
 
     config.validate()
@@ -286,7 +285,7 @@ def learn_task(config: TaskConfig) -> TaskResult:
     curve: list[dict[str, float]] = []
     losses: list[float] = []
     begin = time.perf_counter()
-    bar = tqdm(total=config.env_steps, disable=not config.progress, unit="step")
+    bar = progress(config.env_steps, enabled=config.progress, unit="step", desc="task")
     writer = None
     if config.out:
         from torch.utils.tensorboard import SummaryWriter

@@ -44,6 +44,7 @@ the same seed and thread count. A run interrupted before its first checkpoint re
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 import platform
 import time
@@ -57,6 +58,7 @@ import torch
 
 from cdl._alloc import keep_freed_memory
 from cdl._io import DirLock, atomic_json
+from cdl._progress import progress
 from cdl.data import SegmentSampler, TransitionDataset
 from cdl.models import METHODS, DynamicsModel
 from cdl.models.cdl import CDL
@@ -115,10 +117,37 @@ def _graph_metrics(
     return out
 
 
-def _versions() -> dict[str, str]:
+RESULT_SCHEMA_VERSION = 1
+"""Version of the layout of ``result.json``."""
+GRAPH_CONVENTION = (
+    "graphs and score matrices are (d, d + 1): row = effect s_j(t+1), column = cause s_i(t), "
+    "last column = the action a(t)"
+)
+
+
+def _commit() -> str | None:
+    """The git commit of the package's source tree, where it is a checkout (else ``None``)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def _versions() -> dict[str, str | None]:
     import cdl
 
     return {
+        "commit": _commit(),
         "cdl": cdl.__version__,
         "torch": torch.__version__,
         "numpy": np.__version__,
@@ -212,10 +241,13 @@ def _train(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=config.steps, initial=start, disable=not config.progress, unit="upd", smoothing=0.05
+    bar = progress(
+        config.steps,
+        initial=start,
+        enabled=config.progress,
+        unit="upd",
+        smoothing=0.05,
+        desc="train",
     )
 
     # 4. The loop.
@@ -281,6 +313,7 @@ def _train(
                 run_dir, model, optimizer, samplers, step, wall_time, averager, final, ident
             )
     summary = _summary(config, final, truth, step, wall_time, env)
+    summary["num_transitions"] = len(dataset)
     if averager is not None and final is not model:
         summary["weight_average"] = {
             "after_update": average_after,
@@ -344,6 +377,9 @@ def _summary(
     scores = model.graph_scores()
     learned = model.causal_graph()
     summary: dict[str, Any] = {
+        "schema_version": RESULT_SCHEMA_VERSION,
+        "graph_convention": GRAPH_CONVENTION,
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "method": config.method,
         "env": config.label(),
         "seed": config.seed,

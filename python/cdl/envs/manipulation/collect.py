@@ -345,22 +345,13 @@ class _Meter:
         self.bar.close()
 
 
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
 def _progress_bar(total: int, initial: int, enabled: bool) -> Any:
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
+    from cdl._progress import progress
 
-    return tqdm(
-        total=total,
+    return progress(
+        total,
         initial=initial,
+        enabled=enabled,
         unit=" transitions",
         unit_scale=True,
         smoothing=0.05,
