@@ -360,6 +360,15 @@ def _read(out: os.PathLike[str]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
+def test_collect_refuses_a_second_writer(tmp_path) -> None:
+    from cdl._io import DirectoryLocked, DirLock
+
+    out = tmp_path / "data"
+    with DirLock(out, "dataset"), pytest.raises(DirectoryLocked, match=r"in use.*PID"):
+        collect(out, 10, workers=1, horizon=5, progress=False)
+    assert not (out / "spec.json").exists()  # refused before anything was written
+
+
 def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
     out = tmp_path / "data"
     result = collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, progress=False)

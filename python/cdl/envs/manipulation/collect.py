@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from cdl._io import atomic_json, atomic_savez
+from cdl._io import DirLock, atomic_json, atomic_savez
 
 __all__ = ["CollectResult", "CollectSettings", "chunk_path", "collect", "collect_chunk"]
 
@@ -225,6 +225,14 @@ def collect(
             raise ValueError(f"{name} must be >= {low}, got {value}")
     settings = CollectSettings(int(seed), int(episodes_per_chunk), int(horizon), robot)
     path = Path(out)
+    with DirLock(path, "dataset"):  # one writer: a second collector is refused, naming the PID
+        return _collect(path, settings, int(transitions), int(workers), progress)
+
+
+def _collect(
+    path: Path, settings: CollectSettings, transitions: int, workers: int, progress: bool
+) -> CollectResult:
+    """:func:`collect` into ``path``, whose lock the caller holds."""
     _prepare(path, settings)
     chunks = math.ceil(transitions / settings.chunk_rows)
     missing = [
