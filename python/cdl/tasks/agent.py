@@ -183,6 +183,27 @@ class TaskAgent:
         self.predictor.load_state_dict(load_file(str(Path(path).with_suffix(".safetensors"))))
 
 
+class _Store:
+    """The task transitions so far, in tensors allocated once for ``capacity`` rows (adding a
+    batch copies only that batch)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity, self.size = capacity, 0
+        self.columns: dict[str, Tensor] = {}
+
+    def add(self, **batch: Tensor) -> None:
+        n = len(batch["reward"])
+        if not self.columns:
+            self.columns = {k: v.new_empty((self.capacity, *v.shape[1:])) for k, v in batch.items()}
+        for k, v in batch.items():
+            self.columns[k][self.size : self.size + n] = v
+        self.size += n
+
+    def view(self) -> dict[str, Tensor]:
+        """The stored rows, column by column (views, no copy)."""
+        return {k: v[: self.size] for k, v in self.columns.items()}
+
+
 def _without_exploration(config: CEMConfig) -> CEMConfig:
     return dataclasses.replace(config, noise_std=0.0, random_prob=0.0)
 
@@ -277,7 +298,7 @@ def learn_task(config: TaskConfig) -> TaskResult:
     agent = TaskAgent(dynamics, predictor, kept, planner, seed=config.seed)
 
     rng = np.random.default_rng(config.seed)
-    store: dict[str, list[Tensor]] = {"obs": [], "action": [], "goal": [], "reward": []}
+    store = _Store(config.env_steps * config.num_envs)
     obs, _ = env.reset(seed=config.seed)
     fresh = np.zeros(config.num_envs, dtype=bool)  # this step only resets (NEXT_STEP)
     episode = np.zeros(config.num_envs)
@@ -296,18 +317,19 @@ def learn_task(config: TaskConfig) -> TaskResult:
         actions = agent.act(obs, goal)
         next_obs, reward, terminated, truncated, _ = env.step(actions)
         keep = ~fresh
-        store["obs"].append(torch.from_numpy(np.asarray(obs)[keep][:, kept]))
-        store["action"].append(torch.as_tensor(np.asarray(actions)[keep]))
-        store["goal"].append(torch.as_tensor(np.asarray(goal)[keep]))
-        store["reward"].append(torch.as_tensor(reward[keep] * scale, dtype=torch.float32))
+        store.add(
+            obs=torch.from_numpy(np.asarray(obs)[keep][:, kept]),
+            action=torch.as_tensor(np.asarray(actions)[keep]),
+            goal=torch.as_tensor(np.asarray(goal)[keep]),
+            reward=torch.as_tensor(reward[keep] * scale, dtype=torch.float32),
+        )
         episode[keep] += reward[keep] * scale
         ended = np.asarray(terminated) | np.asarray(truncated)
         finished += episode[ended].tolist()
         episode[ended] = 0.0
         fresh = ended
         obs = next_obs
-        data = {k: torch.cat(v) for k, v in store.items()}
-        store = {k: [v] for k, v in data.items()}
+        data = store.view()
         for _ in range(config.reward_updates):
             rows = torch.from_numpy(rng.integers(0, len(data["reward"]), config.batch_size))
             loss = predictor.loss(
