@@ -9,7 +9,16 @@ from __future__ import annotations
 
 from cdl.models.base import DynamicsModel, ModelConfig
 
-__all__ = ["CDL", "METHODS", "CDLConfig", "DynamicsModel", "ModelConfig", "register"]
+__all__ = [
+    "CDL",
+    "METHODS",
+    "NPS",
+    "CDLConfig",
+    "DynamicsModel",
+    "ModelConfig",
+    "NPSConfig",
+    "register",
+]
 
 METHODS: dict[str, type[DynamicsModel]] = {}
 """``--method`` name -> model class."""
@@ -32,7 +41,10 @@ from cdl.models import cdl as _cdl  # noqa: E402
 from cdl.models import gnn as _gnn  # noqa: E402, F401
 from cdl.models import mlp as _mlp  # noqa: E402, F401
 from cdl.models import modular as _modular  # noqa: E402, F401
+from cdl.models import nps as _nps  # noqa: E402
 from cdl.models import reg as _reg  # noqa: E402, F401
 
 CDL = _cdl.CDL
 CDLConfig = _cdl.CDLConfig
+NPS = _nps.NPS
+NPSConfig = _nps.NPSConfig
