@@ -53,7 +53,7 @@ pub struct Cpt {
 }
 
 /// Width of the blocks the MLP kernels work in (one AVX register, two SSE registers).
-pub const LANES: usize = 8;
+pub(crate) const LANES: usize = 8;
 
 impl Cpt {
     /// Random MLPs for `n` objects with `c` colors from `seed` (the default init).
@@ -135,8 +135,8 @@ impl Cpt {
             w1t,
             b1p,
             w2p,
-            avx: cdl_parallel::cpu::features().avx,
-            avx2: cdl_parallel::cpu::features().avx2,
+            avx: cdl_parallel::cpu_features().avx,
+            avx2: cdl_parallel::cpu_features().avx2,
         })
     }
 
@@ -168,7 +168,7 @@ impl Cpt {
     /// Logits of object `j`'s next color into `logits` (`[C]`), using the colors of `parents`.
     /// `scratch` has [`Cpt::scratch_len`] entries.
     ///
-    /// The hidden layer is processed in blocks of [`LANES`] units; for up to 16 objects the
+    /// The hidden layer is processed in blocks of 8 units (one AVX register); for up to 16 objects the
     /// whole hidden layer stays in registers. Both kernels add in the same order, so the results
     /// are identical.
     #[inline]
@@ -679,7 +679,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn vector_exp_matches_scalar_bitwise() {
-        if !cdl_parallel::cpu::features().avx2 {
+        if !cdl_parallel::cpu_features().avx2 {
             return;
         }
         let mut rng = Pcg64::new(3, 1);

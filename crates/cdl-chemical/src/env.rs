@@ -19,8 +19,10 @@ use crate::dag::Dag;
 /// Envs per chunk (the unit of parallel work).
 pub const CHUNK: usize = 64;
 
-/// Scalar settings of the environment.
+/// Scalar settings of the environment. Build one from [`Config::default`] (the paper's values)
+/// and set the fields that differ; new settings may be added.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct Config {
     /// Standard deviation of the i.i.d. Gaussian positions (paper: 0.01).
     pub position_std: f32,

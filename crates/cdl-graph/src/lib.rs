@@ -1,10 +1,13 @@
-//! Causal-graph analysis for Causal Dynamics Learning (Wang et al., ICML 2022, Sec. 3.2).
+//! Causal-graph analysis for Causal Dynamics Learning (Wang et al., ICML 2022, Sec. 3.2): the
+//! one-step causal dynamics graph, reachability over its time-unrolled form, the paper's
+//! partition of the state variables and the state abstraction derived from it.
 //!
-//! # Convention
+//! # The graph convention
 //!
 //! A causal dynamics graph over `d` state variables and the action is a boolean matrix `G` of
 //! shape `(d, d + 1)`, stored row-major: `G[j, i]` means `s_i(t) -> s_j(t+1)` for `i < d`, and
-//! `G[j, d]` means `a(t) -> s_j(t+1)`. Row = effect, column = cause, last column = the action.
+//! `G[j, d]` means `a(t) -> s_j(t+1)`. **Row = effect, column = cause, last column = the
+//! action.** Every crate of cdl, and the Python package, uses this one orientation.
 //!
 //! The same one-step graph holds at every time step, so the time-unrolled graph has an edge
 //! `s_i(t+k) -> s_j(t+k+1)` for every `k`. A directed path in the unrolled graph is therefore a
@@ -16,6 +19,41 @@
 //! * Action-relevant (Definition 2): ancestors of controllable variables that are not
 //!   controllable themselves.
 //! * Action-irrelevant (Definition 3): everything else.
+//!
+//! The abstraction `phi(s) = (s^C, s^R)` keeps the controllable and action-relevant variables;
+//! the graph restricted to them is again a causal dynamics graph ([`CausalGraph::abstraction`]).
+//!
+//! # Example
+//!
+//! The causal dynamics model of the paper's Fig. 2, 0-based: `a -> s1`, `s1 -> s2`, `s3 -> s2`,
+//! `s4 -> s3`, the dashed `s4 -> s5`, and every self-loop.
+//!
+//! ```
+//! use cdl_graph::{CausalGraph, VariableKind};
+//!
+//! let (d, action) = (5, 5);
+//! let mut edges = vec![(0, action), (1, 0), (1, 2), (2, 3), (4, 3)]; // (effect, cause)
+//! edges.extend((0..d).map(|i| (i, i)));
+//! let g = CausalGraph::from_edges(d, &edges)?;
+//!
+//! let p = g.partition();
+//! assert_eq!(p.controllable, [0, 1]); // s1, s2
+//! assert_eq!(p.action_relevant, [2, 3]); // s3, s4: s4(t) -> s3(t+1) -> s2(t+2)
+//! assert_eq!(p.action_irrelevant, [4]); // s5
+//! assert_eq!(p.kinds()[3], VariableKind::ActionRelevant);
+//!
+//! // phi(s) = (s^C, s^R): the kept variables and their graph, the action still last.
+//! let (kept, sub) = g.abstraction();
+//! assert_eq!(kept, [0, 1, 2, 3]);
+//! assert!(sub.has_edge(0, sub.num_variables()));
+//!
+//! // s4 reaches s2 in exactly two steps, not one.
+//! let influence = g.influence(2);
+//! assert!(!influence[0].has_edge(1, 3) && influence[1].has_edge(1, 3));
+//! # Ok::<(), cdl_graph::GraphError>(())
+//! ```
+
+#![warn(missing_docs)]
 
 mod bitset;
 
@@ -24,23 +62,36 @@ use thiserror::Error;
 
 /// Errors of the graph engine. Every variant names the offending input.
 #[derive(Debug, Error, Clone, PartialEq)]
+#[non_exhaustive]
 pub enum GraphError {
     /// The matrix is not `(d, d + 1)` for some `d >= 1`.
     #[error("graph must have shape (d, d + 1) with d >= 1, got shape ({rows}, {cols})")]
-    Shape { rows: usize, cols: usize },
+    Shape {
+        /// Rows given.
+        rows: usize,
+        /// Columns given.
+        cols: usize,
+    },
     /// The flat buffer does not hold `rows * cols` entries.
     #[error("graph buffer has {len} entries, expected {rows} * {cols} = {}", rows * cols)]
     BufferLength {
+        /// Rows of the shape given.
         rows: usize,
+        /// Columns of the shape given.
         cols: usize,
+        /// Entries in the buffer.
         len: usize,
     },
     /// A score is NaN.
     #[error("score matrix of shape ({rows}, {cols}) contains NaN at [{row}, {col}]")]
     NanScore {
+        /// Rows of the score matrix.
         rows: usize,
+        /// Columns of the score matrix.
         cols: usize,
+        /// Row (effect) of the first NaN.
         row: usize,
+        /// Column (cause) of the first NaN.
         col: usize,
     },
     /// The threshold is NaN.
@@ -48,7 +99,25 @@ pub enum GraphError {
     NanThreshold,
     /// A variable index is out of range.
     #[error("variable index {index} out of range for a graph over {d} variables")]
-    Index { index: usize, d: usize },
+    Index {
+        /// The index given.
+        index: usize,
+        /// The number of state variables.
+        d: usize,
+    },
+    /// An edge's cause is outside `0 ..= d` (`d` is the action) or its effect outside `0 .. d`.
+    #[error(
+        "edge (effect {effect}, cause {cause}) out of range for a graph over {d} variables \
+         (effect < {d}, cause <= {d})"
+    )]
+    Edge {
+        /// The edge's effect (row).
+        effect: usize,
+        /// The edge's cause (column; `d` is the action).
+        cause: usize,
+        /// The number of state variables.
+        d: usize,
+    },
 }
 
 /// A one-step causal dynamics graph in the `(d, d + 1)` orientation.
@@ -60,18 +129,25 @@ pub struct CausalGraph {
 }
 
 /// The paper's split of the state variables (Definitions 1-3), each list sorted ascending.
+/// Every variable is in exactly one list.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Partition {
+    /// `s^C`: descendants of the action (Definition 1).
     pub controllable: Vec<usize>,
+    /// `s^R`: ancestors of controllable variables that are not controllable (Definition 2).
     pub action_relevant: Vec<usize>,
+    /// `s^I`: the rest (Definition 3); the abstraction omits them.
     pub action_irrelevant: Vec<usize>,
 }
 
 /// Kind of a state variable in a [`Partition`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum VariableKind {
+    /// A descendant of the action.
     Controllable,
+    /// Not controllable, but an ancestor of a controllable variable.
     ActionRelevant,
+    /// Neither: no influence on what the action can change.
     ActionIrrelevant,
 }
 
@@ -117,6 +193,20 @@ impl CausalGraph {
             })
             .collect();
         Ok(Self { d: rows, parents })
+    }
+
+    /// Builds a graph over `d` variables from `(effect, cause)` pairs; `cause == d` is the
+    /// action. Repeated pairs are allowed.
+    pub fn from_edges(d: usize, edges: &[(usize, usize)]) -> Result<Self, GraphError> {
+        let cols = d + 1;
+        let mut dense = vec![false; d * cols];
+        for &(effect, cause) in edges {
+            if effect >= d || cause > d {
+                return Err(GraphError::Edge { effect, cause, d });
+            }
+            dense[effect * cols + cause] = true;
+        }
+        Self::from_dense(d, cols, &dense)
     }
 
     /// Builds a graph from a row-major float score buffer: edge iff `score >= threshold`
@@ -398,6 +488,31 @@ mod tests {
         assert!(matches!(
             paper_example().restrict(&[7]),
             Err(GraphError::Index { index: 7, d: 5 })
+        ));
+    }
+
+    #[test]
+    fn from_edges_matches_the_dense_matrix_and_checks_indices() {
+        let edges = [(0, 2), (1, 0), (1, 0)];
+        assert_eq!(
+            CausalGraph::from_edges(2, &edges).unwrap(),
+            graph(2, &edges)
+        );
+        assert_eq!(
+            CausalGraph::from_edges(2, &[(2, 0)]),
+            Err(GraphError::Edge {
+                effect: 2,
+                cause: 0,
+                d: 2
+            })
+        );
+        assert!(matches!(
+            CausalGraph::from_edges(2, &[(0, 3)]),
+            Err(GraphError::Edge { cause: 3, .. })
+        ));
+        assert!(matches!(
+            CausalGraph::from_edges(0, &[]),
+            Err(GraphError::Shape { rows: 0, .. })
         ));
     }
 

@@ -20,18 +20,26 @@ use crate::isa::{Isa, Simd, Stage};
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Adam {
+    /// Learning rate.
     pub lr: f64,
+    /// Decay of the first moment's moving average.
     pub beta1: f64,
+    /// Decay of the second moment's moving average.
     pub beta2: f64,
+    /// Added to the denominator for stability.
     pub eps: f64,
 }
 
 /// One parameter buffer with its gradient and Adam's two moving averages (all the same length).
 #[derive(Debug)]
 pub struct AdamBuffers<'a> {
+    /// The parameters, updated in place.
     pub param: &'a mut [f32],
+    /// Their gradient.
     pub grad: &'a [f32],
+    /// The first moment's moving average `m`, updated in place.
     pub exp_avg: &'a mut [f32],
+    /// The second moment's moving average `v`, updated in place.
     pub exp_avg_sq: &'a mut [f32],
 }
 

@@ -27,10 +27,15 @@ use crate::pool::{RowInputs, RowOutputs, Source, pool_row};
 /// Weights of `J x S` linear extractors: `w` is `[J, K, F]`, `b` is `[J, S, F]` (row-major).
 #[derive(Debug, Clone, Copy)]
 pub struct PerInputLinear<'a> {
+    /// `[J, K, F]`: the weight row of every input column, per output.
     pub w: &'a [f32],
+    /// `[J, S, F]`: the bias of every slot, per output.
     pub b: &'a [f32],
+    /// `[S + 1]`: slot `s` owns input columns `slot_start[s] .. slot_start[s + 1]`.
     pub slot_start: &'a [usize],
+    /// `J`: output variables.
     pub outputs: usize,
+    /// `F`: the feature width.
     pub features: usize,
 }
 

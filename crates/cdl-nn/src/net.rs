@@ -42,9 +42,13 @@ use crate::isa::Isa;
 /// One per-variable dense layer: `w` is `[J, outputs, inputs]`, `b` is `[J, outputs]`.
 #[derive(Debug, Clone, Copy)]
 pub struct Dense<'a> {
+    /// `[J, outputs, inputs]` weights.
     pub w: &'a [f32],
+    /// `[J, outputs]` biases.
     pub b: &'a [f32],
+    /// Inputs of the layer.
     pub inputs: usize,
+    /// Outputs of the layer.
     pub outputs: usize,
 }
 
@@ -52,13 +56,20 @@ pub struct Dense<'a> {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Variable {
     /// One-hot input over `classes` columns; a Categorical over the first `classes` outputs.
-    Categorical { classes: usize },
+    Categorical {
+        /// The number of classes.
+        classes: usize,
+    },
     /// Input `(value - input_loc) / input_scale` (one column); a Normal with mean
     /// `target_loc + target_scale * o_0` and log std from `o_1`.
     Continuous {
+        /// Subtracted from an observed value before it enters.
         input_loc: f32,
+        /// Divides an observed value (after `input_loc`) before it enters.
         input_scale: f32,
+        /// Offset of the predicted mean.
         target_loc: f32,
+        /// Scale of the predicted mean.
         target_scale: f32,
     },
 }
@@ -93,8 +104,9 @@ pub struct FactoredNet<'a> {
     pub state_slot: &'a [usize],
     /// `[d]`: the state variables (their slots' widths must match).
     pub variables: &'a [Variable],
-    /// The Normal's `log std = log_std_min + log_std_span * sigmoid(o_1)`.
+    /// The Normal's `log std = log_std_min + log_std_span * sigmoid(o_1)`: its minimum.
     pub log_std_min: f32,
+    /// The span of the Normal's `log std` above `log_std_min`.
     pub log_std_span: f32,
     /// The instruction set the passes run on ([`Isa::detect`]: the widest this CPU has; a
     /// wider one than the CPU has runs as the widest it has).
@@ -104,7 +116,9 @@ pub struct FactoredNet<'a> {
 /// A batch of `B` segments of `H` transitions and the randomness of one update.
 #[derive(Debug, Clone, Copy)]
 pub struct Segments<'a> {
+    /// `B`: segments.
     pub batch: usize,
+    /// `H`: transitions per segment.
     pub horizon: usize,
     /// `V`: variants side by side; the step has `N = V * B` columns.
     pub variants: usize,

@@ -7,11 +7,17 @@ use std::sync::OnceLock;
 
 /// The vector extensions of the CPU the engines have kernels for (all false off x86-64).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub struct Features {
+    /// AVX (256-bit float vectors).
     pub avx: bool,
+    /// AVX2 (256-bit integer vectors, gathers).
     pub avx2: bool,
+    /// Fused multiply-add.
     pub fma: bool,
+    /// AVX-512 Foundation (512-bit vectors, mask registers).
     pub avx512f: bool,
+    /// AVX-512 Vector Length extensions (the AVX-512 instructions on 128- and 256-bit vectors).
     pub avx512vl: bool,
 }
 

@@ -1,4 +1,9 @@
-//! Thread pools for the batched engines that stay usable after `fork()`.
+//! Thread pools for cdl's batched engines that stay usable after `fork()`, a spinning thread
+//! team for short repeated parallel regions, and CPU feature detection done once.
+//!
+//! This is support code of the engines (`cdl-chemical`, `cdl-physical`, `cdl-nn`); it knows
+//! nothing of causal graphs. (Where the engines speak of graphs, the convention is the one of
+//! `cdl-graph`: a `(d, d + 1)` matrix, row = effect, column = cause, last column = the action.)
 //!
 //! rayon's worker threads are not copied by `fork()`: in a forked child the global pool, and any
 //! pool built before the fork, has no threads, and work handed to it waits forever. This happens
@@ -7,15 +12,48 @@
 //! the calling thread when the pool has no threads in this process. Results are the same either
 //! way, because the engines never let an item depend on the thread that runs it.
 //!
-//! [`cpu`] detects the CPU's vector extensions once for every engine.
+//! [`Team`] is a set of workers that spin for [`SPIN`] between regions instead of parking, for
+//! the fused network passes' regions of a few hundred microseconds; [`cpu_features`] reports
+//! the vector extensions every engine's kernels choose from.
+//!
+//! # Example
+//!
+//! ```
+//! use std::sync::atomic::{AtomicUsize, Ordering};
+//!
+//! use cdl_parallel::{Pool, Team};
+//!
+//! // A private pool of two threads: every item runs exactly once, on whichever thread.
+//! let pool = Pool::new(Some(2)).expect("two threads");
+//! let hits: Vec<AtomicUsize> = (0..100).map(|_| AtomicUsize::new(0)).collect();
+//! pool.for_each((0..100).collect(), |i: usize| {
+//!     hits[i].fetch_add(1, Ordering::Relaxed);
+//! });
+//! assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+//!
+//! // A team writes each chunk of a buffer from one thread.
+//! let mut data = vec![0u32; 64];
+//! Team::new(2).for_each_chunk_mut(&mut data, 16, |chunk, values| {
+//!     values.iter_mut().for_each(|v| *v = chunk as u32);
+//! });
+//! assert_eq!(data[47], 2);
+//!
+//! // Wider instruction sets imply the narrower ones.
+//! let cpu = cdl_parallel::cpu_features();
+//! assert!(!cpu.avx2 || cpu.avx);
+//! ```
+
+#![warn(missing_docs)]
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
-pub mod cpu;
-pub mod team;
-pub use team::Team;
+mod cpu;
+mod team;
+
+pub use cpu::{Features, features as cpu_features};
+pub use team::{MAX_ITEMS, SPIN, Team};
 
 /// Set in the child of a `fork()` (once [`install_fork_guard`] has run in the parent).
 static FORKED: AtomicBool = AtomicBool::new(false);

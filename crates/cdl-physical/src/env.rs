@@ -314,18 +314,22 @@ impl PhysicalEnv {
         Ok(env)
     }
 
+    /// The board every env plays on.
     pub fn board(&self) -> &Board {
         &self.board
     }
 
+    /// Number of envs `B`.
     pub fn num_envs(&self) -> usize {
         self.num_envs
     }
 
+    /// Steps per episode; the last one returns `truncated`.
     pub fn max_episode_steps(&self) -> u32 {
         self.episode.max_steps
     }
 
+    /// Uniformly random actions from the reset state that make an episode's goal.
     pub fn goal_steps(&self) -> u32 {
         self.episode.goal_steps
     }
@@ -421,8 +425,9 @@ impl PhysicalEnv {
         Ok(())
     }
 
-    /// Steps every env with `actions` (`[num_envs]`, each in `0 .. 5 * num_objects`); see the
-    /// module docs for the autoreset. Nothing changes when an argument is invalid.
+    /// Steps every env with `actions` (`[num_envs]`, each in `0 .. 5 * num_objects`); an env whose
+    /// episode ended at the previous step ignores its action, resets and returns reward 0
+    /// (gymnasium's NEXT_STEP autoreset). Nothing changes when an argument is invalid.
     pub fn step(&mut self, actions: &[i64], out: StepOutput<'_>) -> Result<(), PhysicalError> {
         let (b, d) = (self.num_envs, self.board.num_variables());
         check_len("actions", actions.len(), b, 1)?;
@@ -619,6 +624,7 @@ impl PhysicalEnv {
         (sum(&self.agent_counts), sum(&self.random_counts))
     }
 
+    /// Sets the counts of [`move_counts`](Self::move_counts) back to zero.
     pub fn clear_counts(&mut self) {
         self.agent_counts.fill(MoveCounts::default());
         self.random_counts.fill(MoveCounts::default());

@@ -31,10 +31,19 @@ pub const LIGHTER_TARGET_PROB: f64 = 0.7;
 /// Marks "no previous step" in a push script.
 const NO_CELL: u16 = u16::MAX;
 
-/// A collection policy.
+/// A collection policy (App. C.3 of the paper).
+///
+/// Interactions between objects are rare under uniformly random actions, so the paper collects
+/// physical transitions with a scripted policy that "iteratively selects the object to move and
+/// the object to push with it". [`Policy::Scripted`] runs a small script per env: a *push*
+/// script walks a mover towards a target (lighter than the mover with probability
+/// [`LIGHTER_TARGET_PROB`]) and pushes it; a *wall* script (probability [`WALL_PROB`]) drives
+/// one object into a wall; with probability [`RANDOM_ACTION_PROB`] a step takes a uniformly
+/// random action instead. The policies draw from their own streams, never the dynamics'.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Policy {
-    /// The scripted mover/target policy of the module docs.
+    /// The scripted mover/target policy.
     Scripted,
     /// Uniformly random actions.
     Uniform,

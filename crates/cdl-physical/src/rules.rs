@@ -97,14 +97,14 @@ pub fn cell_y(cell: u16) -> u8 {
 
 /// Index of the object at `cell`, if any.
 #[inline(always)]
-pub fn occupant(cells: &[u16], cell: u16) -> Option<usize> {
+pub(crate) fn occupant(cells: &[u16], cell: u16) -> Option<usize> {
     cells.iter().position(|&c| c == cell)
 }
 
 /// Bit mask of the state variables on which two states differ: bit `2k` for `x` of object `k`,
 /// bit `2k + 1` for its `y`.
 #[inline(always)]
-pub fn diff_mask(a: &[u16], b: &[u16]) -> u64 {
+pub(crate) fn diff_mask(a: &[u16], b: &[u16]) -> u64 {
     let mut mask = 0u64;
     for (k, (&u, &v)) in a.iter().zip(b).enumerate() {
         let d = u ^ v;
@@ -265,7 +265,7 @@ impl Board {
         (x < self.width && y < self.height).then_some(pack(x, y))
     }
 
-    /// Attempts to move object `k` one cell in `direction` (the atomic rule of the module docs).
+    /// Attempts to move object `k` one cell in `direction` (the atomic rule of the crate docs).
     #[inline]
     pub fn try_move(&self, cells: &mut [u16], k: usize, direction: u8) -> Outcome {
         if direction == STAY {
@@ -374,7 +374,7 @@ impl Board {
 
 /// Writes the observation of one state: `x, y` of every object as float class indices.
 #[inline(always)]
-pub fn write_obs(cells: &[u16], obs: &mut [f32]) {
+pub(crate) fn write_obs(cells: &[u16], obs: &mut [f32]) {
     for (&c, xy) in cells.iter().zip(obs.chunks_exact_mut(2)) {
         xy[0] = cell_x(c) as f32;
         xy[1] = cell_y(c) as f32;

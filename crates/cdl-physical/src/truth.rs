@@ -47,17 +47,24 @@ const CACHE_VERSION: u32 = 2;
 
 /// How to compute the graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum TruthMethod {
     /// Exhaustive when `placements * 5^R * actions <= EXACT_LIMIT`, else `DEFAULT_SAMPLES` samples.
     Auto,
     /// Exhaustive enumeration, whatever it costs.
     Exact,
     /// A sampling estimate from `samples` random transitions drawn with `seed`.
-    Sample { samples: u64, seed: u64 },
+    Sample {
+        /// Random transitions to draw.
+        samples: u64,
+        /// Seed of the draws.
+        seed: u64,
+    },
 }
 
 /// A ground-truth graph and how it was obtained.
 #[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
 pub struct GroundTruth {
     /// Number of state variables `d`.
     pub num_variables: usize,
@@ -82,7 +89,16 @@ pub fn exhaustive_size(board: &Board) -> Option<u64> {
     size.checked_mul(board.num_actions() as u64)
 }
 
-/// Computes the graph; `prune` skips causes whose column is already full (same result, faster).
+/// The ground-truth graph of `board`, `(d, d + 1)` in the crate's convention.
+///
+/// With the random objects' directions `e` as exogenous noise, a transition is a deterministic
+/// function `s' = f(s, a, e)`; `s_i(t) -> s_j(t+1)` iff two valid states that differ only in
+/// variable `i` give, under the same `a` and `e`, different `f_j`, and `a(t) -> s_j(t+1)` iff two
+/// actions give different `f_j` from the same `s` and `e`. [`TruthMethod::Exact`] (and
+/// [`TruthMethod::Auto`] when [`exhaustive_size`] is at most [`EXACT_LIMIT`]) visits every
+/// placement, distractor move and action, in parallel; sampling finds only edges that exist, so
+/// its estimate is a subgraph of the truth and [`GroundTruth::exact`] is false. `prune` skips
+/// causes whose column is already full (same result, faster).
 pub fn ground_truth(board: &Board, method: TruthMethod, prune: bool) -> GroundTruth {
     let size = exhaustive_size(board);
     let method = match method {
@@ -396,7 +412,7 @@ fn sample(board: &Board, samples: u64, seed: u64, prune: bool) -> Vec<u64> {
 /// there as a small text file that later processes read instead of recomputing. The disk cache is
 /// best-effort: a file that is unreadable, of another board or format, or whose checksum line
 /// does not match its content is recomputed and rewritten; a failed write is ignored.
-pub fn cached(board: &Board, cache_dir: Option<&Path>) -> Arc<GroundTruth> {
+pub fn cached_ground_truth(board: &Board, cache_dir: Option<&Path>) -> Arc<GroundTruth> {
     type Cells = Mutex<HashMap<Board, Arc<OnceLock<Arc<GroundTruth>>>>>;
     static MEMORY: OnceLock<Cells> = OnceLock::new();
     let cell = {

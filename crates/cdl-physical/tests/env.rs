@@ -1,7 +1,8 @@
 //! The batched environment: seeding, thread-count independence, autoreset, errors, policies.
 
-use cdl_physical::rules::{NUM_DIRECTIONS, Outcome};
-use cdl_physical::{Board, MoveCounts, PhysicalEnv, PhysicalError, Policy, StepOutput};
+use cdl_physical::{
+    Board, MoveCounts, NUM_DIRECTIONS, Outcome, PhysicalEnv, PhysicalError, Policy, StepOutput,
+};
 
 struct Buffers {
     obs: Vec<f32>,

@@ -1,8 +1,8 @@
 //! Ground-truth enumeration: checked against a naive all-pairs definition on small boards.
 
-use cdl_physical::Board;
-use cdl_physical::rules::{NUM_DIRECTIONS, pack};
-use cdl_physical::truth::{GroundTruth, TruthMethod, exhaustive_size, ground_truth};
+use cdl_physical::{
+    Board, GroundTruth, NUM_DIRECTIONS, TruthMethod, exhaustive_size, ground_truth, pack,
+};
 
 /// All valid placements, every pair of states differing in one variable, every action and every
 /// random direction vector: the definition of the graph, with no shortcuts.
@@ -164,10 +164,10 @@ fn sampling_finds_a_subgraph_and_is_deterministic() {
 fn auto_samples_when_enumeration_is_infeasible() {
     // 36 * 35 * ... * 31 placements x 30 actions > EXACT_LIMIT; dense, so pruning stops early.
     let board = Board::new(6, 6, 6, 0, None).unwrap();
-    assert!(exhaustive_size(&board).unwrap() > cdl_physical::truth::EXACT_LIMIT);
+    assert!(exhaustive_size(&board).unwrap() > cdl_physical::EXACT_LIMIT);
     let truth = ground_truth(&board, TruthMethod::Auto, true);
     assert!(!truth.exact);
-    assert_eq!(truth.transitions, cdl_physical::truth::DEFAULT_SAMPLES);
+    assert_eq!(truth.transitions, cdl_physical::DEFAULT_SAMPLES);
     assert!(truth.graph.iter().all(|&e| e));
 }
 

@@ -18,9 +18,10 @@ fn time_steps(space: ActionSpace, config: CemConfig, b: usize, rounds: usize) ->
             cem.sample();
             cem.tell(&returns).unwrap();
         }
-        match space {
-            ActionSpace::Discrete { .. } => cem.act_discrete(&mut disc).unwrap(),
-            ActionSpace::Continuous { .. } => cem.act_continuous(&mut cont).unwrap(),
+        if let ActionSpace::Discrete { .. } = space {
+            cem.act_discrete(&mut disc).unwrap()
+        } else {
+            cem.act_continuous(&mut cont).unwrap()
         }
     };
     step(&mut cem);
@@ -82,18 +83,8 @@ fn main() {
         "raw Pcg64Mcg uniform f32: {:.1} ns a value",
         1e9 * raw_uniforms()
     );
-    let chem = CemConfig {
-        horizon: 3,
-        candidates: 64,
-        elites: 32,
-        ..CemConfig::default()
-    };
-    let manip = CemConfig {
-        horizon: 1,
-        candidates: 128,
-        elites: 32,
-        ..CemConfig::default()
-    };
+    let chem = CemConfig::new(3, 64, 32);
+    let manip = CemConfig::new(1, 128, 32);
     let boxed = ActionSpace::Continuous {
         low: vec![-1.0; 4],
         high: vec![1.0; 4],

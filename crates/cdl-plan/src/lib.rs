@@ -13,15 +13,52 @@
 //! keeps the top `K` candidates of each problem by return (ties to the lower candidate index)
 //! and refits the belief to them: the elites' mean and standard deviation (population,
 //! floored at `min_std`) per step and dimension, or the elites' action frequencies per step.
-//! [`Cem::act`] then returns `mu[0]` (plus Gaussian exploration noise, clipped) or
-//! `argmax alpha[0]` (ties to the lower action; with probability `random_prob` a uniformly
-//! random action instead: the paper's exploration rules), and moves every belief on to the next
-//! environment step: back to the initial belief (the paper), or shifted by one step with the
-//! initial belief appended (`warm_start`).
+//! [`Cem::act_continuous`] / [`Cem::act_discrete`] then returns `mu[0]` (plus Gaussian
+//! exploration noise, clipped) or `argmax alpha[0]` (ties to the lower action; with probability
+//! `random_prob` a uniformly random action instead: the paper's exploration rules), and moves
+//! every belief on to the next environment step: back to the initial belief (the paper), or
+//! shifted by one step with the initial belief appended (`warm_start`).
 //!
 //! Every problem has its own `Pcg64Mcg` stream, seeded from `(seed, problem index)`, and the
 //! work is split over problems with rayon, so results do not depend on the thread count or on
 //! how problems are split into calls.
+//!
+//! The planner knows nothing of causal graphs; planning in the abstract state of a learned
+//! model keeps only the variables that `cdl-graph`'s abstraction keeps (graphs there are
+//! `(d, d + 1)` matrices: row = effect, column = cause, last column = the action).
+//!
+//! # Example
+//!
+//! Eight problems with 4 discrete actions; the return of a candidate sequence counts its
+//! actions equal to 2, so every planner should pick action 2:
+//!
+//! ```
+//! use cdl_plan::{ActionSpace, Cem, CemConfig};
+//!
+//! let (b, n) = (8, 4);
+//! let config = CemConfig::new(3, 64, 8); // horizon L, candidates J, elites K
+//! let (l, j) = (config.horizon, config.candidates);
+//! let mut cem = Cem::new(ActionSpace::Discrete { n }, config, b, 0, 0)?;
+//! let mut returns = vec![0.0f32; b * j];
+//! for _round in 0..5 {
+//!     cem.sample();
+//!     // Candidates are [B, J, L]: score each sequence (here without a model).
+//!     let candidates = cem.discrete_candidates();
+//!     for (r, seq) in returns.iter_mut().zip(candidates.chunks(l)) {
+//!         *r = seq.iter().filter(|&&a| a == 2).count() as f32;
+//!     }
+//!     cem.tell(&returns)?;
+//! }
+//! let mut actions = vec![0i64; b];
+//! cem.act_discrete(&mut actions)?;
+//! assert_eq!(actions, vec![2; b]);
+//! # Ok::<(), cdl_plan::PlanError>(())
+//! ```
+//!
+//! `examples/true_simulator.rs` plans in the chemical environment with the simulator itself
+//! as the model.
+
+#![warn(missing_docs)]
 
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
@@ -31,37 +68,61 @@ use thiserror::Error;
 
 /// Errors of the planner; each message names the argument at fault.
 #[derive(Debug, Error, PartialEq)]
+#[non_exhaustive]
 pub enum PlanError {
+    /// A setting of [`CemConfig`] or [`ActionSpace`] is out of range.
     #[error("{name} must be {rule}, got {value}")]
     Config {
+        /// The setting's name.
         name: &'static str,
+        /// The rule it breaks.
         rule: &'static str,
+        /// The value given.
         value: String,
     },
+    /// A buffer has the wrong number of elements.
     #[error("{name} must have {expected} elements ({shape}), got {got}")]
     Size {
+        /// The buffer's name.
         name: &'static str,
+        /// Its shape, e.g. `[B, J]`, with the sizes filled in.
         shape: String,
+        /// The elements it must have.
         expected: usize,
+        /// The elements it has.
         got: usize,
     },
+    /// A candidate's return is NaN or infinite.
     #[error("returns[{problem}, {candidate}] is not finite: {value}")]
     NotFinite {
+        /// The problem (row).
         problem: usize,
+        /// The candidate (column).
         candidate: usize,
+        /// The value given.
         value: f32,
     },
+    /// [`Cem::tell`] was called without a [`Cem::sample`] before it.
     #[error("tell() needs the candidates of a sample() call first")]
     NoSample,
 }
 
 /// The action space of the problems.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub enum ActionSpace {
     /// `n` discrete actions `0 .. n`.
-    Discrete { n: usize },
+    Discrete {
+        /// The number of actions.
+        n: usize,
+    },
     /// Box actions of `low.len()` dimensions.
-    Continuous { low: Vec<f32>, high: Vec<f32> },
+    Continuous {
+        /// Lower bound of every dimension.
+        low: Vec<f32>,
+        /// Upper bound of every dimension.
+        high: Vec<f32>,
+    },
 }
 
 impl ActionSpace {
@@ -75,8 +136,10 @@ impl ActionSpace {
 }
 
 /// Sizes and rules of the CEM (the paper's chemical settings by default: `L = 3`, `J = 64`,
-/// `K = 32`, `N = 5` rounds chosen by the caller).
+/// `K = 32`, `N = 5` rounds chosen by the caller). Build one with [`CemConfig::new`] or
+/// [`CemConfig::default`] and set the fields that differ; new settings may be added.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct CemConfig {
     /// Planning length `L`.
     pub horizon: usize,
@@ -110,6 +173,19 @@ impl Default for CemConfig {
             noise_std: 0.0,
             random_prob: 0.0,
             warm_start: false,
+        }
+    }
+}
+
+impl CemConfig {
+    /// Planning length `horizon`, `candidates` per round and `elites` kept of them; the other
+    /// settings as in [`CemConfig::default`] (the paper's).
+    pub fn new(horizon: usize, candidates: usize, elites: usize) -> CemConfig {
+        CemConfig {
+            horizon,
+            candidates,
+            elites,
+            ..CemConfig::default()
         }
     }
 }
@@ -307,14 +383,17 @@ impl Cem {
         Ok(cem)
     }
 
+    /// The action space of every problem.
     pub fn space(&self) -> &ActionSpace {
         &self.space
     }
 
+    /// The settings.
     pub fn config(&self) -> &CemConfig {
         &self.config
     }
 
+    /// The number of problems `B`.
     pub fn num_problems(&self) -> usize {
         self.problems.len()
     }

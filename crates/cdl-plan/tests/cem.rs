@@ -30,12 +30,7 @@ fn quadratic_returns(cem: &Cem, target: &[f32]) -> Vec<f32> {
 #[test]
 fn gaussian_cem_converges_to_the_maximiser() {
     let target = [0.5f32, -0.3, 0.8];
-    let config = CemConfig {
-        horizon: 2,
-        candidates: 128,
-        elites: 32,
-        ..CemConfig::default()
-    };
+    let config = CemConfig::new(2, 128, 32);
     let mut cem = Cem::new(box_space(3, 1.0), config, 8, 7, 0).unwrap();
     for _ in 0..10 {
         cem.sample();
@@ -69,12 +64,7 @@ fn gaussian_cem_converges_to_the_maximiser() {
 #[test]
 fn categorical_cem_finds_the_best_sequence() {
     let best = [3i64, 0, 4];
-    let config = CemConfig {
-        horizon: 3,
-        candidates: 64,
-        elites: 16,
-        ..CemConfig::default()
-    };
+    let config = CemConfig::new(3, 64, 16);
     let mut cem = Cem::new(ActionSpace::Discrete { n: 5 }, config, 4, 1, 0).unwrap();
     for _ in 0..5 {
         cem.sample();
@@ -102,12 +92,7 @@ fn categorical_cem_finds_the_best_sequence() {
 #[test]
 fn first_round_samples_follow_the_initial_belief() {
     // Uniform categorical: chi-square over 10 actions (9 dof), 99.9% quantile 27.88.
-    let config = CemConfig {
-        horizon: 2,
-        candidates: 500,
-        elites: 10,
-        ..CemConfig::default()
-    };
+    let config = CemConfig::new(2, 500, 10);
     let mut cem = Cem::new(ActionSpace::Discrete { n: 10 }, config.clone(), 20, 3, 0).unwrap();
     cem.sample();
     let cand = cem.discrete_candidates();
@@ -136,13 +121,8 @@ fn first_round_samples_follow_the_initial_belief() {
 fn exploration_rules_have_the_stated_rates() {
     // Discrete: with probability 0.2 a uniform action (which is the planned one 1 time in 5),
     // so 0.16 of the actions differ from the argmax. 20,000 draws: 4 standard errors.
-    let config = CemConfig {
-        horizon: 1,
-        candidates: 4,
-        elites: 2,
-        random_prob: 0.2,
-        ..CemConfig::default()
-    };
+    let mut config = CemConfig::new(1, 4, 2);
+    config.random_prob = 0.2;
     let b = 20_000;
     let mut cem = Cem::new(ActionSpace::Discrete { n: 5 }, config, b, 11, 0).unwrap();
     let mut out = vec![0; b];
@@ -151,13 +131,8 @@ fn exploration_rules_have_the_stated_rates() {
     let se = (0.16f64 * 0.84 / b as f64).sqrt();
     assert!((differ - 0.16).abs() < 4.0 * se, "{differ}");
     // Continuous: mu + N(0, 0.03^2), so the returned actions' std is 0.03 (4 standard errors).
-    let config = CemConfig {
-        horizon: 1,
-        candidates: 4,
-        elites: 2,
-        noise_std: 0.03,
-        ..CemConfig::default()
-    };
+    let mut config = CemConfig::new(1, 4, 2);
+    config.noise_std = 0.03;
     let mut cem = Cem::new(box_space(1, 1.0), config, b, 11, 0).unwrap();
     let mut out = vec![0.0; b];
     cem.act_continuous(&mut out).unwrap();
@@ -168,13 +143,8 @@ fn exploration_rules_have_the_stated_rates() {
 
 #[test]
 fn warm_start_shifts_the_belief() {
-    let config = CemConfig {
-        horizon: 3,
-        candidates: 32,
-        elites: 8,
-        warm_start: true,
-        ..CemConfig::default()
-    };
+    let mut config = CemConfig::new(3, 32, 8);
+    config.warm_start = true;
     let mut cem = Cem::new(box_space(1, 5.0), config, 1, 0, 0).unwrap();
     for _ in 0..8 {
         cem.sample();
@@ -216,13 +186,8 @@ fn run(cem: &mut Cem) -> (Vec<f32>, Vec<f32>) {
 
 #[test]
 fn results_do_not_depend_on_threads_or_how_problems_are_split() {
-    let config = CemConfig {
-        horizon: 2,
-        candidates: 16,
-        elites: 4,
-        noise_std: 0.1,
-        ..CemConfig::default()
-    };
+    let mut config = CemConfig::new(2, 16, 4);
+    config.noise_std = 0.1;
     let make = |n, first| Cem::new(box_space(2, 1.0), config.clone(), n, 42, first).unwrap();
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -248,12 +213,7 @@ fn results_do_not_depend_on_threads_or_how_problems_are_split() {
 #[test]
 fn bad_sizes_and_values_are_errors_naming_the_argument() {
     let d = ActionSpace::Discrete { n: 5 };
-    let cfg = |h, j, k| CemConfig {
-        horizon: h,
-        candidates: j,
-        elites: k,
-        ..CemConfig::default()
-    };
+    let cfg = |h, j, k| CemConfig::new(h, j, k);
     let msg = |e: PlanError| e.to_string();
     assert!(msg(Cem::new(d.clone(), cfg(3, 8, 9), 1, 0, 0).unwrap_err()).starts_with("elites"));
     assert!(msg(Cem::new(d.clone(), cfg(0, 8, 4), 1, 0, 0).unwrap_err()).starts_with("horizon"));
@@ -265,10 +225,8 @@ fn bad_sizes_and_values_are_errors_naming_the_argument() {
         high: vec![0.0],
     };
     assert!(msg(Cem::new(bad_box, cfg(1, 8, 4), 1, 0, 0).unwrap_err()).contains("low[0] = 1"));
-    let nan_prob = CemConfig {
-        random_prob: f32::NAN,
-        ..cfg(1, 8, 4)
-    };
+    let mut nan_prob = cfg(1, 8, 4);
+    nan_prob.random_prob = f32::NAN;
     assert!(msg(Cem::new(d.clone(), nan_prob, 1, 0, 0).unwrap_err()).starts_with("random_prob"));
     let mut cem = Cem::new(d, cfg(2, 8, 4), 2, 0, 0).unwrap();
     assert_eq!(cem.tell(&[0.0; 16]), Err(PlanError::NoSample));
@@ -286,12 +244,7 @@ fn bad_sizes_and_values_are_errors_naming_the_argument() {
 
 #[test]
 fn actions_without_probability_are_never_drawn() {
-    let config = CemConfig {
-        horizon: 2,
-        candidates: 200,
-        elites: 20,
-        ..CemConfig::default()
-    };
+    let config = CemConfig::new(2, 200, 20);
     let mut cem = Cem::new(ActionSpace::Discrete { n: 7 }, config, 3, 9, 0).unwrap();
     cem.sample();
     // Reward step 0's action 6 (about 29 of 200 candidates take it): the 20 elites all do.

@@ -69,6 +69,21 @@ impl ChemicalCore {
     }
 }
 
+/// The engine's settings from the binding's arguments.
+fn config(
+    position_std: f32,
+    ood_position_std: Option<f32>,
+    episode_length: u32,
+    goal_interventions: u32,
+) -> Config {
+    let mut cfg = Config::default();
+    cfg.position_std = position_std;
+    cfg.ood_position_std = ood_position_std;
+    cfg.episode_length = episode_length;
+    cfg.goal_interventions = goal_interventions;
+    cfg
+}
+
 #[pymethods]
 impl ChemicalCore {
     /// Envs with the DAG `graph` (a name or mini-language string) or `adjacency` (`(N, N)`,
@@ -116,12 +131,12 @@ impl ChemicalCore {
         .map_err(CoreError::from)?;
         let model =
             Model::new(dag, Cpt::random(num_objects, num_colors, seed)).map_err(CoreError::from)?;
-        let cfg = Config {
+        let cfg = config(
             position_std,
             ood_position_std,
             episode_length,
             goal_interventions,
-        };
+        );
         Self::build(model, num_envs, seed, cfg, num_threads)
     }
 
@@ -167,12 +182,12 @@ impl ChemicalCore {
         let cpt = Cpt::from_parts(n, c, to_vec(&w1), to_vec(&b1), to_vec(&w2), to_vec(&b2))
             .map_err(CoreError::from)?;
         let model = Model::new(dag, cpt).map_err(CoreError::from)?;
-        let cfg = Config {
+        let cfg = config(
             position_std,
             ood_position_std,
             episode_length,
             goal_interventions,
-        };
+        );
         Self::build(model, num_envs, seed, cfg, num_threads)
     }
 

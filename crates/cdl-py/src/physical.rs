@@ -6,9 +6,10 @@
 
 use std::path::PathBuf;
 
-use cdl_physical::rules::Outcome;
-use cdl_physical::truth::{self, TruthMethod};
-use cdl_physical::{Board, PhysicalEnv, Policy, StepOutput};
+use cdl_physical::{
+    Board, DEFAULT_SAMPLES, EXACT_LIMIT, Outcome, PhysicalEnv, Policy, StepOutput, TruthMethod,
+    cached_ground_truth, ground_truth,
+};
 use numpy::ndarray::Array2;
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray1,
@@ -277,7 +278,7 @@ impl PhysicalCore {
     /// `physical_ground_truth` for the disk cache and how exact it is).
     fn ground_truth_graph<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<bool>> {
         let board = self.env.board();
-        let truth = py.detach(|| truth::cached(board, None));
+        let truth = py.detach(|| cached_ground_truth(board, None));
         graph_array(py, truth.num_variables, truth.graph.clone())
     }
 }
@@ -323,9 +324,11 @@ fn physical_ground_truth<'py>(
     };
     let truth = py.detach(|| {
         if method == TruthMethod::Auto && prune {
-            truth::cached(&board, cache_dir.as_deref()).as_ref().clone()
+            cached_ground_truth(&board, cache_dir.as_deref())
+                .as_ref()
+                .clone()
         } else {
-            truth::ground_truth(&board, method, prune)
+            ground_truth(&board, method, prune)
         }
     });
     let graph = graph_array(py, truth.num_variables, truth.graph);
@@ -342,7 +345,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
         "PHYSICAL_OUTCOMES",
         pyo3::types::PyTuple::new(m.py(), names)?,
     )?;
-    m.add("PHYSICAL_EXACT_LIMIT", truth::EXACT_LIMIT)?;
-    m.add("PHYSICAL_DEFAULT_SAMPLES", truth::DEFAULT_SAMPLES)?;
+    m.add("PHYSICAL_EXACT_LIMIT", EXACT_LIMIT)?;
+    m.add("PHYSICAL_DEFAULT_SAMPLES", DEFAULT_SAMPLES)?;
     Ok(())
 }

@@ -86,17 +86,13 @@ impl CemCore {
                 ));
             }
         };
-        let config = CemConfig {
-            horizon,
-            candidates,
-            elites,
-            init_mean: vector("init_mean", init_mean)?,
-            init_std: vector("init_std", init_std)?,
-            min_std,
-            noise_std,
-            random_prob,
-            warm_start,
-        };
+        let mut config = CemConfig::new(horizon, candidates, elites);
+        config.init_mean = vector("init_mean", init_mean)?;
+        config.init_std = vector("init_std", init_std)?;
+        config.min_std = min_std;
+        config.noise_std = noise_std;
+        config.random_prob = random_prob;
+        config.warm_start = warm_start;
         let cem =
             Cem::new(space, config, num_problems, seed, first_index).map_err(CoreError::from)?;
         Ok(CemCore { cem })

@@ -2,7 +2,7 @@
 //! choice.
 //!
 //! [`Isa`] names an instruction set the kernels have paths for; [`Isa::detect`] is the best one
-//! this CPU has (read once from [`cdl_parallel::cpu`]). The mathematics is written once, in the
+//! this CPU has (read once from [`cdl_parallel::cpu_features`]). The mathematics is written once, in the
 //! stages of the other modules, generic over a [`Simd`] token: a zero-sized value that only
 //! this module creates, and only on a CPU with its features, so holding one is the proof that
 //! its loops may run. [`Isa::run`] compiles a [`Stage`] for AVX2 + FMA where the set has them
@@ -41,7 +41,7 @@ pub enum Isa {
 impl Isa {
     /// The widest set this CPU has.
     pub fn detect() -> Isa {
-        let cpu = cdl_parallel::cpu::features();
+        let cpu = cdl_parallel::cpu_features();
         match (cpu.avx2 && cpu.fma, cpu.avx512f && cpu.avx512vl) {
             (true, true) => Isa::Avx512,
             (true, false) => Isa::Avx2,
