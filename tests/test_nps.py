@@ -276,3 +276,28 @@ def test_interrupted_and_resumed_nps_run_equals_uninterrupted(tmp_path: Path) ->
     assert isinstance(loaded, NPS)
     np.testing.assert_array_equal(loaded.graph_scores(), resumed.graph_scores())
     assert (tmp_path / "b" / "graph.png").exists()
+
+
+def test_reproduce_runs_nps_and_reports_table_3(tmp_path: Path, capsys) -> None:
+    """``cdl reproduce chemical --methods cdl nps``: both train on the one dataset, the report
+    has App. B's Table 3 with the paper's numbers beside ours and NPS's selection heatmap."""
+    from cdl.reproduce import Budget, reproduce
+
+    budget = Budget(steps=10, num_transitions=600, seeds=1, num_starts=50, horizon=2, num_objects=2)
+    kwargs = {"methods": ("cdl", "nps"), "graphs": ("collider",), "serial": True}
+    text = reproduce("chemical", tmp_path, budget, **kwargs).read_text()
+    assert "2 runs in the grid, 0 already finished" in capsys.readouterr().out
+    assert "Table 3 (App. B)" in text and "| NPS |" in text
+    rows = [line for line in text.splitlines() if line.startswith(("| in-distribution", "| OOD"))]
+    assert len(rows) == 2
+    assert rows[0].endswith("| 97.3 | 88.0 |") and rows[1].endswith("| 97.3 | 35.7 |")
+    result = json.loads((tmp_path / "runs/collider/nps/seed0/result.json").read_text())
+    assert np.asarray(result["scores"]).shape == (6, 7) and result["threshold"] == 0.1
+    assert (
+        "graph" in result["evaluation"] and (tmp_path / "figures/graph-collider-nps.png").exists()
+    )
+    configs = [
+        json.loads((tmp_path / f"runs/collider/{m}/seed0/train_config.json").read_text())
+        for m in ("cdl", "nps")
+    ]
+    assert configs[0]["data"] == configs[1]["data"]

@@ -4,7 +4,7 @@ The grid (Sec. 4.2-4.3, App. D.2) is variants x methods x seeds of one environme
 (its registry record, :class:`cdl.envs.EnvFamily`, names the variants, budgets and the paper's
 results): chemical graphs {collider, chain, full} (10 objects, 5 colors) or the physical env,
 methods
-{cdl, reg, modular, gnn, mlp}, 3 seeds. For every (graph, seed) one transition dataset is collected
+{cdl, reg, modular, gnn, mlp} (and ``nps`` when ``--methods`` names it), 3 seeds. For every (graph, seed) one transition dataset is collected
 (the paper trains all methods on the same data) into ``DIR/data/``; each run trains with
 :func:`cdl.train.train` into ``DIR/runs/<graph>/<method>/seed<k>/`` (a normal run directory, with a
 :class:`~cdl.eval.runs.CurveLogger` for learning curves) and is evaluated with
@@ -25,8 +25,8 @@ With fewer steps than the paper, Reg's penalty starts at the same fraction of tr
 
 ``DIR/report.md`` holds the paper's Table 1 (graph accuracy, CDL vs Reg) and App. Table 4
 (accuracy, recall, precision, F1, ROC AUC at the best-F1 threshold) with the paper's numbers
-beside ours, 1-step ID vs OOD prediction (Fig. 6), k-step prediction (App. D.2.2), parameter
-counts, and links to the figures in ``DIR/figures/``.
+beside ours, 1-step ID vs OOD prediction (Fig. 6; with NPS, App. B's Table 3 of CDL vs NPS),
+k-step prediction (App. D.2.2), parameter counts, and links to the figures in ``DIR/figures/``.
 """
 
 from __future__ import annotations
@@ -58,12 +58,15 @@ __all__ = [
 ]
 
 METHODS_ORDER = ("cdl", "reg", "modular", "gnn", "mlp")
+"""The default methods of the grid; any other registered method (``nps``) runs when named in
+``--methods``."""
 METHOD_LABELS = {
     "cdl": "CDL",
     "reg": "Reg",
     "modular": "Modular",
     "gnn": "GNN",
     "mlp": "Monolithic",
+    "nps": "NPS",
 }
 
 SMALL_GNN = {"node_dim": 32, "edge_dim": 32, "node_hidden": (32,), "edge_hidden": (32,)}
@@ -195,7 +198,7 @@ def grid_jobs(
     graphs = tuple(graphs) if graphs is not None else family.variants
     root = Path(out)
     scale = min(1.0, budget.steps / family.paper_steps)
-    cost = {"gnn": 0, "reg": 1, "cdl": 2, "modular": 3, "mlp": 4}
+    cost = {"gnn": 0, "nps": 0, "reg": 1, "cdl": 2, "modular": 3, "mlp": 4}
     jobs = []
     for graph in graphs:
         for seed in range(budget.seeds):
@@ -555,7 +558,7 @@ class _Report:
 
     def graph_section(self) -> list[str]:
         """Table 1, App. Table 4 and the learned graphs' heatmaps (methods with a graph)."""
-        methods: list[str] = [m for m in ("cdl", "reg") if m in self.order]
+        methods: list[str] = [m for m in ("cdl", "reg", "nps") if m in self.order]
         if not methods:
             return []
         return (
@@ -569,7 +572,8 @@ class _Report:
             "",
             "Accuracy in % over the d x (d + 1) edges without the diagonal, at the best-F1 "
             "threshold of a linear search (the paper's protocol), mean ± std over seeds; "
-            "in brackets: at the method's own threshold (CDL: its epsilon, Reg: 0.5).",
+            "in brackets: at the method's own threshold (CDL: its epsilon, Reg: 0.5, NPS: "
+            "0.1 on its parent-selection frequencies, which summarise local dependencies).",
             "",
             "| environment | "
             + " | ".join(f"{self.label(m)} (ours)" for m in methods)
@@ -655,8 +659,40 @@ class _Report:
         for g in self.graphs:
             runs_g = {m: self.results[(g, m)] for m in self.order if (g, m) in self.results}
             if runs_g:
-                lines += self._one_step(g, runs_g) + self._k_step(g, runs_g) + self._curves(g)
+                lines += self._one_step(g, runs_g) + self._table3(g, runs_g)
+                lines += self._k_step(g, runs_g) + self._curves(g)
         return lines
+
+    def _table3(self, g: str | None, runs_g: dict[str, list[dict]]) -> list[str]:
+        """App. B, Table 3 (CDL vs NPS, 1-step accuracy in % on ID and OOD states) beside the
+        measured numbers, for a variant where the paper reports NPS."""
+        if "nps" not in runs_g or (g, "nps") not in self.family.paper_prediction:
+            return []
+        pred = runs_g["nps"][0]["evaluation"]["prediction"]
+        fig_sigma = pred["protocol"].get("figure_sigma")
+        if fig_sigma is None:
+            return []
+        key = f"{fig_sigma:g}"
+        methods = [m for m in ("cdl", "nps") if m in runs_g]
+        lines = [
+            f"Table 3 (App. B): 1-step accuracy (%) on {self.title(g)}, global (CDL) vs local "
+            f"(NPS) dependencies; OOD: sigma = {key}. Ours: mean ± std over seeds.",
+            "",
+            "| states | "
+            + " | ".join(f"{self.label(m)} (ours)" for m in methods)
+            + " | "
+            + " | ".join(f"{self.label(m)} (paper)" for m in methods)
+            + " |",
+            "|---|" + "---|" * (2 * len(methods)),
+        ]
+        for label, cond, paper_key in (("in-distribution", "id", "ID"), ("OOD", key, "OOD")):
+            ours = [_ms(_prediction(runs_g[m], cond, 0), 100, 1) for m in methods]
+            paper = []
+            for m in methods:
+                value = self.family.paper_prediction.get((g, m), {}).get(paper_key)
+                paper.append("n/a" if value is None else f"{100 * value:.1f}")
+            lines.append(f"| {label} | " + " | ".join(ours + paper) + " |")
+        return [*lines, ""]
 
     def _one_step(self, g: str | None, runs_g: dict[str, list[dict]]) -> list[str]:
         from cdl import plots

@@ -120,7 +120,11 @@ FAMILY = EnvFamily(
     standard_steps=2_500,
     paper_results=PAPER_RESULTS,
     # Sec. 4.3 text: chemical collider 1-step prediction accuracy of CDL on ID and OOD states.
-    paper_prediction={("collider", "cdl"): {"ID": 0.973, "OOD": 0.973}},
+    # App. B, Table 3: NPS on the same states.
+    paper_prediction={
+        ("collider", "cdl"): {"ID": 0.973, "OOD": 0.973},
+        ("collider", "nps"): {"ID": 0.880, "OOD": 0.357},
+    },
     gym_id="cdl/Chemical-v0",
     simulator=_simulator,
     # Table 10: L = 3, J = 64, K = 32, N = 5; exploration probability 0.2.
