@@ -3,9 +3,9 @@
 The grid (Sec. 4.2-4.3, App. D.2) is variants x methods x seeds of one environment family
 (its registry record, :class:`cdl.envs.EnvFamily`, names the variants, budgets and the paper's
 results): chemical graphs {collider, chain, full} (10 objects, 5 colors) or the physical env,
-methods
-{cdl, reg, modular, gnn, mlp} (and ``nps`` when ``--methods`` names it), 3 seeds. For every (graph, seed) one transition dataset is collected
-(the paper trains all methods on the same data) into ``DIR/data/``; each run trains with
+methods {cdl, reg, modular, gnn, mlp} (and ``nps`` when ``--methods`` names it), 3 seeds. For
+every (graph, seed) one transition dataset is collected (the paper trains all methods on the
+same data) into ``DIR/data/``; each run trains with
 :func:`cdl.train.train` into ``DIR/runs/<graph>/<method>/seed<k>/`` (a normal run directory, with a
 :class:`~cdl.eval.runs.CurveLogger` for learning curves) and is evaluated with
 :func:`cdl.eval.runs.evaluate`. A run whose ``result.json`` already holds an evaluation is
