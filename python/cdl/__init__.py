@@ -22,4 +22,8 @@ def __getattr__(name: str) -> Any:
         from cdl import train
 
         return getattr(train, name)
+    if name in ("data", "envs", "eval", "models", "plan", "tasks", "train"):
+        import importlib
+
+        return importlib.import_module(f"cdl.{name}")
     raise AttributeError(f"module 'cdl' has no attribute {name!r}")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 
+from cdl._config_file import add_config_argument, apply_config_file
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -77,6 +79,7 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         "--episodes-per-chunk", type=int, default=4, help="episodes per chunk file (default 4)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_argument(p)
     p.set_defaults(func=_run_collect)
 
 
@@ -172,6 +175,7 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--address", help="address of an existing Ray cluster (default: local)")
     p.add_argument("--num-cpus", type=int, help="local Ray CPUs (default: all cores)")
     p.add_argument("--serial", action="store_true", help="run in this process, without Ray")
+    add_config_argument(p)
     p.set_defaults(func=_run_reproduce)
 
 
@@ -196,6 +200,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "cdl.train.TrainConfig.",
     )
     add_arguments(p)
+    add_config_argument(p)
     p.set_defaults(func=_run_train)
 
 
@@ -219,6 +224,7 @@ def _add_task(sub: argparse._SubParsersAction) -> None:
         "random actions. Writes DIR/result.json, DIR/curve.png, DIR/rewards.png and the agent.",
     )
     add_fields(p, TaskConfig)
+    add_config_argument(p)
     p.set_defaults(func=_run_task)
 
 
@@ -243,6 +249,109 @@ def _run_task(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "data",
+        help="inspect a user's own transitions and draft the description of their variables",
+        description="Read transitions from a dataset directory, an .npz file or a table (.csv, "
+        ".parquet, .feather) and print their variables, the number of transitions and episodes. "
+        "Without --variables the variables are inferred (integer columns with few values are "
+        "categorical): check the summary, then write it with --write-variables and edit it "
+        "where the guess is wrong before `cdl train --data PATH --variables SPEC.json`.",
+    )
+    p.add_argument("action", choices=["inspect"], help="what to do (inspect)")
+    p.add_argument("path", help="a dataset directory, .npz, .csv, .parquet or .feather file")
+    p.add_argument(
+        "--variables", help="a JSON description of the variables to check the data against"
+    )
+    p.add_argument(
+        "--action-columns",
+        nargs="+",
+        metavar="COLUMN",
+        help="table columns that hold the action (default: 'action' or 'action_0', ...)",
+    )
+    p.add_argument("--write-variables", metavar="SPEC.json", help="write the description here")
+    p.set_defaults(func=_run_data)
+
+
+def _run_data(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from cdl.data.own import TABLE_SUFFIXES, read_transitions
+
+    if args.action_columns and Path(args.path).suffix not in TABLE_SUFFIXES:
+        raise ValueError(f"--action-columns applies to tables ({', '.join(TABLE_SUFFIXES)})")
+    if args.action_columns and args.variables:
+        raise ValueError("--action-columns: name the columns in the --variables file instead")
+    dataset = read_transitions(args.path, args.variables, action_columns=args.action_columns)
+    how = "as described" if args.variables else "inferred: check them"
+    print(f"{args.path}: {len(dataset):,} transitions in {dataset.num_episodes:,} episodes")
+    print(f"variables ({how}):")
+    print(dataset.spec.summary())
+    if args.write_variables:
+        description = dataset.spec.to_dict()
+        if args.action_columns:
+            description["action"]["columns"] = list(args.action_columns)  # type: ignore[index]
+        Path(args.write_variables).write_text(json.dumps(description, indent=2) + "\n")
+        print(
+            f"wrote {args.write_variables}; train with: cdl train --data {args.path} "
+            f"--variables {args.write_variables}"
+        )
+    return 0
+
+
+def _add_stability(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stability",
+        help="agreement of the graphs of several runs (seeds) where no ground truth is known",
+        description="Compare the learned graphs of two or more training runs (e.g. seeds on a "
+        "user's own data): each edge's frequency, the share of edges all runs agree on (the "
+        "stability score) and the mean pairwise structural Hamming distance; --out writes the "
+        "numbers as JSON and a heatmap of the edge frequencies as PNG.",
+    )
+    p.add_argument("runs", nargs="+", metavar="DIR", help="run directories of `cdl train`")
+    p.add_argument("--out", metavar="PREFIX", help="write PREFIX.json and PREFIX.png")
+    p.set_defaults(func=_run_stability)
+
+
+def _run_stability(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from cdl.eval.stability import stability_of_runs
+
+    if len(args.runs) < 2:
+        raise ValueError("runs: give two or more run directories")
+    report = stability_of_runs(args.runs)
+    result = json.loads((Path(args.runs[0]) / "result.json").read_text())
+    names = list(result["variables"])
+    cols = [*names, "action"]
+    print(f"{report.runs} runs: edges all agree on {report.agreement:.1%} of the possible edges")
+    print(f"mean pairwise structural Hamming distance: {report.mean_pairwise_shd:.2f}")
+    print("edge frequency (rows = effect, columns = cause):")
+    print(" " * 10 + "".join(f"{c[:7]:>8}" for c in cols))
+    for j, name in enumerate(names):
+        print(f"{name[:9]:>9} " + "".join(f"{v:8.2f}" for v in report.edge_frequency[j]))
+    if args.out:
+        from matplotlib import pyplot as plt
+
+        from cdl.plots import graph_heatmap
+
+        Path(f"{args.out}.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        fig = graph_heatmap(
+            report.edge_frequency,
+            None,
+            threshold=0.5,
+            names=names,
+            title=f"edge frequency over {report.runs} runs",
+            path=f"{args.out}.png",
+        )
+        plt.close(fig)
+        print(f"wrote {args.out}.json, {args.out}.png")
+    return 0
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_graph,
     _add_train,
@@ -251,6 +360,8 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_eval,
     _add_reproduce,
     _add_task,
+    _add_data,
+    _add_stability,
 ]
 
 
@@ -280,7 +391,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     directory locked by another process, other ``RuntimeError``), 130 on Ctrl-C."""
     import sys
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    words = list(sys.argv[1:] if argv is None else argv)
+    try:
+        apply_config_file(parser, words)
+    except ValueError as exc:
+        command = next((w for w in words if not w.startswith("-")), "")
+        print(f"cdl {command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(words)
     handler: Handler = args.func
     name = f"cdl {args.command}"
     try:

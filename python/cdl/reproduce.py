@@ -350,7 +350,7 @@ def _run_all(
     except ImportError as exc:  # pragma: no cover - ray is an optional extra
         raise RuntimeError(
             "cdl reproduce runs its grid on Ray: install the ray extra (pip install "
-            "'.[ray]' from the source tree), or pass --serial"
+            "'causal-dynamics-learning[ray]', or '.[ray]' from the source tree), or pass --serial"
         ) from exc
     if address:
         ray.init(address=address, log_to_driver=False)

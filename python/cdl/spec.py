@@ -13,9 +13,12 @@ physical and manipulation environments need no special code in the learners.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+import json
+import os
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 VariableKind = Literal["categorical", "continuous"]
 ActionKind = Literal["discrete", "continuous"]
@@ -123,3 +126,112 @@ class VariableSpec:
     def from_dict(cls, data: dict[str, object]) -> VariableSpec:
         state = [Variable(**v) for v in data["state"]]  # type: ignore[attr-defined]
         return cls(state, ActionSpec(**data["action"]))  # type: ignore[arg-type]
+
+    @classmethod
+    def from_description(cls, description: Mapping[str, Any]) -> VariableSpec:
+        """A spec from a short description (the JSON of ``cdl train --variables``)::
+
+            {"state": ["angle", "velocity", {"name": "mode", "kind": "categorical",
+                                             "num_classes": 3}],
+             "action": {"kind": "continuous", "n": 1, "low": -2.0, "high": 2.0}}
+
+        A state entry is a name (a continuous variable) or a :class:`Variable`'s fields
+        (``kind`` defaults to ``"continuous"``, or ``"categorical"`` when ``num_classes`` is
+        given). The action is :class:`ActionSpec`'s fields; a ``"columns"`` entry (the table
+        columns that hold the action, read by :func:`cdl.data.read_transitions`) is allowed and
+        ignored here. :meth:`to_dict`'s output is a description too. ``ValueError`` naming the
+        entry for anything else."""
+        if not isinstance(description, Mapping):
+            raise ValueError(
+                f"variables must be a JSON object with 'state' and 'action', "
+                f"got {type(description).__name__}"
+            )
+        unknown = sorted(set(description) - {"state", "action", "episode", "done"})
+        if unknown:
+            raise ValueError(f"variables: unknown key(s) {unknown} (known: state, action)")
+        state = description.get("state")
+        if not isinstance(state, Sequence) or isinstance(state, str) or not state:
+            raise ValueError("variables.state must be a non-empty list of names or objects")
+        variables = []
+        for i, entry in enumerate(state):
+            where = f"variables.state[{i}]"
+            if isinstance(entry, str):
+                variables.append(Variable(entry, "continuous"))
+                continue
+            if not isinstance(entry, Mapping) or not isinstance(entry.get("name"), str):
+                raise ValueError(
+                    f"{where} must be a name or an object with a 'name', got {entry!r}"
+                )
+            extra = sorted(set(entry) - {"name", "kind", "num_classes"})
+            if extra:
+                raise ValueError(f"{where}: unknown key(s) {extra}")
+            classes = entry.get("num_classes", 0)
+            kind = entry.get("kind", "categorical" if classes else "continuous")
+            if isinstance(classes, bool) or not isinstance(classes, int):
+                raise ValueError(f"{where}.num_classes must be an int, got {classes!r}")
+            try:
+                variables.append(Variable(entry["name"], kind, classes))
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from exc
+        names = [v.name for v in variables]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"variables.state: duplicate name(s) {dup}")
+        action = description.get("action")
+        if not isinstance(action, Mapping):
+            raise ValueError(
+                "variables.action must be an object such as "
+                '{"kind": "discrete", "n": 4} or {"kind": "continuous", "n": 2}'
+            )
+        fields = {k: v for k, v in action.items() if k != "columns"}
+        extra = sorted(set(fields) - {"kind", "n", "low", "high"})
+        if extra:
+            raise ValueError(f"variables.action: unknown key(s) {extra}")
+        n = fields.get("n")
+        if isinstance(n, bool) or not isinstance(n, int):
+            raise ValueError(f"variables.action.n must be an int, got {n!r}")
+        for bound in ("low", "high"):
+            value = fields.get(bound, 0.0)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"variables.action.{bound} must be a number, got {value!r}")
+        try:
+            spec_action = ActionSpec(**fields)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"variables.action: {exc}") from exc
+        if not spec_action.is_discrete and not spec_action.low < spec_action.high:
+            raise ValueError(
+                f"variables.action: low must be < high, got [{spec_action.low}, {spec_action.high}]"
+            )
+        return cls(variables, spec_action)
+
+    def summary(self) -> str:
+        """A few lines describing the variables and the action (what ``cdl data inspect``
+        prints for a user to check)."""
+        lines = [f"{len(self)} state variables:"]
+        for i, v in enumerate(self.state):
+            kind = f"categorical, {v.num_classes} classes" if v.is_categorical else "continuous"
+            lines.append(f"  {i:>3}  {v.name:<20} {kind}")
+        a = self.action
+        if a.is_discrete:
+            lines.append(f"action: discrete, {a.n} choices")
+        else:
+            lines.append(f"action: continuous, {a.n}-dimensional in [{a.low:g}, {a.high:g}]")
+        return "\n".join(lines)
+
+
+def load_variables(source: str | os.PathLike[str] | Mapping[str, Any]) -> VariableSpec:
+    """A :class:`VariableSpec` from a description: a dict, or the path of its JSON file (see
+    :meth:`VariableSpec.from_description`); ``ValueError`` naming the file or entry."""
+    if isinstance(source, Mapping):
+        return VariableSpec.from_description(source)
+    path = Path(source)
+    try:
+        description = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"variables={str(source)!r}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"variables={str(source)!r}: not readable as JSON ({exc})") from exc
+    try:
+        return VariableSpec.from_description(description)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc

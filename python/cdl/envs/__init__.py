@@ -16,8 +16,11 @@ that tells the rest of the package about each environment family.
 * :mod:`cdl.envs.registry` -- :class:`EnvFamily`, one record per family, and
   :func:`get_family`, which every other module uses instead of comparing names.
 
-Each family is one folder (``chemical/``, ``physical/``, ``manipulation/``) whose ``FAMILY``
-record is registered by one line below.
+* ``env="data"`` -- a user's own system known only from its transitions (:mod:`cdl.envs.own`):
+  no simulator, no ground truth.
+
+Each family is one folder (``chemical/``, ``physical/``, ``manipulation/``, ``own/``) whose
+``FAMILY`` record is registered by one line below.
 """
 
 import importlib.util
@@ -25,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
-from cdl.envs import chemical, manipulation, physical
+from cdl.envs import chemical, manipulation, own, physical
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.envs.chemical import ChemicalEnv
 from cdl.envs.physical import PhysicalEnv
@@ -45,6 +48,7 @@ if TYPE_CHECKING:
 register_family(chemical.FAMILY)
 register_family(physical.FAMILY)
 register_family(manipulation.FAMILY)
+register_family(own.FAMILY)
 
 
 def _register_gym(env_id: str, entry_point: str, vector_entry_point: str) -> None:

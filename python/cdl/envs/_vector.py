@@ -16,6 +16,9 @@ Conventions (shared by all cdl environments):
   its first observation with reward 0 and both flags False. The observation returned together
   with the flag is always the true successor state.
 * ``set_state(obs)`` puts every env into a given state and starts a fresh episode from it.
+* Two seeds: the constructor's ``seed`` fixes the mechanism (and the streams of the envs until
+  their first reset); ``reset(seed=...)`` seeds the envs' random streams. A first ``reset()``
+  without a seed draws them from fresh entropy (gymnasium's convention).
 * ``ground_truth_graph()`` is the exact one-step graph ``(d, d + 1)`` (row = effect, column =
   cause, last column = the action), diagonal included (Assumption A3).
 
@@ -140,6 +143,7 @@ class RustVectorEnv(VectorEnv):
         cat = [i for i, v in enumerate(variables) if v.is_categorical]
         self._cat_index = np.array(cat, dtype=np.int64)
         self._cat_classes = np.array([variables[i].num_classes for i in cat], dtype=np.float64)
+        self._reset_once = False
         self._core.reset(self._obs, None, None)
 
     # --- metadata ---------------------------------------------------------------------------
@@ -165,8 +169,15 @@ class RustVectorEnv(VectorEnv):
         """Reset the envs (all, or those of ``options["reset_mask"]``).
 
         ``seed`` may be an int (env ``i`` gets ``seed + i``, as in gymnasium) or one seed per env.
-        Without a seed the envs continue their random streams.
+        Without a seed the envs continue their random streams, except at the first reset: an
+        env never reset with a seed draws fresh entropy from the operating system then
+        (gymnasium's convention), so unseeded copies do not repeat each other. The mechanism
+        (chemical: the DAG and CPTs) stays the one the constructor's ``seed`` fixed.
         """
+        if seed is None and not self._reset_once:
+            entropy = np.random.SeedSequence().generate_state(1, np.uint64)[0]
+            seed = int(entropy >> np.uint64(2))  # far from 2**64 - num_envs: seed + i never wraps
+        self._reset_once = True
         seeds = self._seeds(seed)
         if seeds is not None:
             super().reset(seed=int(seeds[0]))

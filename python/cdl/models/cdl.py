@@ -77,6 +77,9 @@ class CDLConfig(ModelConfig):
     """Hidden widths of each predictive network ``q_j``."""
     std_range: tuple[float, float] = (0.001, 0.01)
     """Range of the Normal standard deviation of continuous variables."""
+    std_relative: bool = False
+    """Read ``std_range`` in units of each continuous variable's spread in the training data
+    (of its change with ``residual``) instead of the data's own units (the paper's)."""
     residual: bool = False
     """Predict continuous variables as ``s_j + delta`` instead of directly."""
     threshold: float = 0.02
@@ -131,7 +134,10 @@ class CDL(DynamicsModel):
         )
         std_lo, std_hi = cfg.std_range
         self.heads = VariableHeads(
-            spec, std_range=(float(std_lo), float(std_hi)), residual=cfg.residual
+            spec,
+            std_range=(float(std_lo), float(std_hi)),
+            residual=cfg.residual,
+            std_relative=cfg.std_relative,
         )
         self.predictor = PerVariableMLP(
             d, cfg.feature_dim, tuple(cfg.predictor_hidden), self.heads.out_dim
@@ -266,12 +272,14 @@ class CDL(DynamicsModel):
     def fused_step_available(self) -> bool:
         """Whether :meth:`loss_backward` can run as one fused Rust pass
         (``cdl._core.FactoredNetwork.step``): linear extractors, a discrete action, no residual
-        heads, float32 parameters on the CPU (the chemical and physical environments)."""
+        or relative-std (``std_relative``) continuous heads, float32 parameters on the CPU (the
+        chemical and physical environments)."""
         w = self.features.weight
         return (
             self.features.linear
             and self.spec.action.is_discrete
             and not (self.config.residual and self.heads.any_continuous)
+            and not (self.config.std_relative and self.heads.any_continuous)
             and w.device.type == "cpu"
             and w.dtype == torch.float32
         )

@@ -50,6 +50,9 @@ class GNNConfig(ModelConfig):
     """Hidden widths of the edge network."""
     std_range: tuple[float, float] = (0.001, 0.01)
     """Range of the Normal standard deviation of continuous variables."""
+    std_relative: bool = False
+    """Read ``std_range`` in units of each continuous variable's spread in the training data
+    (of its change with ``residual``) instead of the data's own units (the paper's)."""
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
 
@@ -75,7 +78,7 @@ class GNN(PredictorModel):
         super().__init__(spec, config if config is not None else GNNConfig())
         cfg = self.config
         d = len(spec)
-        self._build_io(spec, cfg.std_range, cfg.residual)
+        self._build_io(spec, cfg.std_range, cfg.residual, cfg.std_relative)
         self.embed_w = nn.ParameterList()
         self.embed_b = nn.ParameterList()
         for g in self.encoder.groups[:-1]:  # nn.Linear's default init, one draw per variable

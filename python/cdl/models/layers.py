@@ -501,7 +501,10 @@ class VariableHeads(nn.Module):
     A categorical variable with ``k`` classes reads the first ``k`` rows as logits; a continuous
     one reads rows 0 and 1 as the Normal's mean and raw scale. The standard deviation is kept in
     ``[std_min, std_max]`` smoothly: ``std = std_min * (std_max / std_min) ** sigmoid(raw)``, so
-    it can never leave the range and always gets a gradient. ``residual`` adds the current value
+    it can never leave the range and always gets a gradient. With ``std_relative`` the range is
+    in units of each variable's target scale (:meth:`set_normalization`: the spread of the
+    variable, or of its change with ``residual``, in the training data) instead of the data's
+    own units, so one range suits variables of any scale. ``residual`` adds the current value
     to the predicted mean of continuous variables (``mean = s_j + out``).
     """
 
@@ -517,6 +520,7 @@ class VariableHeads(nn.Module):
         outputs: Sequence[int] | None = None,
         std_range: tuple[float, float] = (0.001, 0.01),
         residual: bool = False,
+        std_relative: bool = False,
     ) -> None:
         super().__init__()
         lo, hi = std_range
@@ -529,6 +533,7 @@ class VariableHeads(nn.Module):
         self.log_std_min = math.log(lo)
         self.log_std_span = math.log(hi) - math.log(lo)
         self.residual = residual
+        self.std_relative = bool(std_relative)
         classes = torch.tensor([v.num_classes for v in variables])
         is_cat = torch.tensor([v.is_categorical for v in variables])
         pad = torch.arange(self.out_dim)[None, :] >= classes[:, None]
@@ -556,6 +561,8 @@ class VariableHeads(nn.Module):
         if self.residual and current is not None:
             mean = mean + current
         log_std = self.log_std_min + self.log_std_span * torch.sigmoid(out[:, 1])
+        if self.std_relative:
+            log_std = log_std + torch.log(self.target_scale)
         return mean, log_std
 
     def logits(self, out: Tensor) -> Tensor:

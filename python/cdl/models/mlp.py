@@ -31,6 +31,9 @@ class MonolithicConfig(ModelConfig):
     """Hidden widths of the MLP."""
     std_range: tuple[float, float] = (0.001, 0.01)
     """Range of the Normal standard deviation of continuous variables."""
+    std_relative: bool = False
+    """Read ``std_range`` in units of each continuous variable's spread in the training data
+    (of its change with ``residual``) instead of the data's own units (the paper's)."""
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
 
@@ -50,7 +53,7 @@ class Monolithic(PredictorModel):
     def __init__(self, spec: VariableSpec, config: MonolithicConfig | None = None) -> None:
         super().__init__(spec, config if config is not None else MonolithicConfig())
         cfg = self.config
-        self._build_io(spec, cfg.std_range, cfg.residual)
+        self._build_io(spec, cfg.std_range, cfg.residual, cfg.std_relative)
         width_in = sum(v.input_size for v in spec.state) + spec.action.input_size
         self.out_dim = self.heads.out_dim
         self.mlp = mlp([width_in, *cfg.hidden, len(spec) * self.out_dim])

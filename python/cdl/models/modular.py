@@ -28,6 +28,7 @@ ARCHITECTURE_FIELDS = (
     "extractor_hidden",
     "predictor_hidden",
     "std_range",
+    "std_relative",
     "residual",
 )
 """The fields CDL, Reg and Modular share (the paper uses one architecture for the three)."""
@@ -45,6 +46,9 @@ class ModularConfig(ModelConfig):
     """Hidden widths of each predictive network ``q_j``."""
     std_range: tuple[float, float] = (0.001, 0.01)
     """Range of the Normal standard deviation of continuous variables."""
+    std_relative: bool = False
+    """Read ``std_range`` in units of each continuous variable's spread in the training data
+    (of its change with ``residual``) instead of the data's own units (the paper's)."""
     residual: bool = False
     """Predict continuous variables as ``s_j + delta``."""
 
@@ -68,7 +72,7 @@ class Modular(PredictorModel):
         super().__init__(spec, config if config is not None else self.Config())
         cfg = self.config
         d = len(spec)
-        self._build_io(spec, cfg.std_range, cfg.residual)
+        self._build_io(spec, cfg.std_range, cfg.residual, cfg.std_relative)
         self.features = PerInputFeatures(
             self.encoder, d, cfg.feature_dim, tuple(cfg.extractor_hidden)
         )

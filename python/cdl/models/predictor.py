@@ -74,10 +74,19 @@ class PredictorModel(DynamicsModel):
     encoder: InputEncoder
     heads: VariableHeads
 
-    def _build_io(self, spec: VariableSpec, std_range: Sequence[float], residual: bool) -> None:
+    def _build_io(
+        self,
+        spec: VariableSpec,
+        std_range: Sequence[float],
+        residual: bool,
+        std_relative: bool = False,
+    ) -> None:
         self.encoder = InputEncoder(spec)
         self.heads = VariableHeads(
-            spec, std_range=(float(std_range[0]), float(std_range[1])), residual=residual
+            spec,
+            std_range=(float(std_range[0]), float(std_range[1])),
+            residual=residual,
+            std_relative=std_relative,
         )
         self.residual = bool(residual)
 

@@ -67,6 +67,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
         given.pop("out", None)
         config = dataclasses.replace(config, out=str(args.resume), **given)
         return config, True
+    if "variables" in given and "env" not in given:
+        given["env"] = "data"  # --variables describes a user's own data
     method = given.get("method", TrainConfig.method)
     fields: dict[str, Any] = fast_settings(method) if args.fast else {"model": {}}
     model = dict(fields.pop("model"))
@@ -133,6 +135,27 @@ def main(args: argparse.Namespace) -> int:
                 f"App. D.2.1): accuracy {m['best_accuracy']:.4f}, F1 {m['best_f1']:.3f}; "
                 f"ROC AUC {m['roc_auc']:.3f}"
             )
+    if s.get("heldout_log_likelihood"):
+        ll = s["heldout_log_likelihood"]
+        print(
+            "held-out log-likelihood (nats per transition): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in ll.items())
+        )
+    if s.get("edge_confidence") is not None and s["graph"] is not None:
+        conf = np.array(s["edge_confidence"])
+        g = np.array(s["graph"], dtype=bool)
+        cols = [*names, "action"]
+        unsure = [
+            f"{cols[i]} -> {names[j]} ({conf[j, i]:.2f})"
+            for j in range(len(names))
+            for i in range(len(cols))
+            if i != j and 0.05 < conf[j, i] < 0.95
+        ]
+        print(
+            f"edge confidence (bootstrap of held-out blocks): {int(g.sum() - len(names))} "
+            f"edges besides the diagonal; undecided by the held-out data: "
+            f"{', '.join(unsure) if unsure else 'none'}"
+        )
     if config.out:
         print(
             f"results: {config.out}/result.json, {config.out}/graph.png, TensorBoard logs in "

@@ -168,7 +168,13 @@ class TrainConfig:
     collect_envs: int = 64
     """Envs stepped together during collection."""
     data: str | None = None
-    """Train on this dataset directory instead of collecting."""
+    """Train on this data instead of collecting: a dataset directory, or (with ``env="data"``,
+    a user's own system) an ``.npz``, ``.csv``, ``.parquet`` or ``.feather`` file
+    (:func:`cdl.data.read_transitions`)."""
+    variables: str | None = None
+    """JSON description of the variables of ``data``
+    (:meth:`cdl.spec.VariableSpec.from_description`; needed for an array or table file; the CLI
+    sets ``env="data"`` when it is given)."""
     heldout_fraction: float = 0.1
     """Fraction of the episodes held out for the CMI estimates and evaluation."""
     horizon: int = 3
@@ -236,6 +242,10 @@ class TrainConfig:
         family = self.family()
         if family.requires_data and not self.data:
             raise ValueError(family.requires_data)
+        if self.variables is not None and "variables" not in family.config_fields:
+            raise ValueError(
+                f"variables= describes a user's own data: use env='data' (got env={self.env!r})"
+            )
         positive = ("horizon", "batch_size", "steps", "eval_every", "eval_batch", "log_every")
         for name in (*positive, "collect_envs", "num_threads"):
             if int(getattr(self, name)) < 1:

@@ -16,7 +16,10 @@ reads top to bottom:
    their running average (Polyak averaging) over the last part of the run;
 5. at the end write the final checkpoint of the trained weights; then (with averaging: on a
    copy with the averaged weights, for CDL its CMI estimated on all held-out transitions,
-   stored in the final checkpoint too) ``result.json`` and ``graph.png``.
+   stored in the final checkpoint too) ``result.json`` and ``graph.png``. Without a ground
+   truth (``env="data"``) ``result.json`` reports the held-out log-likelihood of each variable
+   and, for CDL, each edge's bootstrap confidence (:mod:`cdl.eval.stability`) instead of
+   graph accuracy.
 
 Run directory ``DIR`` (``config.out``), locked for the run's life (``DIR/.lock``, one writer)::
 
@@ -314,6 +317,12 @@ def _train(
             )
     summary = _summary(config, final, truth, step, wall_time, env)
     summary["num_transitions"] = len(dataset)
+    if truth is None:  # no ground truth: what the held-out data say instead
+        from cdl.eval.stability import edge_confidence, heldout_log_likelihood
+
+        summary["heldout_log_likelihood"] = heldout_log_likelihood(final, heldout)
+        confidence = edge_confidence(final, heldout, seed=config.seed)
+        summary["edge_confidence"] = confidence.tolist() if confidence is not None else None
     if averager is not None and final is not model:
         summary["weight_average"] = {
             "after_update": average_after,

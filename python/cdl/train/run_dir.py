@@ -35,6 +35,7 @@ import numpy.typing as npt
 from cdl._io import atomic_json, atomic_savez
 from cdl.data import TransitionDataset, collect
 from cdl.data.dataset import read_spec
+from cdl.data.own import read_transitions
 from cdl.envs.registry import load_params
 from cdl.models.base import read_json
 from cdl.train.config import RESUMABLE, TrainConfig
@@ -79,10 +80,19 @@ def _plain(config: TrainConfig) -> dict[str, Any]:
     return data
 
 
+LATER_FIELDS = ("variables",)
+"""Fields added to :class:`TrainConfig` after runs were stored: left out of :func:`run_id` while
+they hold ``None`` (their default), so the identity of an earlier run does not change."""
+
+
 def run_id(config: TrainConfig) -> str:
     """A digest of ``config``'s fields but :data:`RESUMABLE`: two configs with the same
     ``run_id`` describe the same run."""
-    fields = {k: v for k, v in _plain(config).items() if k not in RESUMABLE}
+    fields = {
+        k: v
+        for k, v in _plain(config).items()
+        if k not in RESUMABLE and not (k in LATER_FIELDS and v is None)
+    }
     text = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -280,6 +290,9 @@ def load_or_collect(
     ``DIR/data.partial``, renamed once complete, so a crash never leaves a partial dataset
     where a later run would load it)."""
     if config.data:
+        if config.variables is not None or not Path(config.data).is_dir():
+            described = config.variables if config.variables is not None else env.variables
+            return read_transitions(config.data, described)
         if not (Path(config.data) / "spec.json").exists():
             raise ValueError(f"data={config.data!r} is not a transition dataset directory")
         return TransitionDataset.load(config.data)

@@ -1,0 +1,147 @@
+"""Defects found by trying the package as a new user would: config files for the commands,
+unseeded resets, the distribution name, lazy subpackages."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+from cdl.cli import build_parser
+from cdl.cli import main as cli_main
+from cdl.envs import ChemicalEnv, PhysicalEnv
+from cdl.train.cli import config_from_args
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------- --config FILE
+def _train_config(argv: list[str]) -> object:
+    from cdl._config_file import apply_config_file
+
+    parser = build_parser()
+    apply_config_file(parser, argv)
+    return config_from_args(parser.parse_args(argv))[0]
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".json"])
+def test_config_file_sets_train_fields_and_flags_override(tmp_path: Path, suffix: str) -> None:
+    settings = {
+        "num-objects": 3,
+        "steps": 40,
+        "batch_size": 16,
+        "fast": True,
+        "model": {"feature_dim": 8},
+    }
+    path = tmp_path / f"c{suffix}"
+    if suffix == ".json":
+        path.write_text(json.dumps(settings))
+    else:
+        path.write_text(
+            "num-objects = 3\nsteps = 40\nbatch_size = 16\nfast = true\n[model]\nfeature_dim = 8\n"
+        )
+    config = _train_config(
+        [
+            "train",
+            "--config",
+            str(path),
+            "--steps",
+            "7",
+            "--model-arg",
+            "causal_every=3",
+            "--out",
+            str(tmp_path / "r"),
+        ]
+    )
+    assert config.num_objects == 3 and config.batch_size == 16  # type: ignore[attr-defined]
+    assert config.steps == 7  # type: ignore[attr-defined]  # the flag wins
+    assert config.lr == 3e-3  # type: ignore[attr-defined]  # --fast from the file
+    assert config.model == {  # type: ignore[attr-defined]
+        "ema_discount": 0.95,
+        "feature_dim": 8,
+        "causal_every": 3,
+    }
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("stepz = 3\n", "unknown setting 'stepz'"),
+        ("steps = 'many'\n", "'steps'"),
+        ("lr-schedule = 'wavy'\n", "must be one of"),
+        ("model = 3\n", "must be a table"),
+        ("steps = \n", "does not parse"),
+    ],
+)
+def test_bad_config_files_are_one_line_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
+) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert cli_main(["train", "--config", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and str(path) in err[0]
+
+
+def test_config_file_errors_for_each_command(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = str(tmp_path / "none.toml")
+    for command in (
+        ["train"],
+        ["task", "--model", "x"],
+        ["collect", "manipulation"],
+        ["reproduce", "chemical"],
+    ):
+        assert cli_main([*command, "--config", missing]) == 2, command
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "no such file" in err[0], (command, err)
+    positional = tmp_path / "p.json"
+    positional.write_text(json.dumps({"env": "manipulation", "out": str(tmp_path / "d")}))
+    assert cli_main(["collect", "manipulation", "--config", str(positional)]) == 2
+    assert "positional" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- unseeded resets
+def test_unseeded_resets_draw_fresh_entropy() -> None:
+    a = gymnasium.make("cdl/Chemical-v0").reset()[0]
+    b = gymnasium.make("cdl/Chemical-v0").reset()[0]
+    assert not np.array_equal(a, b)
+    vec = gymnasium.make_vec("cdl/Chemical-v0", num_envs=4, vectorization_mode="sync")
+    obs, _ = vec.reset()
+    assert len({row.tobytes() for row in obs}) == 4
+    # Seeded resets stay reproducible, and the mechanism is the constructor's.
+    one, two = ChemicalEnv(num_envs=3, seed=5), ChemicalEnv(num_envs=3, seed=5)
+    np.testing.assert_array_equal(one.reset(seed=9)[0], two.reset(seed=9)[0])
+    np.testing.assert_array_equal(one.export_params()["w1"], two.export_params()["w1"])
+    p1, p2 = PhysicalEnv(num_envs=2, seed=1), PhysicalEnv(num_envs=2, seed=1)
+    p1.reset()
+    p2.reset()
+    assert not np.array_equal(p1.reset()[0], p2.reset()[0]) or not np.array_equal(
+        p1.step(p1.scripted_actions())[0], p2.step(p2.scripted_actions())[0]
+    )
+
+
+# ---------------------------------------------------------------------- names
+def test_install_lines_use_the_distribution_name() -> None:
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert meta["project"]["name"] == "causal-dynamics-learning"
+    assert meta["project"]["scripts"] == {"cdl": "cdl.cli:main"}
+    texts = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "python").rglob("*.py")]
+    for path in texts:
+        for line in path.read_text().splitlines():
+            if "unrelated" in line:  # the README's warning about the name
+                continue
+            assert not re.search(r"pip install\s+['\"]?cdl\b", line), f"{path}: {line}"
+
+
+def test_subpackages_are_reachable_after_import_cdl() -> None:
+    import cdl
+
+    assert "cdl" in cdl.models.METHODS
+    assert callable(cdl.data.from_arrays)
