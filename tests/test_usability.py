@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import json
 import re
-import tomllib
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
+import tomllib
 
 from cdl.cli import build_parser
 from cdl.cli import main as cli_main
@@ -145,3 +145,30 @@ def test_subpackages_are_reachable_after_import_cdl() -> None:
 
     assert "cdl" in cdl.models.METHODS
     assert callable(cdl.data.from_arrays)
+
+
+# ---------------------------------------------------------------------- rgb_array render
+def test_rgb_array_frames_draw_the_state() -> None:
+    from cdl.envs._render import PALETTE
+
+    env = ChemicalEnv(num_envs=2, num_objects=4, num_colors=5, seed=0, render_mode="rgb_array")
+    obs, _ = env.reset(seed=3)
+    frames = env.render()
+    assert frames is not None and len(frames) == 2
+    frame = frames[1]
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    tile, gap = 32, 4
+    for j, colour in enumerate(obs[1, 0::3].astype(int)):
+        centre = frame[gap + tile // 2, gap + j * (tile + gap) + tile // 2]
+        np.testing.assert_array_equal(centre, PALETTE[colour])
+    single = gymnasium.make("cdl/Physical-v0", render_mode="rgb_array")
+    state, _ = single.reset(seed=0)
+    picture = single.render()
+    assert picture.shape == (5 * 24 + 1, 5 * 24 + 1, 3)
+    x, y = int(state[0]), int(state[1])
+    assert tuple(picture[y * 24 + 12, x * 24 + 12]) != (245, 245, 245)  # object 0 is drawn
+    assert ChemicalEnv(num_envs=1).render() is None  # no render mode: nothing drawn
+    with pytest.raises(ValueError, match="render_mode must be None or one of"):
+        ChemicalEnv(num_envs=1, render_mode="human")
+    with pytest.raises(ValueError, match="index"):
+        env.frame(2)

@@ -10,6 +10,7 @@ does not parse is a one-line error naming the file and the key.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,7 +42,7 @@ def read_config_file(path: str) -> dict[str, Any]:
     try:
         if suffix == ".toml":
             try:
-                import tomllib
+                tomllib = importlib.import_module("tomllib")
             except ImportError:  # Python 3.10
                 raise ValueError(
                     f"--config {path}: TOML needs Python >= 3.11; use a JSON file"
@@ -75,7 +76,7 @@ def read_config_file(path: str) -> dict[str, Any]:
 def _subparser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            return action.choices[command]  # type: ignore[no-any-return]
+            return action.choices[command]
     raise ValueError(f"no subcommand {command!r}")
 
 
@@ -138,7 +139,7 @@ def apply_config_file(parser: argparse.ArgumentParser, argv: Sequence[str]) -> N
             and not isinstance(value, bool)
         ):
             try:
-                value = action.type(value)  # type: ignore[operator]
+                value = action.type(value)  # type: ignore[operator,arg-type]
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"--config {path}: {key!r}: {exc}") from exc
         if (

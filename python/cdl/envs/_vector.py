@@ -124,7 +124,18 @@ class RustVectorEnv(VectorEnv):
         "render_modes": [],
     }
 
-    def __init__(self, core: BatchedCore, variables: VariableSpec, *, copy: bool = True) -> None:
+    def __init__(
+        self,
+        core: BatchedCore,
+        variables: VariableSpec,
+        *,
+        copy: bool = True,
+        render_mode: str | None = None,
+    ) -> None:
+        modes = self.metadata.get("render_modes", [])
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+        self.render_mode = render_mode
         self._core = core
         self._variables = variables
         self.num_envs = int(core.num_envs)
@@ -258,6 +269,25 @@ class RustVectorEnv(VectorEnv):
                 )
         self._core.set_state(arr)
 
+    def render(self) -> tuple[npt.NDArray[np.uint8], ...] | None:
+        """With ``render_mode="rgb_array"``: one uint8 ``[H, W, 3]`` picture per env
+        (:meth:`frame`); otherwise ``None``."""
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(self.frame(i) for i in range(self.num_envs))
+
+    def frame(self, index: int) -> npt.NDArray[np.uint8]:
+        """A uint8 ``[H, W, 3]`` picture of env ``index``'s current state (environments with an
+        ``"rgb_array"`` render mode implement it)."""
+        raise NotImplementedError(f"{type(self).__name__} draws no pictures")
+
+    def _env_index(self, index: int) -> int:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"index must be an int, got {type(index).__name__}")
+        if not 0 <= index < self.num_envs:
+            raise ValueError(f"index must be in [0, {self.num_envs}), got {index}")
+        return int(index)
+
     def close_extras(self, **kwargs: Any) -> None:
         """Nothing to release: the Rust core is freed with the Python object."""
 
@@ -331,8 +361,14 @@ class SingleEnv(gymnasium.Env):
             raise ValueError(
                 f"SingleEnv needs a vector env with num_envs=1, got {vector_env.num_envs}"
             )
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} is not supported")
+        modes = vector_env.metadata.get("render_modes", [])
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+        self.metadata = {**self.metadata, "render_modes": list(modes)}
+        if "render_fps" in vector_env.metadata:
+            self.metadata["render_fps"] = vector_env.metadata["render_fps"]
+        self.render_mode = render_mode
+        vector_env.render_mode = render_mode
         self.vector_env = vector_env
         self.observation_space = vector_env.single_observation_space
         self.action_space = vector_env.single_action_space
@@ -347,6 +383,10 @@ class SingleEnv(gymnasium.Env):
 
     def set_state(self, obs: npt.ArrayLike) -> None:
         self.vector_env.set_state(np.asarray(obs)[None])
+
+    def render(self) -> npt.NDArray[np.uint8] | None:
+        """With ``render_mode="rgb_array"``, a uint8 ``[H, W, 3]`` picture of the state."""
+        return self.vector_env.frame(0) if self.render_mode == "rgb_array" else None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -377,7 +417,8 @@ class SingleEnv(gymnasium.Env):
 
 def make_single_env(vector_cls: Callable[..., RustVectorEnv], **kwargs: Any) -> SingleEnv:
     """``gymnasium.make`` entry point: one env of ``vector_cls`` as a gymnasium ``Env`` (keyword
-    arguments as for ``vector_cls``, without ``num_envs``; ``render_mode`` must be None)."""
+    arguments as for ``vector_cls``, without ``num_envs``; ``render_mode``: None or
+    ``"rgb_array"``)."""
     render_mode = kwargs.pop("render_mode", None)
     if "num_envs" in kwargs:
         raise TypeError("gymnasium.make builds one env; use gymnasium.make_vec for num_envs")

@@ -140,6 +140,12 @@ class ChemicalEnv(RustVectorEnv):
     for the autoreset convention.
     """
 
+    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares an instance attribute)
+        **RustVectorEnv.metadata,
+        "render_modes": ["rgb_array"],
+        "render_fps": 4,
+    }
+
     def __init__(
         self,
         num_envs: int = 1,
@@ -154,6 +160,7 @@ class ChemicalEnv(RustVectorEnv):
         goal_interventions: int = 10,
         num_threads: int | None = None,
         copy: bool = True,
+        render_mode: str | None = None,
         _core_env: Any = None,
     ) -> None:
         if _core_env is None:
@@ -189,6 +196,7 @@ class ChemicalEnv(RustVectorEnv):
             _core_env,
             chemical_variables(_core_env.num_objects, _core_env.num_colors),
             copy=copy,
+            render_mode=render_mode,
         )
 
     @staticmethod
@@ -325,6 +333,14 @@ class ChemicalEnv(RustVectorEnv):
         (float32, torch Linear layout) and ``dag [N, N]`` (bool): everything
         :meth:`from_params` needs to rebuild this mechanism (save with ``np.savez``)."""
         return dict(zip(_PARAM_KEYS, self._chem.export_params(), strict=True))
+
+    def frame(self, index: int) -> npt.NDArray[np.uint8]:
+        """A uint8 ``[H, W, 3]`` picture of env ``index``: one tile per object in its colour,
+        the goal colour under it, a white frame where they agree (:mod:`cdl.envs._render`)."""
+        from cdl.envs._render import chemical_frame
+
+        i = self._env_index(index)
+        return chemical_frame(self.observation()[i, 0::3], self.goal[i])
 
     def _apply_reset_options(self, options: dict[str, Any]) -> None:
         if "ood_position_std" in options:

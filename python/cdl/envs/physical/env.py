@@ -239,6 +239,12 @@ class PhysicalEnv(RustVectorEnv):
     :mod:`cdl.envs._vector` for the autoreset convention. ``info["success"]`` is bool ``[B]``.
     """
 
+    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares an instance attribute)
+        **RustVectorEnv.metadata,
+        "render_modes": ["rgb_array"],
+        "render_fps": 4,
+    }
+
     def __init__(
         self,
         num_envs: int = 1,
@@ -253,6 +259,7 @@ class PhysicalEnv(RustVectorEnv):
         goal_steps: int = 30,
         num_threads: int | None = None,
         copy: bool = True,
+        render_mode: str | None = None,
     ) -> None:
         num_objects = int_arg("num_objects", num_objects, 1)
         num_random_objects = int_arg("num_random_objects", num_random_objects, 0)
@@ -283,7 +290,7 @@ class PhysicalEnv(RustVectorEnv):
         self._all = np.ones(core.num_envs, dtype=np.bool_)
         self._actions = np.zeros(core.num_envs, dtype=np.int64)
         variables = physical_variables(width, height, num_objects, num_random_objects)
-        super().__init__(core, variables, copy=copy)
+        super().__init__(core, variables, copy=copy, render_mode=render_mode)
 
     # --- properties ---------------------------------------------------------------------------
 
@@ -438,6 +445,22 @@ class PhysicalEnv(RustVectorEnv):
                 stacklevel=2,
             )
         return truth.graph
+
+    def frame(self, index: int) -> npt.NDArray[np.uint8]:
+        """A uint8 ``[H, W, 3]`` picture of env ``index``: the grid, the objects (controllable
+        ones in their own hue, darker when heavier; random ones grey) and the goal cells
+        outlined (:mod:`cdl.envs._render`)."""
+        from cdl.envs._render import physical_frame
+
+        i = self._env_index(index)
+        return physical_frame(
+            self._phys.observe()[i],
+            self.goal[i],
+            self.width,
+            self.height,
+            self.num_objects,
+            self.weights,
+        )
 
     def __repr__(self) -> str:
         return (
