@@ -239,3 +239,16 @@ def test_a_failing_run_does_not_stop_the_others(tmp_path, monkeypatch, capsys) -
     assert "collider/reg/seed0 FAILED" in capsys.readouterr().out
     text = (tmp_path / "report.md").read_text()
     assert "Evaluated runs: 1 of 2." in text
+
+
+def test_missing_ray_is_found_before_any_data_is_collected(tmp_path, monkeypatch) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a)
+    )
+    budget = Budget(steps=10, num_transitions=300, seeds=1, num_starts=20, horizon=2, num_objects=2)
+    with pytest.raises(RuntimeError, match="install the ray extra"):
+        reproduce("chemical", tmp_path, budget, methods=("mlp",), graphs=("collider",))
+    assert not (tmp_path / "data").exists()

@@ -318,6 +318,21 @@ def _env_truth(config: Any) -> np.ndarray | None:
     return env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
 
 
+RAY_MISSING = (
+    "cdl reproduce runs its grid on Ray: install the ray extra (pip install "
+    "'causal-dynamics-learning[ray]', or '.[ray]' from the source tree), or pass --serial"
+)
+
+
+def require_ray() -> None:
+    """``RuntimeError`` (:data:`RAY_MISSING`) unless Ray can be imported; checked before the
+    grid collects anything."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise RuntimeError(RAY_MISSING)
+
+
 def _run_all(
     jobs: list[Job],
     *,
@@ -345,13 +360,9 @@ def _run_all(
             except Exception as exc:
                 report(n, job, None, exc)
         return failures
-    try:
-        import ray
-    except ImportError as exc:  # pragma: no cover - ray is an optional extra
-        raise RuntimeError(
-            "cdl reproduce runs its grid on Ray: install the ray extra (pip install "
-            "'causal-dynamics-learning[ray]', or '.[ray]' from the source tree), or pass --serial"
-        ) from exc
+    require_ray()
+    import ray
+
     if address:
         ray.init(address=address, log_to_driver=False)
     else:
@@ -405,6 +416,8 @@ def reproduce(
         atomic_json(grid_path, grid)
     jobs = grid_jobs(env, root, budget, methods, graphs)
     todo = [j for j in jobs if not _finished(j)]
+    if todo and not serial:
+        require_ray()  # before any data is collected
     print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already finished")
     start = time.perf_counter()
     seen: set[str] = set()
