@@ -115,6 +115,12 @@ def test_collider4_graph_is_recovered_exactly(tmp_path: Path) -> None:
     tags = set(events.Tags()["scalars"])
     assert {"train/f1", "train/best_accuracy", "train/best_f1", "train/roc_auc"} <= tags
     assert events.Scalars("train/best_accuracy")[-1].value == 1.0
+    lr = events.Scalars("train/lr")  # the cosine schedule of FAST_SETTINGS, decaying
+    assert lr[0].value > lr[-1].value >= 0
+    hparams = EventAccumulator(str(tmp_path / "run" / "tb" / "hparams"))
+    hparams.Reload()
+    assert hparams.PluginTagToContent("hparams")  # the HPARAMS tab's session data
+    assert hparams.Scalars("hparam/best_accuracy")[-1].value == 1.0
 
 
 def small_config(out: Path, steps: int, **kwargs: object) -> TrainConfig:

@@ -259,6 +259,7 @@ def _train(
     last_checkpoint = time.perf_counter()
     last_saved = start if restored is not None else -1
     metrics: dict[str, float] = {}
+    last_loss = float("nan")
     model.train()
     while step < config.steps:
         if config.lr_schedule == "cosine":
@@ -266,6 +267,7 @@ def _train(
                 group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
         obs, actions = samplers["train"].sample(config.batch_size)
         loss, info = model.update(obs, actions, step, optimizer)
+        last_loss = float(loss)
         step += 1
         if averager is not None and step > average_after:
             averager.add(weights)
@@ -276,6 +278,7 @@ def _train(
             )
         if step % config.log_every == 0 or step == config.steps:
             info["loss"] = loss
+            info["lr"] = float(optimizer.param_groups[0]["lr"])
             metrics = _graph_metrics(model, truth)
             if writer is not None:
                 for key, value in {**info, **metrics}.items():
@@ -348,8 +351,33 @@ def _train(
             )
             plt.close(fig)
     if writer is not None:
+        _log_hparams(writer, config, final, summary, {"loss": last_loss})
         writer.close()
     return TrainResult(final, summary)
+
+
+def _log_hparams(
+    writer: Any,
+    config: TrainConfig,
+    model: DynamicsModel,
+    summary: dict[str, Any],
+    last: dict[str, float],
+) -> None:
+    """The run's settings and final numbers to TensorBoard's HPARAMS tab (``DIR/tb/hparams``):
+    every scalar field of the config and of the model's config, against the graph metrics."""
+
+    def scalar(value: Any) -> Any:
+        if isinstance(value, (bool, int, float, str)):
+            return value
+        return str(value)
+
+    hparams = {k: scalar(v) for k, v in config.to_dict().items() if k not in ("out", "model")}
+    hparams.update({f"model.{k}": scalar(v) for k, v in model.config.to_dict().items()})
+    numbers = {f"hparam/{k}": float(v) for k, v in summary.get("metrics", {}).items()}
+    numbers.setdefault("hparam/loss", float(last.get("loss", float("nan"))))
+    if "heldout_log_likelihood" in summary:
+        numbers["hparam/heldout_log_likelihood"] = float(summary["heldout_log_likelihood"]["total"])
+    writer.add_hparams(hparams, numbers, run_name="hparams", global_step=int(summary["steps"]))
 
 
 def _averaged_model(
