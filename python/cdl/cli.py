@@ -34,7 +34,12 @@ def _run_graph(args: argparse.Namespace) -> int:
 
     given_names: Sequence[str] = ()
     if args.file:
-        g = np.load(args.file)
+        try:
+            g = np.load(args.file, allow_pickle=False)
+        except FileNotFoundError:
+            raise ValueError(f"--file {args.file}: no such file") from None
+        except (OSError, ValueError, EOFError) as exc:
+            raise ValueError(f"--file {args.file}: not a .npy array ({exc})") from exc
     else:
         g, given_names = graph.paper_example()
         print("Causal graph of the paper's Fig. 2 (rows = effect at t+1, columns = cause at t):")

@@ -875,6 +875,11 @@ def main(args: Any) -> int:
         raise SystemExit(f"cdl reproduce: {exc}") from exc
     out = args.out or f"reproduce-{args.env}{'' if name == 'standard' else '-' + name}"
     methods = args.methods or METHODS_ORDER
+    from cdl.models import METHODS
+
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"--methods: unknown methods {unknown} (known: {sorted(METHODS)})")
     _print_parameter_counts(args.env, budget, methods)
     path = reproduce(
         args.env,
