@@ -5,6 +5,7 @@ the reward predictor, the config checks and ``cdl task``."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -92,3 +93,155 @@ def test_reward_predictor_encodes_and_learns_a_known_reward() -> None:
     assert float(model.loss(obs, action, goal, reward).detach()) < 0.05
     with pytest.raises(ValueError, match=r"goal must have shape \[4, 1\]"):
         model(obs[:4], action[:4], goal[:4, :0])
+
+
+# ------------------------------------------------------------------ checkpoints and exact resume
+class Stop(Exception):
+    pass
+
+
+def stop_at(step: int):
+    def callback(s: int, agent, info: dict[str, float]) -> None:
+        if s == step:
+            raise Stop
+
+    return callback
+
+
+def small_task(model: Path, out: Path, **kwargs) -> TaskConfig:
+    """20 batched steps of 2 envs: episode rounds of 8 steps (checkpoints at 8 and 16) and a
+    final checkpoint at 20, mid-round."""
+    fields = dict(
+        model=str(model), num_envs=2, env_steps=20, eval_episodes=2, curve_every=5,
+        checkpoint_every=1, out=str(out), progress=False,
+    )  # fmt: skip
+    return TaskConfig(**{**fields, **kwargs})
+
+
+def comparable(run: Path) -> dict:
+    """result.json but what differs between two runs of one config: wall time, directory."""
+    data = json.loads((run / "result.json").read_text())
+    data.pop("learn_time_s")
+    data["config"].pop("out")
+    return data
+
+
+@pytest.fixture(scope="module")
+def reference(collider3: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("task-reference") / "run"
+    learn_task(small_task(collider3, out))
+    return out
+
+
+def test_an_interrupted_task_run_resumes_exactly(
+    collider3: Path, reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cdl.tasks.agent as agent_module
+    from cdl.cli import main
+
+    expected = comparable(reference)
+    weights = (reference / "agent.safetensors").read_bytes()
+    assert [p["env_steps"] for p in expected["curve"]] == [10, 20, 30, 40]
+    assert expected["run"] == json.loads((reference / "run.json").read_text())
+    assert (reference / "checkpoint").read_text() == "step-000000020"
+    # Stopped mid-round after the checkpoint of step 8, resumed with the API and with the CLI.
+    for name in ("api", "cli"):
+        out = tmp_path / name
+        with pytest.raises(Stop):
+            learn_task(small_task(collider3, out), callback=stop_at(13))
+        assert (out / "checkpoint").read_text() == "step-000000008"
+        assert not (out / "result.json").exists()
+        if name == "api":
+            learn_task(small_task(collider3, out), resume=True)
+        else:
+            assert main(["task", "--resume", str(out), "--no-progress"]) == 0
+        assert comparable(out) == expected
+        assert (out / "agent.safetensors").read_bytes() == weights
+        assert any((out / "tb").iterdir())
+    # Stopped before the first checkpoint: resumed from step 0, the same run.
+    out = tmp_path / "early"
+    with pytest.raises(Stop):
+        learn_task(small_task(collider3, out), callback=stop_at(3))
+    assert not (out / "checkpoint").exists()
+    learn_task(small_task(collider3, out), resume=True)
+    assert comparable(out) == expected
+    # Failed in the evaluation: the final checkpoint (step 20, mid-round) holds the learned
+    # agent, and the resumed run only evaluates it.
+    out = tmp_path / "evaluation"
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("evaluation failed")
+
+    monkeypatch.setattr(agent_module, "_run_episodes", fail)
+    with pytest.raises(RuntimeError, match="evaluation failed"):
+        learn_task(small_task(collider3, out))
+    monkeypatch.undo()
+    assert (out / "checkpoint").read_text() == "step-000000020"
+    assert not (out / "result.json").exists()
+    learn_task(small_task(collider3, out), resume=True, callback=stop_at(1))  # no steps left
+    assert comparable(out) == expected
+
+
+def test_a_task_run_directory_holds_one_run(collider3: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from cdl._io import DirectoryLocked, DirLock
+    from cdl.cli import main
+
+    def one_line(exc: pytest.ExceptionInfo, name: str) -> None:
+        assert name in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+
+    out, other = tmp_path / "run", tmp_path / "other"
+    for run, seed in ((out, 0), (other, 1)):
+        with pytest.raises(Stop):
+            learn_task(small_task(collider3, run, seed=seed), callback=stop_at(9))
+    # Another config in the directory, a training run's directory, stray run files.
+    with pytest.raises(ValueError, match=r"another config \(seed: 0 there, 1 here\)") as exc:
+        learn_task(small_task(collider3, out, seed=1))
+    one_line(exc, str(out))
+    with pytest.raises(ValueError, match="is a training run directory") as exc:
+        learn_task(small_task(collider3, collider3))
+    one_line(exc, "train_config.json")
+    stray = tmp_path / "stray"
+    (stray / "checkpoints").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"belongs to a run without task_config\.json") as exc:
+        learn_task(small_task(collider3, stray))
+    one_line(exc, "checkpoints")
+    # A checkpoint of another run (complete, its manifest intact) is refused by its identity.
+    mixed = tmp_path / "mixed"
+    shutil.copytree(out, mixed)
+    shutil.rmtree(mixed / "checkpoints")
+    shutil.copytree(other / "checkpoints", mixed / "checkpoints")
+    with pytest.raises(ValueError, match="belongs to another run") as exc:
+        learn_task(small_task(collider3, mixed), resume=True)
+    one_line(exc, "state.pt")
+    # A changed file of the checkpoint, and a run whose model changed since it started.
+    changed = tmp_path / "changed"
+    shutil.copytree(out, changed)
+    weights = changed / "checkpoints" / "step-000000008" / "predictor.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-8] + b"\x00" * 8)
+    with pytest.raises(ValueError, match="SHA-256 does not match") as exc:
+        learn_task(small_task(collider3, changed), resume=True)
+    one_line(exc, "predictor.safetensors")
+    record = json.loads((out / "run.json").read_text())
+    (out / "run.json").write_text(json.dumps({**record, "model_weights": "0" * 20}))
+    with pytest.raises(ValueError, match="model_weights differ") as exc:
+        learn_task(small_task(collider3, out), resume=True)
+    one_line(exc, "run.json")
+    (out / "run.json").write_text(json.dumps(record))
+    # One writer per directory.
+    with DirLock(out), pytest.raises(DirectoryLocked, match=f"PID {os.getpid()}"):
+        learn_task(small_task(collider3, out), resume=True)
+    # The CLI: --resume refuses what the stored run fixes; a run of this config is not redone
+    # silently; --resume and --overwrite exclude each other.
+    with pytest.raises(SystemExit, match=r"fixes --num-envs, --seed: only --model, --progress"):
+        main(["task", "--resume", str(out), "--seed", "3", "--num-envs", "4"])
+    argv = ["task", "--model", str(collider3), "--out", str(out), "--num-envs", "2"]
+    argv += ["--env-steps", "20", "--eval-episodes", "2", "--curve-every", "5"]
+    argv += ["--checkpoint-every", "1"]
+    with pytest.raises(SystemExit, match="already holds a task run of this config"):
+        main(argv)
+    with pytest.raises(SystemExit, match="give one of them"):
+        main(["task", "--resume", str(out), "--overwrite"])
+    with pytest.raises(SystemExit, match=r"--resume .*nothing: .* is not a task run"):
+        main(["task", "--resume", str(tmp_path / "nothing")])

@@ -216,8 +216,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _add_task(sub: argparse._SubParsersAction) -> None:
-    from cdl._config_fields import add_fields
-    from cdl.tasks.agent import TaskConfig
+    from cdl.tasks.cli import add_arguments
 
     p = sub.add_parser(
         "task",
@@ -226,32 +225,19 @@ def _add_task(sub: argparse._SubParsersAction) -> None:
         "reward predictor online in the model's abstract state while planning with the CEM "
         "(Table 10 settings of the environment), then evaluate on in-distribution and "
         "out-of-distribution episodes beside the true-simulator planner (the ceiling) and "
-        "random actions. Writes DIR/result.json, DIR/curve.png, DIR/rewards.png and the agent.",
+        "random actions. Writes DIR/result.json, DIR/curve.png, DIR/rewards.png, the agent, "
+        "TensorBoard logs in DIR/tb and checkpoints at the ends of episode rounds; --resume DIR "
+        "continues an interrupted run exactly.",
     )
-    add_fields(p, TaskConfig)
+    add_arguments(p)
     add_config_argument(p)
     p.set_defaults(func=_run_task)
 
 
 def _run_task(args: argparse.Namespace) -> int:
-    from cdl._config_fields import given_fields
-    from cdl.tasks.agent import TaskConfig, learn_task
+    from cdl.tasks.cli import main
 
-    config = TaskConfig(**given_fields(args, TaskConfig))
-    try:
-        result = learn_task(config)
-    except ValueError as exc:
-        raise SystemExit(f"cdl task: {exc}") from exc
-    s = result.summary
-    print(f"\n{s['method']} on {s['env']}, task {s['task']} ({s['task_description']})")
-    print(f"abstraction: {len(s['kept'])} of {len(s['variables'])} variables")
-    for cond in ("id", "ood"):
-        row = s["evaluation"][cond]
-        text = ", ".join(f"{who} {v['mean']:.2f}" for who, v in row.items())
-        print(f"{cond.upper()} episode reward: {text}")
-    if config.out:
-        print(f"results: {config.out}/result.json, curve.png, rewards.png")
-    return 0
+    return main(args)
 
 
 def _add_data(sub: argparse._SubParsersAction) -> None:

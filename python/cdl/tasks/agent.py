@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -34,14 +35,14 @@ from torch import Tensor
 
 from cdl import graph as cgraph
 from cdl._config_fields import check_fields
-from cdl._io import atomic_json
+from cdl._io import DirLock, atomic_json
 from cdl._progress import progress
 from cdl.envs.registry import load_params
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
 from cdl.spec import VariableSpec
 from cdl.tasks.reward import RewardPredictor
 
-__all__ = ["TaskAgent", "TaskConfig", "TaskResult", "learn_task"]
+__all__ = ["Callback", "TaskAgent", "TaskConfig", "TaskResult", "learn_task"]
 
 
 @dataclasses.dataclass
@@ -72,10 +73,14 @@ class TaskConfig:
     seed: int = 0
     """Seeds the environments, the planner and the reward predictor."""
     out: str | None = None
-    """Directory for result.json, the figures, the agent and TensorBoard logs (``tb/``); None
-    keeps everything in memory."""
+    """The run directory: result.json, the figures, the agent, TensorBoard logs (``tb/``) and
+    checkpoints (:mod:`cdl.tasks.run_dir`); None keeps everything in memory."""
     progress: bool = True
     """Show a progress bar."""
+    checkpoint_minutes: float = 5.0
+    """Checkpoint at the first end of an episode round after this many minutes."""
+    checkpoint_every: int = 0
+    """Also checkpoint after every this many episode rounds (0: by time only)."""
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field."""
@@ -98,6 +103,13 @@ class TaskConfig:
             )
         if not (np.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
+        if not (np.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes > 0):
+            raise ValueError(
+                f"checkpoint_minutes must be a finite number > 0, got {self.checkpoint_minutes}"
+            )
+        every = self.checkpoint_every
+        if isinstance(every, bool) or not isinstance(every, int) or every < 0:
+            raise ValueError(f"checkpoint_every must be an integer >= 0, got {every!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -139,6 +151,13 @@ class TaskAgent:
         self.planner = planner
         self.seed = seed
         self._cem: CEM | None = None
+
+    def reseed(self, seed: int) -> None:
+        """Plan from fresh planner streams seeded with ``seed`` from the next :meth:`act` on
+        (and fresh beliefs): :func:`learn_task` reseeds at every episode round, so that a
+        resumed run plans with the streams the uninterrupted one had."""
+        self.seed = seed
+        self._cem = None
 
     def _reward(self, obs: Tensor, action: Tensor, next_obs: Tensor, goal: Tensor) -> Tensor:
         return self.predictor(obs, action, goal)
@@ -203,6 +222,13 @@ class _Store:
         """The stored rows, column by column (views, no copy)."""
         return {k: v[: self.size] for k, v in self.columns.items()}
 
+    def load(self, columns: dict[str, Tensor]) -> None:
+        """Hold the rows of ``columns`` (as :meth:`view` returned them) and nothing else."""
+        self.size = 0
+        self.columns = {}
+        if columns:
+            self.add(**columns)
+
 
 def _without_exploration(config: CEMConfig) -> CEMConfig:
     return dataclasses.replace(config, noise_std=0.0, random_prob=0.0)
@@ -253,11 +279,58 @@ def _run_episodes(
     return totals[:episodes]
 
 
-def learn_task(config: TaskConfig) -> TaskResult:
-    """Learn the task's reward predictor online and evaluate the agent (module docstring)."""
-    from cdl.train import TrainConfig, load_run
+Callback = Callable[[int, "TaskAgent", dict[str, float]], None]
+"""``callback(step, agent, info)``, called after every batched environment step."""
 
+
+def _round_seed(seed: int, round_: int, stream: int) -> int:
+    """The seed of episode round ``round_``'s env resets (``stream`` 0) or planner streams
+    (``stream`` 1): below ``2**62``, so ``seed + i`` of every env never wraps."""
+    state = np.random.SeedSequence([seed, round_, stream]).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(2))
+
+
+def learn_task(
+    config: TaskConfig,
+    resume: bool = False,
+    callback: Callback | None = None,
+    *,
+    overwrite: bool = False,
+) -> TaskResult:
+    """Learn the task's reward predictor online and evaluate the agent (module docstring).
+
+    With ``config.out`` the run directory is locked for the run (:class:`cdl._io.DirLock`) and
+    checkpointed at the ends of episode rounds (:mod:`cdl.tasks.run_dir`); ``resume=True``
+    continues the run stored there from its newest checkpoint (from step 0 when it has none),
+    exactly: the agent, the curve and ``result.json`` equal an uninterrupted run's. Without
+    ``resume``, a directory holding a task run of another config is refused unless
+    ``overwrite``; a run of the same config starts again from step 0."""
     config.validate()
+    if config.out is None:
+        if resume or overwrite:
+            raise ValueError("resume and overwrite need config.out, the run directory")
+        return _learn(config, None, False, False, callback)
+    run_dir = Path(config.out)
+    if resume:
+        from cdl.tasks.run_dir import CONFIG
+
+        if not (run_dir / CONFIG).exists():
+            raise ValueError(f"{run_dir} is not a task run: {run_dir / CONFIG} does not exist")
+    with DirLock(run_dir, "task run directory"):
+        return _learn(config, run_dir, resume, overwrite, callback)
+
+
+def _learn(
+    config: TaskConfig,
+    run_dir: Path | None,
+    resume: bool,
+    overwrite: bool,
+    callback: Callback | None,
+) -> TaskResult:
+    from cdl.tasks import run_dir as task_dir
+    from cdl.train import TrainConfig, load_run
+    from cdl.train.checkpoint import checkpoint_dir
+
     run = Path(config.model)
     train_config = TrainConfig.from_run(run)
     family = train_config.family()
@@ -282,6 +355,12 @@ def learn_task(config: TaskConfig) -> TaskResult:
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    ident: task_dir.TaskIdentity | None = None
+    if run_dir is not None:
+        model_checkpoint = checkpoint_dir(run)
+        assert model_checkpoint is not None  # load_run found it
+        ident = task_dir.identity(config, model_checkpoint, params)
+        task_dir.prepare(config, run_dir, ident, resume, overwrite)
     env = make_env()
     spec: VariableSpec = env.variables
     d = len(spec)
@@ -299,20 +378,49 @@ def learn_task(config: TaskConfig) -> TaskResult:
 
     rng = np.random.default_rng(config.seed)
     store = _Store(config.env_steps * config.num_envs)
-    obs, _ = env.reset(seed=config.seed)
-    fresh = np.zeros(config.num_envs, dtype=bool)  # this step only resets (NEXT_STEP)
-    episode = np.zeros(config.num_envs)
     finished: list[float] = []
     curve: list[dict[str, float]] = []
     losses: list[float] = []
-    begin = time.perf_counter()
-    bar = progress(config.env_steps, enabled=config.progress, unit="step", desc="task")
+    start, wall_time = 0, 0.0
+    if resume:
+        assert run_dir is not None and ident is not None
+        restored = task_dir.restore(run_dir, predictor, optimizer, rng, ident)
+        if restored is not None:
+            start, wall_time = restored.step, restored.wall_time
+            store.load(restored.loop["store"])
+            finished, losses = restored.loop["finished"], restored.loop["losses"]
+            curve = restored.loop["curve"]
+    length = int(env.episode_length)
+    if start % length and start != config.env_steps:
+        raise ValueError(
+            f"{run_dir}: its checkpoint is at step {start}, which ends no episode round of "
+            f"{length} steps: not a checkpoint of this run"
+        )
+
+    fresh = np.zeros(config.num_envs, dtype=bool)  # this step only resets (NEXT_STEP)
+    episode = np.zeros(config.num_envs)
+    bar = progress(
+        config.env_steps, initial=start, enabled=config.progress, unit="step", desc="task"
+    )
     writer = None
-    if config.out:
+    if run_dir is not None:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(Path(config.out) / "tb"))
-    for step in range(1, config.env_steps + 1):
+        purge = start * config.num_envs + 1 if start else 0  # keep the checkpoint's points
+        writer = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
+    begin = time.perf_counter() - wall_time
+    last_checkpoint = time.perf_counter()
+    step = start
+    obs: Any = None
+    while step < config.env_steps:
+        if step % length == 0:
+            # An episode round: every env starts an episode from seeds of the round, and the
+            # planner gets fresh streams, so a checkpoint here fixes everything after it.
+            r = step // length
+            obs, _ = env.reset(seed=_round_seed(config.seed, r, 0))
+            agent.reseed(_round_seed(config.seed, r, 1))
+            fresh[:] = False
+            episode[:] = 0.0
         goal = env.goal
         actions = agent.act(obs, goal)
         next_obs, reward, terminated, truncated, _ = env.step(actions)
@@ -330,6 +438,7 @@ def learn_task(config: TaskConfig) -> TaskResult:
         fresh = ended
         obs = next_obs
         data = store.view()
+        info: dict[str, float] = {}
         for _ in range(config.reward_updates):
             rows = torch.from_numpy(rng.integers(0, len(data["reward"]), config.batch_size))
             loss = predictor.loss(
@@ -339,6 +448,8 @@ def learn_task(config: TaskConfig) -> TaskResult:
             loss.backward()
             optimizer.step()
             losses.append(float(loss.detach()))
+        info["reward_loss"] = losses[-1]
+        step += 1
         if step % config.curve_every == 0 or step == config.env_steps:
             point = {
                 "env_steps": step * config.num_envs,
@@ -353,10 +464,21 @@ def learn_task(config: TaskConfig) -> TaskResult:
                         writer.add_scalar(f"task/{key}", value, int(point["env_steps"]))
             bar.set_postfix({k: f"{v:.3g}" for k, v in point.items() if k != "env_steps"})
         bar.update(1)
+        wall_time = time.perf_counter() - begin
+        round_end = step % length == 0
+        due = round_end and (
+            time.perf_counter() - last_checkpoint > 60 * config.checkpoint_minutes
+            or (config.checkpoint_every > 0 and (step // length) % config.checkpoint_every == 0)
+        )
+        if run_dir is not None and ident is not None and (due or step == config.env_steps):
+            loop = {"store": store.view(), "finished": finished, "losses": losses, "curve": curve}
+            task_dir.save(run_dir, predictor, optimizer, rng, step, wall_time, ident, loop)
+            last_checkpoint = time.perf_counter()
+        if callback is not None:
+            callback(step, agent, info)
     bar.close()
     if writer is not None:
         writer.close()
-    learn_s = time.perf_counter() - begin
 
     summary: dict[str, Any] = {
         "config": config.to_dict(),
@@ -367,7 +489,7 @@ def learn_task(config: TaskConfig) -> TaskResult:
         "kept": kept.tolist(),
         "variables": list(spec.names),
         "curve": curve,
-        "learn_time_s": round(learn_s, 3),
+        "learn_time_s": round(wall_time, 3),
     }
     n, b = config.eval_episodes, config.num_envs
     seed = config.seed + 1_000_003
@@ -390,6 +512,7 @@ def learn_task(config: TaskConfig) -> TaskResult:
             return random_rng.integers(0, a.n, len(o))
         return random_rng.uniform(a.low, a.high, (len(o), a.n)).astype(np.float32)
 
+    agent.reseed(config.seed)  # the evaluation's planner streams, however learning ended
     evaluation: dict[str, Any] = {}
     for cond, options in (("id", {}), ("ood", dict(task.ood_reset))):
         row: dict[str, Any] = {}
@@ -401,12 +524,11 @@ def learn_task(config: TaskConfig) -> TaskResult:
         row["random"] = _run_episodes(make_env, n, b, options, seed, random_actions, scale)
         evaluation[cond] = {k: {"mean": float(np.mean(v)), "episodes": v} for k, v in row.items()}
     summary["evaluation"] = evaluation
-    if config.out:
-        out = Path(config.out)
-        out.mkdir(parents=True, exist_ok=True)
-        agent.save(out / "agent")
-        atomic_json(out / "result.json", summary)
-        _figures(summary, out)
+    if run_dir is not None:
+        summary["run"] = ident
+        agent.save(run_dir / "agent")
+        atomic_json(run_dir / "result.json", summary)
+        _figures(summary, run_dir)
     return TaskResult(agent, summary)
 
 

@@ -22,6 +22,7 @@ import hashlib
 import os
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ __all__ = [
     "restore",
     "save_checkpoint",
     "verify",
+    "write_checkpoint",
 ]
 
 POINTER = "checkpoint"
@@ -98,14 +100,6 @@ def save_checkpoint(
     previous one. ``final_model``, where training ended with averaged weights, goes beside the
     raw weights as ``final_model``; ``identity`` (:func:`cdl.train.run_dir.identity`) is
     stored so that a checkpoint of another run is never resumed."""
-    name = f"step-{step:09d}"
-    root = run_dir / "checkpoints"
-    tmp = root / (name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    model.save(tmp / "model")
-    if final_model is not None:
-        final_model.save(tmp / "final_model")
     state: dict[str, Any] = {
         "step": step,
         "wall_time": wall_time,
@@ -116,7 +110,27 @@ def save_checkpoint(
     }
     if averager is not None:
         state["weight_average"] = averager.state
-    atomic_write(tmp / "state.pt", lambda fh: torch.save(state, fh))
+
+    def files(tmp: Path) -> None:
+        model.save(tmp / "model")
+        if final_model is not None:
+            final_model.save(tmp / "final_model")
+        atomic_write(tmp / "state.pt", lambda fh: torch.save(state, fh))
+
+    write_checkpoint(run_dir, step, files)
+
+
+def write_checkpoint(run_dir: Path, step: int, files: Callable[[Path], None]) -> Path:
+    """Write ``checkpoints/step-N`` completely (``files(directory)`` writes its files, then
+    ``manifest.json`` lists their SHA-256), then point ``checkpoint`` at it and remove the
+    previous one; returns the checkpoint's directory. The layout every run directory of the
+    package shares (training runs here, task runs in :mod:`cdl.tasks.run_dir`)."""
+    name = f"step-{step:09d}"
+    root = run_dir / "checkpoints"
+    tmp = root / (name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    files(tmp)
     atomic_json(tmp / MANIFEST, {p.name: _sha256(p) for p in sorted(tmp.iterdir())})
     final = root / name
     previous = checkpoint_dir(run_dir) if (run_dir / POINTER).exists() else None
@@ -132,6 +146,7 @@ def save_checkpoint(
     atomic_write(run_dir / POINTER, name)
     if previous is not None and previous != final.resolve():
         shutil.rmtree(previous, ignore_errors=True)
+    return final
 
 
 def _sha256(path: Path) -> str:
