@@ -13,6 +13,12 @@ evaluates only the kept variables' predictors; otherwise the variables outside t
 are given to the model as zeros (a causal model never reads them when predicting the kept
 ones).
 
+Learning runs in episode rounds: every ``episode_length`` steps all envs start new episodes
+from seeds of the round and the planner gets fresh streams seeded from it, so the end of a round
+is a complete state of the loop. With ``out`` it is checkpointed there, and
+``learn_task(config, resume=True)`` (``cdl task --resume DIR``) continues exactly; the run
+directory's layout and checks are :mod:`cdl.tasks.run_dir`'s.
+
 The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and
 as many out-of-distribution ones (the task's ``ood_reset``: chemical positions from
 ``N(0, 1000^2)``, as in the prediction evaluation), without exploration, beside the
