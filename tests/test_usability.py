@@ -172,3 +172,65 @@ def test_rgb_array_frames_draw_the_state() -> None:
         ChemicalEnv(num_envs=1, render_mode="human")
     with pytest.raises(ValueError, match="index"):
         env.frame(2)
+
+
+# ---------------------------------------------------------------------- copies
+def _future(env: object, steps: int, seed: int) -> np.ndarray:
+    """Observations, rewards and flags of ``steps`` steps (scripted physical actions, seeded
+    random chemical ones)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(steps):
+        if isinstance(env, PhysicalEnv):
+            actions = env.scripted_actions()
+        else:
+            actions = rng.integers(0, env.single_action_space.n, env.num_envs)  # type: ignore[attr-defined]
+        out = env.step(actions)  # type: ignore[attr-defined]
+        rows.append(np.concatenate([np.ravel(actions), *(np.ravel(x) for x in out[:4])]))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: ChemicalEnv(num_envs=5, num_objects=4, graph="collider", seed=3, episode_length=4),
+        lambda: PhysicalEnv(num_envs=5, num_random_objects=1, seed=3, episode_length=6),
+    ],
+    ids=["chemical", "physical"],
+)
+def test_copies_continue_exactly(make: object) -> None:
+    import copy
+    import pickle
+
+    env = make()  # type: ignore[operator]
+    env.reset(seed=11)
+    _future(env, 9, 0)  # mid-episode for some envs, an autoreset pending for others
+    copies = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    expected = _future(env, 20, 1)
+    for other in copies:
+        np.testing.assert_array_equal(_future(other, 20, 1), expected)
+        assert repr(other) == repr(env)  # the same mechanism and settings
+    # A copy is independent of its original: stepping one leaves the other where it was.
+    twin = copy.deepcopy(env)
+    before = twin._core.observe().copy()
+    _future(env, 3, 2)
+    np.testing.assert_array_equal(twin._core.observe(), before)
+
+
+def test_restoring_a_bad_snapshot_is_refused() -> None:
+    env = ChemicalEnv(num_envs=2, num_objects=3, seed=0)
+    colors, goals, positions, elapsed, needs_reset, rngs = env._chem.snapshot()
+    colors = colors.copy()
+    colors[1, 2] = 9
+    with pytest.raises(ValueError, match="snapshot colors: 9 is not a class index"):
+        env._chem.restore(colors, goals, positions, elapsed, needs_reset, rngs)
+    even = rngs.copy()
+    even[0, 1] &= ~np.uint64(1)
+    with pytest.raises(ValueError, match="not a state"):
+        env._chem.restore(*env._chem.snapshot()[:5], even)
+    phys = PhysicalEnv(num_envs=2, seed=0)
+    state = list(phys._phys.snapshot())
+    state[0] = state[0].copy()
+    state[0][0, 1] = state[0][0, 0]  # two objects on one cell
+    with pytest.raises(ValueError, match="two objects on cell"):
+        phys._phys.restore(*state)

@@ -3,6 +3,8 @@
 The Python modules of ``cdl`` wrap these functions; prefer those public APIs.
 """
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 from typing_extensions import final
@@ -109,6 +111,28 @@ class ChemicalCore:
         """Replace the goal colors ``[B, N]``."""
     def elapsed_steps(self) -> npt.NDArray[np.int64]:
         """Steps taken in the current episode of each env ``[B]``."""
+    def snapshot(
+        self,
+    ) -> tuple[
+        npt.NDArray[np.uint8],
+        npt.NDArray[np.uint8],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.int64],
+        npt.NDArray[np.bool_],
+        npt.NDArray[np.uint64],
+    ]:
+        """The dynamic state ``(colors [B, N], goals [B, N], positions [B, 2N], elapsed [B],
+        needs_reset [B], rng_states [B, 2])`` (the streams' states as high, low words)."""
+    def restore(
+        self,
+        colors: npt.NDArray[np.uint8],
+        goals: npt.NDArray[np.uint8],
+        positions: npt.NDArray[np.float32],
+        elapsed: npt.NDArray[np.int64],
+        needs_reset: npt.NDArray[np.bool_],
+        rng_states: npt.NDArray[np.uint64],
+    ) -> None:
+        """Put every env into a state that :meth:`snapshot` returned (checked first)."""
     def export_params(
         self,
     ) -> tuple[
@@ -327,6 +351,24 @@ class PhysicalCore:
         """Replace the goal cells ``[B, 2N]``."""
     def elapsed_steps(self) -> npt.NDArray[np.int64]:
         """Steps taken in the current episode of each env ``[B]``."""
+    def snapshot(self) -> tuple[npt.NDArray[Any], ...]:
+        """The dynamic state ``(cells [B, M], goals [B, N], elapsed [B], needs_reset [B],
+        success [B], rng_states [B, 2], policy_rng_states [B, 2], scripts [B, 7],
+        agent_counts [B, 7], random_counts [B, 7])``."""
+    def restore(
+        self,
+        cells: npt.NDArray[np.uint16],
+        goals: npt.NDArray[np.uint16],
+        elapsed: npt.NDArray[np.int64],
+        needs_reset: npt.NDArray[np.bool_],
+        success: npt.NDArray[np.bool_],
+        rng_states: npt.NDArray[np.uint64],
+        policy_rng_states: npt.NDArray[np.uint64],
+        scripts: npt.NDArray[np.uint16],
+        agent_counts: npt.NDArray[np.uint64],
+        random_counts: npt.NDArray[np.uint64],
+    ) -> None:
+        """Put every env into a state that :meth:`snapshot` returned (checked first)."""
     def move_counts(self) -> npt.NDArray[np.uint64]:
         """Move outcomes ``[2, 7]`` (agent, random objects) in ``PHYSICAL_OUTCOMES`` order."""
     def clear_counts(self) -> None: ...

@@ -590,6 +590,109 @@ impl ChemicalEnv {
             .flat_map(|c| c.t.iter().copied())
             .collect()
     }
+
+    /// Everything that, with the mechanism and the settings, determines the envs' future: an
+    /// env restored from it ([`Self::restore`]) steps exactly as this one does from here on.
+    pub fn snapshot(&self) -> Snapshot {
+        let mut s = Snapshot::default();
+        for c in &self.chunks {
+            s.colors.extend_from_slice(&c.colors);
+            s.goals.extend_from_slice(&c.goals);
+            s.positions.extend_from_slice(&c.pos);
+            s.elapsed.extend_from_slice(&c.t);
+            s.needs_reset.extend_from_slice(&c.needs_reset);
+            s.rng_states.extend(c.rngs.iter().map(Pcg64Mcg::state));
+        }
+        s
+    }
+
+    /// Puts every env into the state of `snapshot` (taken from envs of the same mechanism and
+    /// batch size); the whole snapshot is checked before any env changes.
+    pub fn restore(&mut self, snapshot: &Snapshot) -> Result<(), ChemicalError> {
+        let (b, n, c) = (self.num_envs, self.model.n(), self.model.c());
+        let s = snapshot;
+        Self::check_len("colors", s.colors.len(), &[b, n])?;
+        Self::check_len("goals", s.goals.len(), &[b, n])?;
+        Self::check_len("positions", s.positions.len(), &[b, 2 * n])?;
+        Self::check_len("elapsed", s.elapsed.len(), &[b])?;
+        Self::check_len("needs_reset", s.needs_reset.len(), &[b])?;
+        Self::check_len("rng_states", s.rng_states.len(), &[b])?;
+        let bad = |what: &str, i: usize, msg: String| ChemicalError::State {
+            env: i,
+            msg: format!("snapshot {what}: {msg}"),
+        };
+        for (i, row) in s
+            .colors
+            .chunks_exact(n)
+            .zip(s.goals.chunks_exact(n))
+            .enumerate()
+        {
+            if let Some(&v) = row.0.iter().chain(row.1).find(|&&v| usize::from(v) >= c) {
+                return Err(bad(
+                    "colors",
+                    i,
+                    format!("{v} is not a class index in [0, {c})"),
+                ));
+            }
+        }
+        if let Some(k) = s.positions.iter().position(|p| !p.is_finite()) {
+            return Err(bad("positions", k / (2 * n), "not finite".into()));
+        }
+        let length = self.cfg.episode_length;
+        if let Some(i) = s.elapsed.iter().position(|&t| t > length) {
+            return Err(bad(
+                "elapsed",
+                i,
+                format!("{} > episode length {length}", s.elapsed[i]),
+            ));
+        }
+        if let Some(i) = s.rng_states.iter().position(|&r| r & 1 == 0) {
+            return Err(bad(
+                "rng_states",
+                i,
+                "not a state of the stream (even)".into(),
+            ));
+        }
+        for (ci, chunk) in self.chunks.iter_mut().enumerate() {
+            let (start, len) = (ci * CHUNK, chunk.len());
+            let rows = start..start + len;
+            chunk
+                .colors
+                .copy_from_slice(&s.colors[start * n..(start + len) * n]);
+            chunk
+                .goals
+                .copy_from_slice(&s.goals[start * n..(start + len) * n]);
+            chunk
+                .pos
+                .copy_from_slice(&s.positions[2 * start * n..2 * (start + len) * n]);
+            chunk.t.copy_from_slice(&s.elapsed[rows.clone()]);
+            chunk
+                .needs_reset
+                .copy_from_slice(&s.needs_reset[rows.clone()]);
+            for (rng, &state) in chunk.rngs.iter_mut().zip(&s.rng_states[rows]) {
+                *rng = Pcg64Mcg::new(state);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The dynamic state of `B` chemical envs ([`ChemicalEnv::snapshot`]), env-major.
+#[derive(Debug, Clone, Default, PartialEq)]
+#[non_exhaustive]
+pub struct Snapshot {
+    /// Colors `[B, N]`.
+    pub colors: Vec<u8>,
+    /// Goal colors `[B, N]`.
+    pub goals: Vec<u8>,
+    /// Positions `[B, N, 2]`.
+    pub positions: Vec<f32>,
+    /// Steps taken in the current episode `[B]`.
+    pub elapsed: Vec<u32>,
+    /// Whether the env's next step only resets it (NEXT_STEP autoreset) `[B]`.
+    pub needs_reset: Vec<bool>,
+    /// The state of each env's `Pcg64Mcg` stream `[B]`.
+    pub rng_states: Vec<u128>,
 }
 
 impl cdl_engine::BatchedEngine for ChemicalEnv {
@@ -829,5 +932,33 @@ mod tests {
         let err = e.set_state(&state).unwrap_err().to_string();
         assert!(err.contains("env 2") && err.contains("obj0.y"), "{err}");
         assert!(e.set_ood_position_std(Some(f32::INFINITY)).is_err());
+    }
+
+    #[test]
+    fn a_restored_snapshot_continues_exactly() {
+        // More envs than one chunk, mid-episode, some with an autoreset pending.
+        let mut a = env("collider", 4, 3, CHUNK + 5, 2, None);
+        rollout(&mut a, 53, 0);
+        let snapshot = a.snapshot();
+        let mut b = env("collider", 4, 3, CHUNK + 5, 2, Some(1)); // the same mechanism, fresh
+        b.restore(&snapshot).unwrap();
+        assert_eq!(b.snapshot(), snapshot);
+        assert_eq!(rollout(&mut a, 30, 1), rollout(&mut b, 30, 1));
+        let mut wrong = snapshot.clone();
+        wrong.rng_states[3] &= !1;
+        let err = b.restore(&wrong).unwrap_err().to_string();
+        assert!(
+            err.contains("env 3") && err.contains("not a state"),
+            "{err}"
+        );
+        wrong = snapshot.clone();
+        wrong.colors.pop();
+        assert!(
+            b.restore(&wrong)
+                .unwrap_err()
+                .to_string()
+                .contains("colors")
+        );
+        assert_eq!(b.snapshot().colors.len(), snapshot.colors.len()); // nothing changed
     }
 }

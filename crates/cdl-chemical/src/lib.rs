@@ -67,7 +67,7 @@ mod env;
 pub use cdl_parallel::install_fork_guard;
 pub use cpt::{Cpt, INIT_BIAS, INIT_GAIN};
 pub use dag::{Dag, NAMES};
-pub use env::{CHUNK, ChemicalEnv, Config, Model};
+pub use env::{CHUNK, ChemicalEnv, Config, Model, Snapshot};
 
 use thiserror::Error;
 

@@ -234,6 +234,32 @@ pub struct PhysicalEnv {
     random_counts: Vec<MoveCounts>,
 }
 
+/// The dynamic state of `B` physical envs ([`PhysicalEnv::snapshot`]), env-major.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[non_exhaustive]
+pub struct Snapshot {
+    /// Packed cells (`y << 8 | x`) of every object `[B, M]`.
+    pub cells: Vec<u16>,
+    /// Packed goal cells of the controllable objects `[B, N]`.
+    pub goals: Vec<u16>,
+    /// Steps taken in the current episode `[B]`.
+    pub elapsed: Vec<u32>,
+    /// Whether the env's next step only resets it (NEXT_STEP autoreset) `[B]`.
+    pub needs_reset: Vec<bool>,
+    /// Whether every controllable object is on its goal `[B]`.
+    pub success: Vec<bool>,
+    /// The states of the dynamics' random streams `[B]`.
+    pub rng_states: Vec<u128>,
+    /// The states of the policies' random streams `[B]`.
+    pub policy_rng_states: Vec<u128>,
+    /// The scripted policy's state per env, as 7 words (kind, then its fields).
+    pub scripts: Vec<[u16; 7]>,
+    /// Per-env counts of the agent's move outcomes `[B, 7]`.
+    pub agent_counts: Vec<[u64; 7]>,
+    /// Per-env counts of the random objects' move outcomes `[B, 7]`.
+    pub random_counts: Vec<[u64; 7]>,
+}
+
 fn check_len(
     argument: &'static str,
     len: usize,
@@ -614,6 +640,107 @@ impl PhysicalEnv {
         }
         self.goals = goals;
         self.update_success();
+        Ok(())
+    }
+
+    /// Everything that, with the board and the settings, determines the envs' future (the
+    /// scripted policy's state included): envs restored from it ([`Self::restore`]) step and
+    /// act exactly as these do from here on.
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            cells: self.cells.clone(),
+            goals: self.goals.clone(),
+            elapsed: self.steps.clone(),
+            needs_reset: self.needs_reset.clone(),
+            success: self.success.clone(),
+            rng_states: self.rngs.iter().map(Pcg64Mcg::state).collect(),
+            policy_rng_states: self.policy_rngs.iter().map(Pcg64Mcg::state).collect(),
+            scripts: self.scripts.iter().map(|s| s.to_words()).collect(),
+            agent_counts: self.agent_counts.iter().map(|c| c.0).collect(),
+            random_counts: self.random_counts.iter().map(|c| c.0).collect(),
+        }
+    }
+
+    /// Puts every env into the state of `snapshot` (taken from envs of the same board and batch
+    /// size); the whole snapshot is checked before any env changes.
+    pub fn restore(&mut self, snapshot: &Snapshot) -> Result<(), PhysicalError> {
+        let (b, m, n) = (
+            self.num_envs,
+            self.board.total_objects(),
+            self.board.num_objects(),
+        );
+        let s = snapshot;
+        check_len("cells", s.cells.len(), b, m)?;
+        check_len("goals", s.goals.len(), b, n)?;
+        for (name, len) in [
+            ("elapsed", s.elapsed.len()),
+            ("needs_reset", s.needs_reset.len()),
+            ("success", s.success.len()),
+            ("rng_states", s.rng_states.len()),
+            ("policy_rng_states", s.policy_rng_states.len()),
+            ("scripts", s.scripts.len()),
+            ("agent_counts", s.agent_counts.len()),
+            ("random_counts", s.random_counts.len()),
+        ] {
+            check_len(name, len, b, 1)?;
+        }
+        let bad = |message: String| PhysicalError::Config {
+            argument: "snapshot",
+            message,
+        };
+        let (w, h) = (self.board.width(), self.board.height());
+        for (name, values, per) in [("cells", &s.cells, m), ("goals", &s.goals, n)] {
+            for (env, row) in values.chunks_exact(per).enumerate() {
+                for (k, &c) in row.iter().enumerate() {
+                    if usize::from(cell_x(c)) >= w || usize::from(cell_y(c)) >= h {
+                        return Err(bad(format!(
+                            "{name} of env {env}: cell {c} is off the board"
+                        )));
+                    }
+                    if row[..k].contains(&c) {
+                        return Err(bad(format!("{name} of env {env}: two objects on cell {c}")));
+                    }
+                }
+            }
+        }
+        if let Some(env) = s.elapsed.iter().position(|&t| t > self.episode.max_steps) {
+            return Err(bad(format!(
+                "elapsed of env {env} exceeds the episode length"
+            )));
+        }
+        let odd = |v: &[u128]| v.iter().position(|&r| r & 1 == 0);
+        if let Some(env) = odd(&s.rng_states).or(odd(&s.policy_rng_states)) {
+            return Err(bad(format!(
+                "random stream of env {env}: not a state (even)"
+            )));
+        }
+        let scripts = s
+            .scripts
+            .iter()
+            .enumerate()
+            .map(|(env, &words)| {
+                Script::from_words(words, &self.board)
+                    .ok_or_else(|| bad(format!("script of env {env}: {words:?} is not a script")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        self.cells.copy_from_slice(&s.cells);
+        self.goals.copy_from_slice(&s.goals);
+        self.steps.copy_from_slice(&s.elapsed);
+        self.needs_reset.copy_from_slice(&s.needs_reset);
+        self.success.copy_from_slice(&s.success);
+        for (rng, &state) in self.rngs.iter_mut().zip(&s.rng_states) {
+            *rng = Pcg64Mcg::new(state);
+        }
+        for (rng, &state) in self.policy_rngs.iter_mut().zip(&s.policy_rng_states) {
+            *rng = Pcg64Mcg::new(state);
+        }
+        self.scripts = scripts;
+        for (c, &v) in self.agent_counts.iter_mut().zip(&s.agent_counts) {
+            *c = MoveCounts(v);
+        }
+        for (c, &v) in self.random_counts.iter_mut().zip(&s.random_counts) {
+            *c = MoveCounts(v);
+        }
         Ok(())
     }
 

@@ -78,7 +78,7 @@ mod rules;
 mod truth;
 
 pub use cdl_parallel::install_fork_guard;
-pub use env::{MoveCounts, PhysicalEnv, StepOutput};
+pub use env::{MoveCounts, PhysicalEnv, Snapshot, StepOutput};
 pub use policy::{LIGHTER_TARGET_PROB, Policy, RANDOM_ACTION_PROB, WALL_PROB};
 pub use rules::{
     Board, MAX_OBJECTS, MAX_SIDE, MINUS_X, MINUS_Y, NUM_DIRECTIONS, Outcome, PLUS_X, PLUS_Y, STAY,

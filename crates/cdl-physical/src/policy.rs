@@ -71,6 +71,65 @@ pub(crate) enum Script {
     },
 }
 
+impl Script {
+    /// The script as 7 words: kind (0 idle, 1 push, 2 wall), then the fields in order.
+    pub(crate) fn to_words(self) -> [u16; 7] {
+        match self {
+            Script::Idle => [0; 7],
+            Script::Push {
+                mover,
+                target,
+                approach,
+                pushes,
+                last,
+                along_x,
+            } => [
+                1,
+                u16::from(mover),
+                u16::from(target),
+                approach,
+                pushes,
+                last,
+                u16::from(along_x),
+            ],
+            Script::Wall {
+                mover,
+                direction,
+                moves,
+            } => [2, u16::from(mover), u16::from(direction), moves, 0, 0, 0],
+        }
+    }
+
+    /// The script of [`Self::to_words`]'s words, or `None` when they describe none on `board`.
+    pub(crate) fn from_words(w: [u16; 7], board: &Board) -> Option<Script> {
+        let (n, m) = (board.num_objects() as u16, board.total_objects() as u16);
+        let on_board = |c: u16| {
+            c == NO_CELL
+                || (usize::from(cell_x(c)) < board.width()
+                    && usize::from(cell_y(c)) < board.height())
+        };
+        match w[0] {
+            0 if w[1..].iter().all(|&x| x == 0) => Some(Script::Idle),
+            1 if w[1] < n && w[2] < m && on_board(w[5]) && w[6] <= 1 => Some(Script::Push {
+                mover: w[1] as u8,
+                target: w[2] as u8,
+                approach: w[3],
+                pushes: w[4],
+                last: w[5],
+                along_x: w[6] == 1,
+            }),
+            2 if w[1] < n && (1..NUM_DIRECTIONS as u16).contains(&w[2]) && w[4..] == [0; 3] => {
+                Some(Script::Wall {
+                    mover: w[1] as u8,
+                    direction: w[2] as u8,
+                    moves: w[3],
+                })
+            }
+            _ => None,
+        }
+    }
+}
+
 fn new_script(board: &Board, rng: &mut Pcg64Mcg) -> Script {
     let (n, m) = (board.num_objects(), board.total_objects());
     let mover = rng.random_range(0..n) as u8;

@@ -332,3 +332,28 @@ fn uniform_actions_and_random_directions_are_uniform() {
     // 4 degrees of freedom: P(chi2 > 18.47) = 0.001.
     assert!(chi_square(&by_direction) < 18.47, "{by_direction:?}");
 }
+
+#[test]
+fn a_restored_snapshot_continues_exactly() {
+    // Mid-episode, scripts running, move counts taken, with a random object.
+    let mut a = make(300, 1, 4, Some(2));
+    trajectory(&mut a, 137);
+    let snapshot = a.snapshot();
+    let mut b = make(300, 1, 77, Some(1));
+    b.restore(&snapshot).unwrap();
+    assert_eq!(b.snapshot(), snapshot);
+    assert_eq!(trajectory(&mut a, 120), trajectory(&mut b, 120));
+    assert_eq!(a.move_counts(), b.move_counts());
+    let mut wrong = snapshot.clone();
+    wrong.scripts[5] = [7, 0, 0, 0, 0, 0, 0];
+    let err = b.restore(&wrong).unwrap_err().to_string();
+    assert!(err.contains("script of env 5"), "{err}");
+    wrong = snapshot.clone();
+    wrong.cells[0] = 0x0909; // (9, 9) is off the 5 x 5 board
+    assert!(
+        b.restore(&wrong)
+            .unwrap_err()
+            .to_string()
+            .contains("off the board")
+    );
+}

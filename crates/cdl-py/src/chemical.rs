@@ -363,6 +363,83 @@ impl ChemicalCore {
         Array1::from(steps).into_pyarray(py)
     }
 
+    /// The dynamic state `(colors [B, N], goals [B, N], positions [B, 2N], elapsed [B],
+    /// needs_reset [B], rng_states [B, 2])`: the random streams' 128-bit states as (high, low)
+    /// words. [`Self::restore`] of it gives envs that step exactly as these do from here on.
+    #[allow(clippy::type_complexity)]
+    fn snapshot<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> (
+        Bound<'py, PyArray2<u8>>,
+        Bound<'py, PyArray2<u8>>,
+        Bound<'py, PyArray2<f32>>,
+        Bound<'py, PyArray1<i64>>,
+        Bound<'py, PyArray1<bool>>,
+        Bound<'py, PyArray2<u64>>,
+    ) {
+        let s = self.env.snapshot();
+        let (b, n) = (self.env.num_envs(), self.num_objects());
+        let words: Vec<u64> = s
+            .rng_states
+            .iter()
+            .flat_map(|&r| [(r >> 64) as u64, r as u64])
+            .collect();
+        (
+            Array2::from_shape_vec((b, n), s.colors)
+                .expect("b * n")
+                .into_pyarray(py),
+            Array2::from_shape_vec((b, n), s.goals)
+                .expect("b * n")
+                .into_pyarray(py),
+            Array2::from_shape_vec((b, 2 * n), s.positions)
+                .expect("b * 2n")
+                .into_pyarray(py),
+            Array1::from(s.elapsed.into_iter().map(i64::from).collect::<Vec<_>>()).into_pyarray(py),
+            Array1::from(s.needs_reset).into_pyarray(py),
+            Array2::from_shape_vec((b, 2), words)
+                .expect("b * 2")
+                .into_pyarray(py),
+        )
+    }
+
+    /// Puts every env into a state that [`Self::snapshot`] returned (checked first).
+    fn restore(
+        &mut self,
+        colors: PyReadonlyArray2<'_, u8>,
+        goals: PyReadonlyArray2<'_, u8>,
+        positions: PyReadonlyArray2<'_, f32>,
+        elapsed: PyReadonlyArray1<'_, i64>,
+        needs_reset: PyReadonlyArray1<'_, bool>,
+        rng_states: PyReadonlyArray2<'_, u64>,
+    ) -> PyResult<()> {
+        let mut s = cdl_chemical::Snapshot::default();
+        s.colors = to_vec(&colors);
+        s.goals = to_vec(&goals);
+        s.positions = to_vec(&positions);
+        s.elapsed = elapsed
+            .as_array()
+            .iter()
+            .map(|&t| u32::try_from(t))
+            .collect::<Result<_, _>>()
+            .map_err(|_| PyValueError::new_err("elapsed must be in [0, 2**32)"))?;
+        s.needs_reset = to_vec(&needs_reset);
+        let words = rng_states.as_array();
+        if words.ncols() != 2 {
+            return Err(shape_error(
+                "rng_states",
+                &[words.nrows(), 2],
+                words.shape(),
+            ));
+        }
+        s.rng_states = words
+            .rows()
+            .into_iter()
+            .map(|w| (u128::from(w[0]) << 64) | u128::from(w[1]))
+            .collect();
+        Ok(self.env.restore(&s).map_err(CoreError::from)?)
+    }
+
     /// `(w1, b1, w2, b2, dag)`: CPT parameters in torch layout and the DAG.
     #[allow(clippy::type_complexity)]
     fn export_params<'py>(

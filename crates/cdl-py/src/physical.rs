@@ -234,6 +234,108 @@ impl PhysicalCore {
         steps.into_pyarray(py)
     }
 
+    /// The dynamic state `(cells [B, M], goals [B, N], elapsed [B], needs_reset [B],
+    /// success [B], rng_states [B, 2], policy_rng_states [B, 2], scripts [B, 7],
+    /// agent_counts [B, 7], random_counts [B, 7])`; random streams as (high, low) words.
+    /// [`Self::restore`] of it gives envs that step and act exactly as these do from here on.
+    fn snapshot<'py>(&self, py: Python<'py>) -> Bound<'py, pyo3::types::PyTuple> {
+        let s = self.env.snapshot();
+        let b = self.env.num_envs();
+        let words = |v: &[u128]| -> Bound<'py, PyArray2<u64>> {
+            let flat: Vec<u64> = v
+                .iter()
+                .flat_map(|&r| [(r >> 64) as u64, r as u64])
+                .collect();
+            Array2::from_shape_vec((b, 2), flat)
+                .expect("b * 2")
+                .into_pyarray(py)
+        };
+        let rows = |v: Vec<u16>| -> Bound<'py, PyArray2<u16>> {
+            let cols = v.len() / b;
+            Array2::from_shape_vec((b, cols), v)
+                .expect("b rows")
+                .into_pyarray(py)
+        };
+        let table = |v: &[[u64; 7]]| -> Bound<'py, PyArray2<u64>> {
+            let flat: Vec<u64> = v.iter().flatten().copied().collect();
+            Array2::from_shape_vec((b, 7), flat)
+                .expect("b * 7")
+                .into_pyarray(py)
+        };
+        let scripts: Vec<u16> = s.scripts.iter().flatten().copied().collect();
+        let elapsed: Vec<i64> = s.elapsed.iter().map(|&t| i64::from(t)).collect();
+        let items: Vec<Bound<'py, PyAny>> = vec![
+            rows(s.cells).into_any(),
+            rows(s.goals).into_any(),
+            elapsed.into_pyarray(py).into_any(),
+            s.needs_reset.into_pyarray(py).into_any(),
+            s.success.into_pyarray(py).into_any(),
+            words(&s.rng_states).into_any(),
+            words(&s.policy_rng_states).into_any(),
+            rows(scripts).into_any(),
+            table(&s.agent_counts).into_any(),
+            table(&s.random_counts).into_any(),
+        ];
+        pyo3::types::PyTuple::new(py, items).expect("a tuple of arrays")
+    }
+
+    /// Puts every env into a state that [`Self::snapshot`] returned (checked first).
+    #[allow(clippy::too_many_arguments)]
+    fn restore(
+        &mut self,
+        cells: PyReadonlyArray2<'_, u16>,
+        goals: PyReadonlyArray2<'_, u16>,
+        elapsed: PyReadonlyArray1<'_, i64>,
+        needs_reset: PyReadonlyArray1<'_, bool>,
+        success: PyReadonlyArray1<'_, bool>,
+        rng_states: PyReadonlyArray2<'_, u64>,
+        policy_rng_states: PyReadonlyArray2<'_, u64>,
+        scripts: PyReadonlyArray2<'_, u16>,
+        agent_counts: PyReadonlyArray2<'_, u64>,
+        random_counts: PyReadonlyArray2<'_, u64>,
+    ) -> PyResult<()> {
+        fn rows<T: Copy + numpy::Element, const K: usize>(
+            name: &str,
+            a: &PyReadonlyArray2<'_, T>,
+        ) -> PyResult<Vec<[T; K]>> {
+            let a = a.as_array();
+            if a.ncols() != K {
+                return Err(PyValueError::new_err(format!(
+                    "{name} must have {K} columns, got shape {:?}",
+                    a.shape()
+                )));
+            }
+            Ok(a.rows()
+                .into_iter()
+                .map(|r| std::array::from_fn(|k| r[k]))
+                .collect())
+        }
+        let states = |name: &str, a: &PyReadonlyArray2<'_, u64>| -> PyResult<Vec<u128>> {
+            Ok(rows::<u64, 2>(name, a)?
+                .into_iter()
+                .map(|[hi, lo]| (u128::from(hi) << 64) | u128::from(lo))
+                .collect())
+        };
+        let flat = |a: &PyReadonlyArray2<'_, u16>| a.as_array().iter().copied().collect();
+        let mut s = cdl_physical::Snapshot::default();
+        s.cells = flat(&cells);
+        s.goals = flat(&goals);
+        s.elapsed = elapsed
+            .as_array()
+            .iter()
+            .map(|&t| u32::try_from(t))
+            .collect::<Result<_, _>>()
+            .map_err(|_| PyValueError::new_err("elapsed must be in [0, 2**32)"))?;
+        s.needs_reset = needs_reset.as_array().iter().copied().collect();
+        s.success = success.as_array().iter().copied().collect();
+        s.rng_states = states("rng_states", &rng_states)?;
+        s.policy_rng_states = states("policy_rng_states", &policy_rng_states)?;
+        s.scripts = rows::<u16, 7>("scripts", &scripts)?;
+        s.agent_counts = rows::<u64, 7>("agent_counts", &agent_counts)?;
+        s.random_counts = rows::<u64, 7>("random_counts", &random_counts)?;
+        Ok(self.env.restore(&s).map_err(CoreError::from)?)
+    }
+
     /// Move outcomes `[2, 7]` (row 0: agent moves, row 1: random objects' moves; columns in the
     /// order of `PHYSICAL_OUTCOMES`) since construction or `clear_counts`.
     fn move_counts<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<u64>> {

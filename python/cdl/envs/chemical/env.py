@@ -334,6 +334,39 @@ class ChemicalEnv(RustVectorEnv):
         :meth:`from_params` needs to rebuild this mechanism (save with ``np.savez``)."""
         return dict(zip(_PARAM_KEYS, self._chem.export_params(), strict=True))
 
+    # --- copies ------------------------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state to pickle or copy: the mechanism (:meth:`export_params`), the settings and
+        the exact dynamic state of every env, random streams included, so that a copy
+        (``copy.deepcopy``, ``pickle``) steps exactly as the original does from here on."""
+        core = self._chem
+        return {
+            "params": self.export_params(),
+            "settings": {
+                "num_envs": self.num_envs,
+                "seed": self.seed,
+                "position_std": core.position_std,
+                "episode_length": core.episode_length,
+                "ood_position_std": core.ood_position_std,
+                "goal_interventions": core.goal_interventions,
+                "copy": self.copy,
+            },
+            "graph": self.graph,
+            "render_mode": self.render_mode,
+            "reset_once": self._reset_once,
+            "snapshot": core.snapshot(),
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        env = ChemicalEnv.from_params(state["params"], **state["settings"])
+        self.__dict__.update(env.__dict__)
+        self.graph = state["graph"]
+        self.render_mode = state["render_mode"]
+        self._reset_once = state["reset_once"]
+        self._chem.restore(*state["snapshot"])
+        self._obs[:] = self._chem.observe()
+
     def frame(self, index: int) -> npt.NDArray[np.uint8]:
         """A uint8 ``[H, W, 3]`` picture of env ``index``: one tile per object in its colour,
         the goal colour under it, a white frame where they agree (:mod:`cdl.envs._render`)."""

@@ -446,6 +446,37 @@ class PhysicalEnv(RustVectorEnv):
             )
         return truth.graph
 
+    # --- copies ------------------------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state to pickle or copy: the board, the settings and the exact dynamic state of
+        every env (random streams and the scripted policy's state included), so that a copy
+        (``copy.deepcopy``, ``pickle``) steps and acts exactly as the original from here on."""
+        return {
+            "settings": {
+                "num_envs": self.num_envs,
+                "width": self.width,
+                "height": self.height,
+                "num_objects": self.num_objects,
+                "num_random_objects": self.num_random_objects,
+                "weights": self.weights[: self.num_objects],
+                "seed": self.seed,
+                "episode_length": self.episode_length,
+                "goal_steps": self.goal_steps,
+                "copy": self.copy,
+                "render_mode": self.render_mode,
+            },
+            "reset_once": self._reset_once,
+            "snapshot": self._phys.snapshot(),
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        env = PhysicalEnv(**state["settings"])
+        self.__dict__.update(env.__dict__)
+        self._reset_once = state["reset_once"]
+        self._phys.restore(*state["snapshot"])
+        self._obs[:] = self._phys.observe()
+
     def frame(self, index: int) -> npt.NDArray[np.uint8]:
         """A uint8 ``[H, W, 3]`` picture of env ``index``: the grid, the objects (controllable
         ones in their own hue, darker when heavier; random ones grey) and the goal cells
