@@ -7,7 +7,8 @@
 //! action) and its partition by `cdl-graph`, and compares the rollout with the mechanism: an
 //! intervention on object `k` may change the colors of `k` and its DAG descendants and of no
 //! other object, so every color change seen is checked against the DAG, and the share of
-//! transitions in which each object changes is printed per intervened object.
+//! transitions in which each object changes is printed per intervened object. `cargo test` runs
+//! it with the default arguments.
 
 use cdl_chemical::{ChemicalEnv, Config, Cpt, Dag, Model};
 use cdl_graph::CausalGraph;
@@ -16,7 +17,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let graph = args.get(1).map_or("chain", String::as_str);
     let number = |i: usize, default: usize| args.get(i).map_or(Ok(default), |s| s.parse());
-    let (b, steps) = (number(2, 256)?, number(3, 200)?);
+    run(graph, number(2, 256)?, number(3, 200)?)
+}
+
+/// Rolls out `b` envs over the DAG `graph` for `steps` steps and checks them (see above).
+fn run(graph: &str, b: usize, steps: usize) -> Result<(), Box<dyn std::error::Error>> {
     let (n, c) = (5, 5);
     let dag = Dag::named(graph, n, 0)?;
     let model = Model::new(dag.clone(), Cpt::random(n, c, 0))?;
@@ -94,4 +99,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let total: u64 = interventions.iter().sum();
     println!("\n{total} transitions of {b} envs: every color change is explained by the DAG");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_example_runs_with_its_defaults() {
+        super::run("chain", 256, 200).unwrap();
+    }
 }

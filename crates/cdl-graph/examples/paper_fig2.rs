@@ -6,6 +6,7 @@
 //! the split into controllable, action-relevant and action-irrelevant variables, the
 //! abstraction `phi(s) = (s^C, s^R)` with its graph, and which variables each one reaches in
 //! `k` steps; then checks the split the paper states, with and without the dashed edge.
+//! `cargo test` runs it too.
 
 use cdl_graph::{CausalGraph, GraphError, Partition};
 
@@ -83,4 +84,12 @@ fn main() -> Result<(), GraphError> {
     );
     println!("\nthe split matches the paper's Fig. 2 (b), with or without the dashed edge");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_example_runs() {
+        super::main().unwrap();
+    }
 }

@@ -7,7 +7,8 @@
 //! settings (horizon 3, 64 candidates, 32 elites, 5 rounds): the candidates of all `B` problems
 //! are scored at once by a second batch of `B * 64` simulators put into the envs' current
 //! states and goals, one rollout per candidate. The planner's episode reward is printed beside
-//! that of uniformly random actions in the same envs (same seeds).
+//! that of uniformly random actions in the same envs (same seeds). `cargo test` runs it with the
+//! default arguments.
 
 use cdl_chemical::{ChemicalEnv, ChemicalError, Config, Cpt, Dag, Model};
 use cdl_plan::{ActionSpace, Cem, CemConfig};
@@ -94,7 +95,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let graph = args.get(1).map_or("collider", String::as_str);
     let number = |i: usize, default: usize| args.get(i).map_or(Ok(default), |s| s.parse());
-    let (b, episodes) = (number(2, 16)?, number(3, 2)?);
+    run(graph, number(2, 16)?, number(3, 2)?)
+}
+
+/// Plans in `b` envs over the DAG `graph` for `episodes` episodes, and with random actions.
+fn run(graph: &str, b: usize, episodes: usize) -> Result<(), Box<dyn std::error::Error>> {
     let (n, c) = (5, 5);
     let model = Model::new(Dag::named(graph, n, 0)?, Cpt::random(n, c, 0))?;
     let config = CemConfig::new(3, 64, 32);
@@ -139,4 +144,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "planning with the true simulator beats random actions"
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_example_runs_with_its_defaults() {
+        super::run("collider", 16, 2).unwrap();
+    }
 }

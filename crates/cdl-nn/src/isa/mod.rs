@@ -2,10 +2,10 @@
 //! choice.
 //!
 //! [`Isa`] names an instruction set the kernels have paths for; [`Isa::detect`] is the best one
-//! this CPU has (read once from [`cdl_parallel::cpu_features`]). The mathematics is written once, in the
-//! stages of the other modules, generic over a [`Simd`] token: a zero-sized value that only
-//! this module creates, and only on a CPU with its features, so holding one is the proof that
-//! its loops may run. [`Isa::run`] compiles a [`Stage`] for AVX2 + FMA where the set has them
+//! this CPU has (read once from [`cdl_parallel::cpu_features`]). The mathematics is written
+//! once, in the stages of the other modules, generic over a [`Simd`] token: a zero-sized value
+//! that only this module creates, and only on a CPU with its features, so holding one is the
+//! proof that its loops may run. [`Isa::run`] compiles a [`Stage`] for AVX2 + FMA where the set has them
 //! (the stage's plain loops then auto-vectorise to eight lanes; no multiply-add is ever fused,
 //! so no bit changes) and hands it the token.
 //!
