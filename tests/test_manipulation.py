@@ -375,6 +375,10 @@ def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
     assert (result.transitions, result.chunks, result.collected_chunks) == (50, 3, 3)
     spec = json.loads((out / "spec.json").read_text())
     assert spec["env"] == "manipulation" and spec["env_kwargs"]["horizon"] == 20
+    assert spec["complete"] is True
+    assert spec["chunks"] == [
+        {"file": f"chunk-00000{k}.npz", "rows": rows} for k, rows in enumerate((20, 20, 10))
+    ]
     assert spec["variables"] == variables().to_dict()
     data = _read(out)
     assert data["obs"].dtype == np.float32 and data["obs"].shape == (50, 23)
@@ -390,6 +394,8 @@ def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
     np.testing.assert_array_equal(loaded.next_obs, data["next_obs"])
     first = (out / "chunk-000001.npz").read_bytes()
     (out / "chunk-000001.npz").unlink()
+    with pytest.raises(ValueError, match=r"misses chunk\(s\) \['chunk-000001.npz'\]"):
+        TransitionDataset.load(out)  # the manifest names what is missing
     again = collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, progress=False)
     assert again.collected_chunks == 1
     np.testing.assert_array_equal(

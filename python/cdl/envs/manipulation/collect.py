@@ -5,7 +5,10 @@ in ``workers`` processes, each with its own robosuite scene, and writes the proj
 dataset format::
 
     OUT/spec.json          {"variables": VariableSpec.to_dict(), "env": "manipulation",
-                            "env_kwargs": {"horizon": H, "robot": "UR5e"}}
+                            "env_kwargs": {"horizon": H, "robot": "UR5e"}, "complete": false}
+                           while collecting; when every chunk is there, rewritten with
+                           "complete": true and the manifest "chunks": [{"file": ..., "rows":
+                           n}, ...], which the reader checks (cdl.data.dataset)
     OUT/collect.json       the collection settings (checked on resume)
     OUT/chunk-000000.npz   obs float32 [n, 23], action float32 [n, 4], next_obs float32 [n, 23],
                            episode int64 [n]
@@ -171,8 +174,6 @@ def _worker(
 
 
 def _prepare(out: Path, settings: CollectSettings) -> None:
-    from cdl.envs.manipulation.env import variables
-
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".chunk-*.npz.tmp-*"):  # chunks in flight when a run was killed
         stale.unlink()
@@ -187,12 +188,23 @@ def _prepare(out: Path, settings: CollectSettings) -> None:
             )
     else:
         atomic_json(meta, wanted)
-    spec = {
+    atomic_json(out / "spec.json", _spec(settings, None))
+
+
+def _spec(settings: CollectSettings, chunks: list[tuple[str, int]] | None) -> dict[str, Any]:
+    """``spec.json``: incomplete without ``chunks``, else with their manifest (the format of
+    :func:`cdl.data.dataset.write_spec`, which this package does not import)."""
+    from cdl.envs.manipulation.env import variables
+
+    spec: dict[str, Any] = {
         "variables": variables().to_dict(),
         "env": ENV_NAME,
         "env_kwargs": {"horizon": settings.horizon, "robot": settings.robot},
+        "complete": chunks is not None,
     }
-    atomic_json(out / "spec.json", spec)
+    if chunks is not None:
+        spec["chunks"] = [{"file": name, "rows": rows} for name, rows in chunks]
+    return spec
 
 
 def collect(
@@ -259,6 +271,14 @@ def _collect(
             cpu = _collect_parallel(path, settings, transitions, missing, workers, meter)
     finally:
         meter.close()
+    manifest = [
+        (chunk_path(path, k).name, _chunk_rows(settings, transitions, k)) for k in range(chunks)
+    ]
+    found = {name: _existing_rows(path / name) for name, _ in manifest}
+    wrong = [name for name, rows in manifest if found[name] != rows]
+    if wrong:
+        raise RuntimeError(f"{path}: chunk(s) {wrong} missing or short after collection")
+    atomic_json(path / "spec.json", _spec(settings, manifest))
     return CollectResult(
         out=path,
         transitions=transitions,
