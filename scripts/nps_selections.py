@@ -7,7 +7,8 @@ that seed's dataset (``GRID_DIR/data/<graph>-seed<k>``; numpy seed 0), and print
 variables, the share of (state, color) pairs whose chosen contextual parent (the argmax of
 :meth:`cdl.models.NPS.selections`) is a position, the action, another color or the color itself,
 on the states as they are (ID) and with every position replaced by an ``N(0, sigma^2)`` draw
-(OOD, as the prediction protocol does). Prints a Markdown table.
+(OOD, as the prediction protocol does), and the share of color values that do not change in those
+transitions (the 1-step accuracy of predicting every color unchanged). Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ def main() -> int:
     parser.add_argument("--sigma", type=float, default=1000.0)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print("| seed | states | " + " | ".join(KINDS) + " |")
-    print("|---|---|" + "---|" * len(KINDS))
+    print("| seed | states | " + " | ".join(KINDS) + " | colors unchanged |")
+    print("|---|---|" + "---|" * (len(KINDS) + 1))
     for run in sorted((args.grid / "runs" / args.graph / "nps").glob("seed*")):
         if not (run / "result.json").exists():
             continue
@@ -61,13 +62,15 @@ def main() -> int:
         idx = rng.choice(len(data), min(args.states, len(data)), replace=False)
         obs, action = torch.from_numpy(data.obs[idx]), torch.from_numpy(data.action[idx])
         positions = [i for i in range(obs.shape[1]) if not model.spec[i].is_categorical]
+        colors = [i for i in range(obs.shape[1]) if model.spec[i].is_categorical]
+        unchanged = float((data.next_obs[idx][:, colors] == data.obs[idx][:, colors]).mean())
         ood = obs.clone()
         draws = rng.normal(0.0, args.sigma, (len(obs), len(positions))).astype(np.float32)
         ood[:, positions] = torch.from_numpy(draws)
         for label, states in (("ID", obs), (f"OOD sigma={args.sigma:g}", ood)):
             cells = shares(model, states, action)
             row = " | ".join(f"{cells[k]:.3f}" for k in KINDS)
-            print(f"| {run.name.removeprefix('seed')} | {label} | {row} |")
+            print(f"| {run.name.removeprefix('seed')} | {label} | {row} | {unchanged:.3f} |")
     return 0
 
 
