@@ -70,7 +70,7 @@ def _best_single_parent_accuracy(obs: torch.Tensor, actions: torch.Tensor) -> fl
     return best
 
 
-def _train_switch(seed: int = 0, steps: int = 200) -> NPS:
+def _train_switch(seed: int = 0, steps: int = 100) -> NPS:
     torch.manual_seed(seed)
     model = NPS(SWITCH_SPEC, NPSConfig(**SMALL))
     obs, actions = _switch_data(20_000, seed=0)
