@@ -32,7 +32,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -40,90 +40,15 @@ import torch
 from torch import Tensor
 
 from cdl import graph as cgraph
-from cdl._config_fields import check_fields
 from cdl._io import DirLock, atomic_json
 from cdl._progress import progress
 from cdl.envs.registry import load_params
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
 from cdl.spec import VariableSpec
+from cdl.tasks.config import TaskConfig
 from cdl.tasks.reward import RewardPredictor
 
 __all__ = ["Callback", "TaskAgent", "TaskConfig", "TaskResult", "learn_task"]
-
-
-@dataclasses.dataclass
-class TaskConfig:
-    """Every setting of a task-learning run (defaults: Table 10's, but for the step budgets)."""
-
-    model: str = ""
-    """The finished ``cdl train`` run directory whose model is used (frozen)."""
-    task: str = "match"
-    """A task of the run's environment family (chemical: match; physical: goal)."""
-    abstraction: Literal["learned", "full", "true"] = "learned"
-    """The state the agent plans and learns in: the model's causal abstraction, every
-    variable, or the ground truth's abstraction."""
-    num_envs: int = 16
-    """Environments stepped (and planned for) together."""
-    env_steps: int = 200
-    """Batched environment steps of learning (each steps every env once)."""
-    reward_updates: int = 1
-    """Reward-predictor updates per batched environment step."""
-    batch_size: int = 32
-    """Stored transitions per reward-predictor update (Table 10)."""
-    lr: float = 3e-4
-    """Adam learning rate of the reward predictor (Table 10)."""
-    eval_episodes: int = 100
-    """Episodes of each evaluation (ID and OOD)."""
-    curve_every: int = 20
-    """Batched environment steps between learning-curve points."""
-    seed: int = 0
-    """Seeds the environments, the planner and the reward predictor."""
-    out: str | None = None
-    """The run directory: result.json, the figures, the agent, TensorBoard logs (``tb/``) and
-    checkpoints (:mod:`cdl.tasks.run_dir`); None keeps everything in memory."""
-    progress: bool = True
-    """Show a progress bar."""
-    checkpoint_minutes: float = 5.0
-    """Checkpoint at the first end of an episode round after this many minutes."""
-    checkpoint_every: int = 0
-    """Also checkpoint after every this many episode rounds (0: by time only)."""
-
-    def validate(self) -> None:
-        """Raise ``ValueError`` naming the first invalid field."""
-        if not self.model:
-            raise ValueError("model must name a finished `cdl train` run directory")
-        for name in (
-            "num_envs",
-            "env_steps",
-            "reward_updates",
-            "batch_size",
-            "eval_episodes",
-            "curve_every",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if self.abstraction not in ("learned", "full", "true"):
-            raise ValueError(
-                f"abstraction must be 'learned', 'full' or 'true', got {self.abstraction!r}"
-            )
-        if not (np.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
-        if not (np.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes > 0):
-            raise ValueError(
-                f"checkpoint_minutes must be a finite number > 0, got {self.checkpoint_minutes}"
-            )
-        every = self.checkpoint_every
-        if isinstance(every, bool) or not isinstance(every, int) or every < 0:
-            raise ValueError(f"checkpoint_every must be an integer >= 0, got {every!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TaskConfig:
-        check_fields(cls, data)
-        return cls(**data)
 
 
 class _Restricted(torch.nn.Module):

@@ -32,7 +32,7 @@ import hashlib
 import json
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -40,11 +40,9 @@ import torch
 
 from cdl._io import atomic_json, atomic_write
 from cdl.models.base import check_finite, read_json
+from cdl.tasks.config import TaskConfig
 from cdl.train.checkpoint import MANIFEST, checkpoint_dir, read_state, verify, write_checkpoint
 from cdl.train.run_dir import params_digest
-
-if TYPE_CHECKING:
-    from cdl.tasks.agent import TaskConfig
 
 __all__ = [
     "CONFIG",
@@ -117,8 +115,6 @@ def identity(
 def read_config(run_dir: Path) -> TaskConfig:
     """The :class:`~cdl.tasks.TaskConfig` stored in ``run_dir``; ``ValueError`` naming the
     file when it is missing or not a valid config."""
-    from cdl.tasks.agent import TaskConfig
-
     path = run_dir / CONFIG
     if not path.exists():
         raise ValueError(f"{run_dir} is not a task run: {path} does not exist")
