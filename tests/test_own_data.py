@@ -349,3 +349,62 @@ def test_edge_confidence_is_none_without_cmi() -> None:
     )
     model = METHODS["mlp"](data.spec, METHODS["mlp"].Config())
     assert edge_confidence(model, data) is None
+
+
+# ---------------------------------------------------------------------- packed datasets
+def test_packed_dataset_is_the_same_data_without_next_obs(tmp_path: Path) -> None:
+    from cdl.data import collect, make_env
+    from cdl.data.mapped import MappedSegmentSampler, is_mapped, pack
+
+    env = make_env("chemical", 8, 0, num_objects=3, graph="chain")
+    # Chunks of 700 rows cut episodes of 50 steps in the middle.
+    data = collect(env, 3000, seed=1, out_dir=tmp_path / "src", chunk_size=700)
+    packed = pack(tmp_path / "src", tmp_path / "packed")
+    assert is_mapped(tmp_path / "packed") and not is_mapped(tmp_path / "src")
+    rows = np.arange(len(data))
+    np.testing.assert_array_equal(packed.obs(rows), data.obs)
+    np.testing.assert_array_equal(packed.next_obs(rows), data.next_obs)
+    np.testing.assert_array_equal(np.asarray(packed.action), data.action)
+    assert packed.states.shape == (len(data) + data.num_episodes, 9)  # one extra state each
+    np.testing.assert_array_equal(np.asarray(pack(data, tmp_path / "p2").states), packed.states)
+    train_part, held = packed.split(0.1, seed=0)
+    _, ref_held = data.split(0.1, seed=0)
+    np.testing.assert_array_equal(held.obs, ref_held.obs)
+    # Segments come from single training episodes, as SegmentSampler's do.
+    sampler = MappedSegmentSampler(train_part, horizon=3, seed=5)
+    obs, actions = sampler.sample(256)
+    assert obs.shape == (256, 4, 9) and actions.shape == (256, 3)
+    held_ids = set(np.unique(held.episode).tolist())
+    start_rows = sampler.starts
+    assert not held_ids & set(np.asarray(packed.episode)[start_rows].tolist())
+    for row in start_rows[:50]:
+        np.testing.assert_array_equal(
+            packed.states[packed.obs_index[row] + 3], data.next_obs[row + 2]
+        )
+    with pytest.raises(ValueError, match="not empty"):
+        pack(tmp_path / "src", tmp_path / "packed")
+
+
+def test_training_on_a_packed_dataset_equals_training_in_memory(tmp_path: Path) -> None:
+    from cdl.data import collect, make_env
+    from cdl.data.mapped import pack
+
+    env = make_env("chemical", 8, 0, num_objects=2, graph="chain")
+    collect(env, 2000, seed=0, out_dir=tmp_path / "src", chunk_size=512)
+    pack(tmp_path / "src", tmp_path / "packed")
+    base = {
+        "num_objects": 2,
+        "graph": "chain",
+        "steps": 30,
+        "batch_size": 16,
+        "eval_every": 3,
+        "eval_batch": 16,
+        "progress": False,
+        "model": {"feature_dim": 8, "predictor_hidden": [8], "causal_every": 4},
+    }
+    runs = [train(TrainConfig(**base, data=str(tmp_path / d))) for d in ("src", "packed")]
+    for a, b in zip(
+        runs[0].model.state_dict().values(), runs[1].model.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert runs[0].summary["scores"] == runs[1].summary["scores"]

@@ -250,7 +250,12 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         "categorical): check the summary, then write it with --write-variables and edit it "
         "where the guess is wrong before `cdl train --data PATH --variables SPEC.json`.",
     )
-    p.add_argument("action", choices=["inspect"], help="what to do (inspect)")
+    p.add_argument(
+        "action",
+        choices=["inspect", "pack"],
+        help="inspect: print the variables and counts; pack: write the memory-mapped form of a "
+        "dataset directory into --out (cdl.data.mapped), for datasets larger than memory",
+    )
     p.add_argument("path", help="a dataset directory, .npz, .csv, .parquet or .feather file")
     p.add_argument(
         "--variables", help="a JSON description of the variables to check the data against"
@@ -262,6 +267,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         help="table columns that hold the action (default: 'action' or 'action_0', ...)",
     )
     p.add_argument("--write-variables", metavar="SPEC.json", help="write the description here")
+    p.add_argument("--out", metavar="DIR", help="pack: the packed dataset's directory")
     p.set_defaults(func=_run_data)
 
 
@@ -271,6 +277,20 @@ def _run_data(args: argparse.Namespace) -> int:
 
     from cdl.data.own import TABLE_SUFFIXES, read_transitions
 
+    if args.action == "pack":
+        from cdl.data.mapped import pack
+
+        if not args.out:
+            raise ValueError("--out: pack needs the directory to write")
+        if not Path(args.path).is_dir():
+            raise ValueError(f"{args.path}: pack reads a dataset directory (spec.json + chunks)")
+        packed = pack(args.path, args.out)
+        size = sum(f.stat().st_size for f in Path(args.out).iterdir())
+        print(
+            f"packed {len(packed):,} transitions of {args.path} into {args.out} "
+            f"({size / 2**20:,.1f} MiB); train with: cdl train --data {args.out} ..."
+        )
+        return 0
     if args.action_columns and Path(args.path).suffix not in TABLE_SUFFIXES:
         raise ValueError(f"--action-columns applies to tables ({', '.join(TABLE_SUFFIXES)})")
     if args.action_columns and args.variables:

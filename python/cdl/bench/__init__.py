@@ -10,7 +10,8 @@ machine kind named there). Tests never time anything.
 * ``kernel`` (:mod:`cdl.bench.kernel`) -- the fused feature kernel vs the tensor formulation;
 * ``train`` (:mod:`cdl.bench.train`) -- CDL training updates/s, fused and autograd;
 * ``methods`` (:mod:`cdl.bench.methods`) -- every method's update and prediction cost;
-* ``plan`` (:mod:`cdl.bench.plan`) -- the CEM in Rust vs torch, the true-simulator planner.
+* ``plan`` (:mod:`cdl.bench.plan`) -- the CEM in Rust vs torch, the true-simulator planner;
+* ``data`` (:mod:`cdl.bench.data`) -- sampling from a dataset in memory vs memory-mapped.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ TARGETS: dict[str, str] = {
     "train": "train",
     "methods": "methods",
     "plan": "plan",
+    "data": "data",
 }
 """``cdl bench`` target -> module of :mod:`cdl.bench` (imported when the target runs)."""
 
@@ -38,7 +40,8 @@ DESCRIPTION = (
     "(causal-graph partition, Rust vs Python), env NAME (env steps/s: chemical, physical, "
     "manipulation), kernel (fused feature kernel vs torch), train (CDL training updates/s), "
     "methods (every method's update and prediction cost), plan (the CEM planner, Rust vs torch, "
-    "and the true-simulator planner)."
+    "and the true-simulator planner), data [N ...] (sampling from N transitions in memory vs "
+    "memory-mapped)."
 )
 
 

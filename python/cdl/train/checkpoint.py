@@ -22,7 +22,7 @@ import hashlib
 import os
 import re
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ import torch
 
 from cdl._io import atomic_json, atomic_write
 from cdl.data import SegmentSampler
+from cdl.data.mapped import MappedSegmentSampler
 from cdl.models import DynamicsModel
 from cdl.models.base import check_finite, read_json
 from cdl.optim import WeightAverage
@@ -89,7 +90,7 @@ def save_checkpoint(
     run_dir: Path,
     model: DynamicsModel,
     optimizer: torch.optim.Optimizer,
-    samplers: dict[str, SegmentSampler],
+    samplers: Mapping[str, SegmentSampler | MappedSegmentSampler],
     step: int,
     wall_time: float,
     averager: WeightAverage | None = None,
@@ -225,7 +226,7 @@ def restore(
     run_dir: Path,
     model: DynamicsModel,
     optimizer: torch.optim.Optimizer,
-    samplers: dict[str, SegmentSampler],
+    samplers: Mapping[str, SegmentSampler | MappedSegmentSampler],
     averager: WeightAverage | None,
     identity: dict[str, str | None] | None = None,
 ) -> Restored | None:

@@ -63,6 +63,7 @@ from cdl._alloc import keep_freed_memory
 from cdl._io import DirLock, atomic_json
 from cdl._progress import progress
 from cdl.data import SegmentSampler, TransitionDataset
+from cdl.data.mapped import MappedSegmentSampler, MappedSplit
 from cdl.models import METHODS, DynamicsModel
 from cdl.models.cdl import CDL
 from cdl.optim import WeightAverage
@@ -216,8 +217,8 @@ def _train(
             f"{config.env!r} ({len(env.variables)}): wrong data directory or env settings"
         )
     train_data, heldout = dataset.split(config.heldout_fraction, seed=config.seed)
-    samplers = {
-        "train": SegmentSampler(train_data, config.horizon, seed=config.seed + 1),
+    samplers: dict[str, SegmentSampler | MappedSegmentSampler] = {
+        "train": _train_sampler(train_data, config.horizon, config.seed + 1),
         "heldout": SegmentSampler(heldout, 1, seed=config.seed + 2),
     }
 
@@ -237,7 +238,7 @@ def _train(
     if restored is not None:
         start, wall_time = restored.step, restored.wall_time
     else:  # a new run, or one resumed before its first checkpoint: step 0
-        model.fit_normalization(train_data.obs, train_data.next_obs)
+        model.fit_normalization(*_normalization_data(train_data, config.seed))
 
     writer = None
     if run_dir is not None:
@@ -378,6 +379,24 @@ def _log_hparams(
     if "heldout_log_likelihood" in summary:
         numbers["hparam/heldout_log_likelihood"] = float(summary["heldout_log_likelihood"]["total"])
     writer.add_hparams(hparams, numbers, run_name="hparams", global_step=int(summary["steps"]))
+
+
+def _train_sampler(
+    train_data: Any, horizon: int, seed: int
+) -> SegmentSampler | MappedSegmentSampler:
+    """The training segments' sampler: over the arrays, or the memory maps of a packed
+    dataset (:mod:`cdl.data.mapped`)."""
+    if isinstance(train_data, MappedSplit):
+        return MappedSegmentSampler(train_data, horizon, seed=seed)
+    return SegmentSampler(train_data, horizon, seed=seed)
+
+
+def _normalization_data(train_data: Any, seed: int) -> tuple[Any, Any]:
+    """``(obs, next_obs)`` the model's standardisation is fitted on: every training transition,
+    or for a packed dataset at most :data:`cdl.data.mapped.NORMALIZATION_ROWS` of them."""
+    if isinstance(train_data, MappedSplit):
+        return train_data.normalization_sample(seed)
+    return train_data.obs, train_data.next_obs
 
 
 def _averaged_model(

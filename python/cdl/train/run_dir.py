@@ -285,11 +285,16 @@ def _data_identity(data_dir: Path) -> Any:
 def load_or_collect(
     config: TrainConfig, env: Any, run_dir: Path | None, ident: Identity | None = None
 ) -> TransitionDataset:
-    """The run's dataset: ``config.data``, or ``DIR/data`` (which must carry the run's
+    """The run's dataset: ``config.data`` (a packed one, :mod:`cdl.data.mapped`, stays memory
+    mapped), or ``DIR/data`` (which must carry the run's
     identity ``ident``), or collected now with the env's default policy (into
     ``DIR/data.partial``, renamed once complete, so a crash never leaves a partial dataset
     where a later run would load it)."""
     if config.data:
+        from cdl.data.mapped import MappedTransitions, is_mapped
+
+        if config.variables is None and is_mapped(config.data):
+            return MappedTransitions(config.data)  # type: ignore[return-value]
         if config.variables is not None or not Path(config.data).is_dir():
             described = config.variables if config.variables is not None else env.variables
             return read_transitions(config.data, described)
