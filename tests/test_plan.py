@@ -167,3 +167,14 @@ def test_the_docs_planning_example_runs() -> None:
     exec(compile(code, "docs/planning.md", "exec"), scope)
     np.testing.assert_allclose(scope["action"], np.tile([0.4, -0.7], (4, 1)), atol=0.02)
     assert float(np.mean(scope["reward"])) > 0.6
+
+
+def test_planner_sizes_beyond_memory_raise_memory_error() -> None:
+    """The buffers' sizes come from the caller: an allocation that cannot succeed is a
+    MemoryError naming the buffer (the process used to abort)."""
+    from cdl.plan import CEM, CEMConfig
+    from cdl.spec import ActionSpec
+
+    config = CEMConfig(horizon=10, candidates=1000, elites=10)
+    with pytest.raises(MemoryError, match="not enough memory for the planner's candidates"):
+        CEM(ActionSpec("continuous", 4), 10**12, config)

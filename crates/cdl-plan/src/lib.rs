@@ -105,6 +105,40 @@ pub enum PlanError {
     /// [`Cem::tell`] was called without a [`Cem::sample`] before it.
     #[error("tell() needs the candidates of a sample() call first")]
     NoSample,
+    /// A buffer the sizes ask for cannot be allocated (or its size overflows).
+    #[error(
+        "not enough memory for the planner's {what}: {elements} elements of {element_bytes} bytes \
+         (num_problems x candidates x horizon too large)"
+    )]
+    Memory {
+        /// The buffer.
+        what: &'static str,
+        /// Its elements (`u128`: the product may overflow `usize`).
+        elements: u128,
+        /// Bytes per element.
+        element_bytes: usize,
+    },
+}
+
+/// A vector of `len` copies of `value` (`len` the product of `factors`), or
+/// [`PlanError::Memory`] when the product overflows or the allocation fails: the sizes of the
+/// planner's buffers come from the caller, so an allocation failure must not abort.
+fn filled<T: Clone>(what: &'static str, factors: &[usize], value: T) -> Result<Vec<T>, PlanError> {
+    let element_bytes = std::mem::size_of::<T>().max(1);
+    let elements: u128 = factors.iter().map(|&f| f as u128).product();
+    let error = || PlanError::Memory {
+        what,
+        elements,
+        element_bytes,
+    };
+    let len = usize::try_from(elements).map_err(|_| error())?;
+    len.checked_mul(element_bytes)
+        .filter(|&b| b <= isize::MAX as usize)
+        .ok_or_else(error)?;
+    let mut v = Vec::new();
+    v.try_reserve_exact(len).map_err(|_| error())?;
+    v.resize(len, value);
+    Ok(v)
 }
 
 /// The action space of the problems.
@@ -350,26 +384,48 @@ impl Cem {
             ActionSpace::Discrete { n } => (l * n, 0),
             ActionSpace::Continuous { .. } => (l * width, l * width),
         };
-        let problems = (0..num_problems)
-            .map(|i| Problem {
-                rng: Pcg64Mcg::new(stream_seed(seed, first_index + i as u64)),
-                first: vec![0.0; first_len],
-                second: vec![0.0; second_len],
-                scratch: AliasScratch::default(),
-            })
-            .collect();
-        let cand = num_problems * config.candidates * l;
+        // Every buffer sized by the caller is allocated fallibly, the largest first.
+        let (j, n_or_0) = (
+            config.candidates,
+            match &space {
+                ActionSpace::Discrete { n } => *n,
+                ActionSpace::Continuous { .. } => 0,
+            },
+        );
         let (cand_f32, cand_i64) = match &space {
-            ActionSpace::Discrete { .. } => (Vec::new(), vec![0; cand]),
-            ActionSpace::Continuous { .. } => (vec![0.0; cand * width], Vec::new()),
+            ActionSpace::Discrete { .. } => {
+                (Vec::new(), filled("candidates", &[num_problems, j, l], 0)?)
+            }
+            ActionSpace::Continuous { .. } => (
+                filled("candidates", &[num_problems, j, l, width], 0.0)?,
+                Vec::new(),
+            ),
         };
-        let alias_len = match &space {
-            ActionSpace::Discrete { n } => num_problems * l * n,
-            ActionSpace::Continuous { .. } => 0,
-        };
+        let order = filled("candidate order", &[num_problems, j], 0)?;
+        let alias = filled(
+            "alias tables",
+            &[num_problems, l, n_or_0],
+            AliasEntry::default(),
+        )?;
+        let mut problems = Vec::new();
+        problems
+            .try_reserve_exact(num_problems)
+            .map_err(|_| PlanError::Memory {
+                what: "problems",
+                elements: num_problems as u128,
+                element_bytes: std::mem::size_of::<Problem>(),
+            })?;
+        for i in 0..num_problems {
+            problems.push(Problem {
+                rng: Pcg64Mcg::new(stream_seed(seed, first_index + i as u64)),
+                first: filled("beliefs", &[first_len], 0.0)?,
+                second: filled("beliefs", &[second_len], 0.0)?,
+                scratch: AliasScratch::default(),
+            });
+        }
         let mut cem = Cem {
-            order: vec![0; num_problems * config.candidates],
-            alias: vec![AliasEntry::default(); alias_len],
+            order,
+            alias,
             space,
             config,
             init_mean,
@@ -763,6 +819,31 @@ fn refit_categorical(cand: &[i64], elites: &[u32], l: usize, n: usize, p: &mut P
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_beyond_memory_are_an_error_not_an_abort() {
+        let space = ActionSpace::Continuous {
+            low: vec![-1.0; 4],
+            high: vec![1.0; 4],
+        };
+        // The element count overflows usize; then one that fits usize but no address space.
+        for problems in [usize::MAX / 2, 1 << 40] {
+            let err =
+                Cem::new(space.clone(), CemConfig::new(10, 1000, 10), problems, 0, 0).unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    PlanError::Memory {
+                        what: "candidates",
+                        ..
+                    }
+                ),
+                "{err}"
+            );
+            assert!(err.to_string().contains("not enough memory"), "{err}");
+        }
+        assert!(filled("x", &[3, 4], 1u8).unwrap() == vec![1; 12]);
+    }
 
     #[test]
     fn top_k_breaks_ties_to_the_lower_index() {

@@ -4,7 +4,7 @@
 //! Python exception type. Every engine error type gets one `From` impl below.
 
 use pyo3::PyErr;
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyMemoryError, PyValueError};
 
 /// Wraps engine errors so that `?` converts them into Python exceptions.
 pub struct CoreError(PyErr);
@@ -41,6 +41,11 @@ impl From<cdl_physical::PhysicalError> for CoreError {
 
 impl From<cdl_plan::PlanError> for CoreError {
     fn from(err: cdl_plan::PlanError) -> Self {
-        CoreError(PyValueError::new_err(err.to_string()))
+        match err {
+            cdl_plan::PlanError::Memory { .. } => {
+                CoreError(PyMemoryError::new_err(err.to_string()))
+            }
+            _ => CoreError(PyValueError::new_err(err.to_string())),
+        }
     }
 }
