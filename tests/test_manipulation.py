@@ -343,11 +343,19 @@ def test_task_rewards_follow_appendix_d4() -> None:
 
 
 def test_env_with_task_returns_rewards_of_its_goal() -> None:
+    import copy
+    import pickle
+
     env = ManipulationEnv(2, horizon=4, task="reach", seed=1)
     env.reset(seed=2)
     obs, reward, *_ = env.step(np.zeros((2, 4), np.float32))
     np.testing.assert_allclose(reward, tasks.reward("reach", obs, env.goal))
     assert (reward > 0).all()
+    # Copies are refused rather than inexact.
+    with pytest.raises(TypeError, match="cannot be copied"):
+        copy.deepcopy(env)
+    with pytest.raises(TypeError, match="cannot be copied"):
+        pickle.dumps(env)
     env.close()
 
 

@@ -233,6 +233,16 @@ class ManipulationEnv(RustVectorEnv):
         """The robosuite scenes (for rendering or inspection; do not step them directly)."""
         return self._scene_core.scenes
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Not supported: an exact copy would need each scene's MuJoCo data and robosuite's
+        controller state, not only the 23 variables (``set_state`` on a new env places a given
+        state instead)."""
+        raise TypeError(
+            "ManipulationEnv cannot be copied or pickled: its robosuite scenes hold simulator and "
+            "controller state that a copy would not reproduce exactly; build a new env and "
+            "set_state() it instead"
+        )
+
     def close_extras(self, **kwargs: Any) -> None:
         for scene in self._scene_core.scenes:
             scene.close()
