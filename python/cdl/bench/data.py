@@ -6,10 +6,11 @@ For each size a synthetic dataset directory is written the way collection writes
 episodes of 250 steps), then packed. Two fresh subprocesses each open it, one way each, split
 it 90 / 10 by episode and draw batches of 32 three-step segments (the paper's training batch)
 for a few seconds. They report the time to open and split, the batches per second, the
-resident memory the dataset adds (``VmRSS`` after sampling minus ``VmRSS`` after the imports of
-torch and cdl; file-backed pages the batches touched count, so the packed figure includes what
-they read) and the process's peak (``VmHWM``, imports included; loading in memory concatenates
-the chunks, so its peak holds the data about twice). The ratios are packed / in memory,
+private memory the dataset takes (``RssAnon`` after sampling minus ``RssAnon`` after the imports
+of torch and cdl), the file pages mapped at the end (``RssFile``: for the packed form, the
+dataset's pages the batches touched, which the kernel may evict at any time) and the process's
+peak resident memory (``VmHWM``, imports and mapped file pages included; loading in memory
+concatenates the chunks, so its peak holds the data about twice). The ratios are packed / in memory,
 measured in the same run. Linux only (``/proc/self/status``). The files go to a temporary
 directory, removed afterwards.
 """
@@ -43,7 +44,7 @@ def status(key):
     for line in open("/proc/self/status"):
         if line.startswith(key + ":"):
             return int(line.split()[1]) * 1024
-base = status("VmRSS")
+base = status("RssAnon")
 start = time.perf_counter()
 if mode == "memory":
     data = TransitionDataset.load(path)
@@ -61,8 +62,8 @@ while time.perf_counter() - begin < seconds:
         sampler.sample(32)
     batches += 100
 rate = batches / (time.perf_counter() - begin)
-print(json.dumps({"open_s": opened, "batches_per_s": rate, "resident": status("VmRSS") - base,
-                  "peak": status("VmHWM")}))
+print(json.dumps({"open_s": opened, "batches_per_s": rate, "anon": status("RssAnon") - base,
+                  "file": status("RssFile"), "peak": status("VmHWM")}))
 """
 
 
@@ -126,10 +127,10 @@ def run(args: argparse.Namespace) -> None:
     )
     print(
         "| transitions | on disk: chunks / packed | open + split (s): memory / packed | "
-        "batches/s: memory / packed (ratio) | dataset resident: memory / packed | "
-        "process peak: memory / packed (ratio) |"
+        "batches/s: memory / packed (ratio) | private memory: memory / packed | "
+        "mapped file pages: packed | process peak: memory / packed (ratio) |"
     )
-    print("| ---: | --- | --- | --- | --- | --- |")
+    print("| ---: | --- | --- | --- | --- | --- | --- |")
     try:
         for n in sizes:
             src, packed = root / f"src-{n}", root / f"packed-{n}"
@@ -145,7 +146,8 @@ def run(args: argparse.Namespace) -> None:
                 f"{pack_s:.0f} s) | {mem['open_s']:.1f} / {mapped['open_s']:.1f} | "
                 f"{mem['batches_per_s']:,.0f} / {mapped['batches_per_s']:,.0f} "
                 f"({mapped['batches_per_s'] / mem['batches_per_s']:.2f}x) | "
-                f"{mem['resident'] / gib:.2f} / {mapped['resident'] / gib:.2f} GiB | "
+                f"{mem['anon'] / gib:.2f} / {mapped['anon'] / gib:.2f} GiB | "
+                f"{mapped['file'] / gib:.2f} GiB | "
                 f"{mem['peak'] / gib:.2f} / {mapped['peak'] / gib:.2f} GiB "
                 f"({mapped['peak'] / mem['peak']:.2f}x) |",
                 flush=True,
