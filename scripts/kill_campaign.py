@@ -1,11 +1,16 @@
 """kill -9 campaign against ``cdl.train``: kill a small run at random moments, resume each, and
 compare the final weights with an uninterrupted run's.
 
-    python scripts/kill_campaign.py [--kills 20] [--seed 0] [--out DIR]
+    python scripts/kill_campaign.py [--kills 20] [--seed 0] [--window run|training] [--out DIR]
 
 Each kill starts the run in a fresh subprocess, sends SIGKILL after a random delay drawn
-uniformly over the uninterrupted run's duration (so kills land in start-up, collection,
-training, checkpointing and the final writes), notes the stage the run folder was in, then
+uniformly over the uninterrupted run's duration (``--window run``: kills land in start-up,
+collection, training, checkpointing and the final writes), or (``--window training``) once the
+killed run has written its first checkpoint, after a delay drawn uniformly over the time the
+uninterrupted run took from its first checkpoint to ``result.json``, so that kills land in
+training between checkpoints, in checkpoint writes and in the final writes, whatever the
+machine's load does to start-up. It notes the stage the run folder
+was in, then
 resumes it in this process (``train(config, resume=True)``). The outcome is ``exact`` when every
 weight tensor equals the reference bit for bit, ``error: ...`` when the resume refuses with an
 error, and ``DIFFERENT`` otherwise (a failure). Prints a Markdown table (docs/reliability.md
@@ -72,6 +77,12 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--kills", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--window",
+        choices=["run", "training"],
+        default="run",
+        help="draw the kill moments over the whole run or over its training phase only",
+    )
     p.add_argument("--out", help="work directory (default: a temporary one, removed after)")
     args = p.parse_args()
 
@@ -83,17 +94,29 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     begin = time.perf_counter()
     ref = spawn(work / "reference")
+    marks: dict[str, float] = {}
+    while ref.poll() is None:  # when the training phase starts and ends
+        for name, path in (("checkpoint", "checkpoint"), ("result", "result.json")):
+            if name not in marks and (work / "reference" / path).exists():
+                marks[name] = time.perf_counter() - begin
+        time.sleep(0.005)
     if ref.wait() != 0:
         raise SystemExit("the uninterrupted reference run failed")
     duration = time.perf_counter() - begin
+    low, high = 0.0, duration
+    if args.window == "training":
+        high = marks.get("result", duration) - marks.get("checkpoint", 0.0)
     reference = load_run(work / "reference").state_dict()
     rng = random.Random(args.seed)
     rows = []
     failures = 0
     for i in range(args.kills):
         out = work / f"kill-{i:02d}"
-        delay = rng.uniform(0.0, duration)
+        delay = rng.uniform(low, high)
         proc = spawn(out)
+        if args.window == "training":  # the delay counts from this run's first checkpoint
+            while not (out / "checkpoint").exists() and proc.poll() is None:
+                time.sleep(0.005)
         time.sleep(delay)
         running = proc.poll() is None
         if running:
@@ -116,8 +139,11 @@ def main() -> int:
         failures += outcome != "exact"
         rows.append((i, delay, where, outcome))
         shutil.rmtree(out, ignore_errors=True)
-    print(f"reference run: {duration:.1f} s uninterrupted, {CONFIG['steps']} updates\n")
+    print(f"reference run: {duration:.1f} s uninterrupted, {CONFIG['steps']} updates")
+    since = "after the killed run's first checkpoint" if args.window == "training" else ""
+    print(f"kill moments drawn uniformly in [{low:.2f}, {high:.2f}] s {since}\n")
     print("| kill | after (s) | stage when killed | outcome of --resume |")
+    # With --window training, "after" counts from the killed run's first checkpoint.
     print("| ---: | ---: | --- | --- |")
     for i, delay, where, outcome in rows:
         print(f"| {i + 1} | {delay:.2f} | {where} | {outcome} |")
