@@ -20,7 +20,11 @@ def python_blocks(page: Path) -> list[str]:
 
 
 def run_page(page: Path, where: Path) -> dict[str, Any]:
-    """Execute the Python blocks of ``page`` in ``where``; the namespace they leave."""
+    """Execute the Python blocks of ``page`` in ``where``; the namespace they leave. Environment
+    families the page registers are unregistered afterwards (other tests register their own)."""
+    from cdl.envs import families, unregister_family
+
+    before = set(families())
     scope: dict[str, Any] = {"__name__": f"doc_{page.stem}"}
     here = os.getcwd()
     os.chdir(where)
@@ -29,6 +33,8 @@ def run_page(page: Path, where: Path) -> dict[str, Any]:
             exec(compile(code, f"{page.relative_to(ROOT)} (block {i + 1})", "exec"), scope)
     finally:
         os.chdir(here)
+        for name in set(families()) - before:
+            unregister_family(name)
     return scope
 
 
