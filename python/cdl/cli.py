@@ -171,7 +171,12 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, help="seeds per cell (paper 3)")
     p.add_argument("--num-transitions", type=int, help="transitions per dataset (paper 100K/2M)")
     p.add_argument("--num-starts", type=int, help="prediction start states (paper 5000)")
-    p.add_argument("--methods", nargs="+", help="subset of methods (default all five)")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        help="methods to run (default: the paper's five, cdl reg modular gnn mlp; any other "
+        "registered method, e.g. nps, when named)",
+    )
     p.add_argument(
         "--graphs",
         nargs="+",
