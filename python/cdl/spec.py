@@ -224,14 +224,20 @@ def load_variables(source: str | os.PathLike[str] | Mapping[str, Any]) -> Variab
     :meth:`VariableSpec.from_description`); ``ValueError`` naming the file or entry."""
     if isinstance(source, Mapping):
         return VariableSpec.from_description(source)
-    path = Path(source)
     try:
-        description = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"variables={str(source)!r}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"variables={str(source)!r}: not readable as JSON ({exc})") from exc
-    try:
-        return VariableSpec.from_description(description)
+        return VariableSpec.from_description(read_description(source))
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        if str(exc).startswith("variables="):
+            raise
+        raise ValueError(f"{Path(source)}: {exc}") from exc
+
+
+def read_description(path: str | os.PathLike[str]) -> Any:
+    """The JSON in the variables description file ``path``; ``ValueError`` naming it when it is
+    missing or not JSON."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"variables={str(path)!r}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"variables={str(path)!r}: not readable as JSON ({exc})") from exc

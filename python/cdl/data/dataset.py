@@ -272,7 +272,22 @@ class TransitionDataset:
             raise ValueError(f"{path}: {reason}") from exc
 
 
-class SegmentSampler:
+class SeededStream:
+    """A sampler's numpy ``Generator`` (:attr:`rng`) whose state checkpoints hold."""
+
+    rng: np.random.Generator
+
+    @property
+    def state(self) -> dict[str, Any]:
+        """The random stream's state (JSON-ready); assign it back to continue the stream."""
+        return dict(self.rng.bit_generator.state)
+
+    @state.setter
+    def state(self, value: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = value
+
+
+class SegmentSampler(SeededStream):
     """Random ``H``-step segments of single episodes, as torch tensors.
 
     ``sample(B)`` returns ``obs [B, H + 1, d]`` (float32) and ``actions [B, H]`` (int64) or
@@ -297,15 +312,6 @@ class SegmentSampler:
         self._obs = torch.from_numpy(dataset.obs)
         self._next = torch.from_numpy(dataset.next_obs)
         self._action = torch.from_numpy(dataset.action)
-
-    @property
-    def state(self) -> dict[str, Any]:
-        """The random stream's state (JSON-ready); assign it back to continue the stream."""
-        return dict(self.rng.bit_generator.state)
-
-    @state.setter
-    def state(self, value: dict[str, Any]) -> None:
-        self.rng.bit_generator.state = value
 
     def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
         # Gathered with numpy (a third of the time of torch's indexing at training sizes).

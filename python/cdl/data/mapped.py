@@ -35,7 +35,7 @@ import numpy.typing as npt
 import torch
 
 from cdl._io import atomic_json
-from cdl.data.dataset import TransitionDataset, _read_chunk, read_spec
+from cdl.data.dataset import SeededStream, TransitionDataset, _read_chunk, read_spec
 from cdl.spec import VariableSpec
 
 __all__ = [
@@ -284,7 +284,7 @@ def _compact(rows: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
     return rows.astype(np.int32) if len(rows) and rows[-1] < 2**31 else rows
 
 
-class MappedSegmentSampler:
+class MappedSegmentSampler(SeededStream):
     """:class:`~cdl.data.SegmentSampler` over a :class:`MappedSplit`: random ``H``-step
     segments of single training episodes, gathered from the memory maps (the same interface:
     ``sample``, ``sample_transitions``, ``state``)."""
@@ -307,14 +307,6 @@ class MappedSegmentSampler:
             raise ValueError(f"no training episode has {horizon} consecutive steps")
         self.rows = _compact(np.flatnonzero(split.mask))
         self.rng = np.random.default_rng(seed)
-
-    @property
-    def state(self) -> dict[str, Any]:
-        return dict(self.rng.bit_generator.state)
-
-    @state.setter
-    def state(self, value: dict[str, Any]) -> None:
-        self.rng.bit_generator.state = value
 
     def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
         data = self.dataset.data

@@ -29,7 +29,6 @@ names), optionally ``next_<name>`` columns for the transitions layout and an ``e
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -39,7 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cdl.data.dataset import TransitionDataset
-from cdl.spec import ActionSpec, Variable, VariableSpec, load_variables
+from cdl.spec import ActionSpec, Variable, VariableSpec, load_variables, read_description
 
 __all__ = [
     "from_arrays",
@@ -388,13 +387,11 @@ def read_transitions(
         description = variables
         spec = VariableSpec.from_description(variables)
     elif variables is not None:
+        description = read_description(variables)
         try:
-            description = json.loads(Path(variables).read_text())
-        except FileNotFoundError:
-            raise ValueError(f"variables={str(variables)!r}: no such file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"variables={str(variables)!r}: not readable as JSON ({exc})") from exc
-        spec = load_variables(variables)
+            spec = VariableSpec.from_description(description)
+        except ValueError as exc:
+            raise ValueError(f"{Path(variables)}: {exc}") from exc
     if where.is_dir():
         dataset = TransitionDataset.load(where)
         if spec is not None and dataset.spec != spec:

@@ -279,7 +279,7 @@ class RustVectorEnv(VectorEnv):
     def frame(self, index: int) -> npt.NDArray[np.uint8]:
         """A uint8 ``[H, W, 3]`` picture of env ``index``'s current state (environments with an
         ``"rgb_array"`` render mode implement it)."""
-        raise NotImplementedError(f"{type(self).__name__} draws no pictures")
+        raise TypeError(f"{type(self).__name__} has no rgb_array render mode: it draws no pictures")
 
     def _env_index(self, index: int) -> int:
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
