@@ -180,6 +180,24 @@ class CDL(DynamicsModel):
         out = self._causal_out(obs, action)
         return self.heads.log_prob(out, self._values(next_obs), self._values(obs)).T
 
+    @torch.no_grad()
+    def dense_and_causal_log_prob(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``(log p(s_j' | s, a), log p(s_j' | PA_j))``, each ``[B, d]``: the full (dense)
+        model and the causal model of the current graph on the same transitions, from one
+        encoding of the batch (the two terms of PredDiff, Eq. 5; :mod:`cdl.policies.rewards`)."""
+        self.check_batch(obs, action, next_obs)
+        n = obs.shape[0]
+        groups = self.encoder.encode(obs, action)
+        causal = self.encoder.to_slots(self.parents())  # [S, J]
+        per_sample = causal[:, :, None].expand(-1, -1, n)
+        mask = torch.cat([torch.ones_like(per_sample), per_sample], dim=2)  # [S, J, 2N]
+        out = self._out(self.features.pool(groups, mask, repeats=2))
+        target = self._values(next_obs).repeat(1, 2)
+        lp = self.heads.log_prob(out, target, self._values(obs).repeat(1, 2))  # [J, 2N]
+        return lp[:, :n].T, lp[:, n:].T
+
     def predict(self, obs: Tensor, action: Tensor) -> Tensor:
         self.check_batch(obs, action)
         out = self._causal_out(obs, action)
