@@ -64,6 +64,29 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
             ["collect", "manipulation", "--transitions", "x", "--out", str(tmp / "c2")],
             "--transitions",
         ),
+        (["collect", "chemical", "--transitions", "0", "--out", str(tmp / "c3")], "transitions"),
+        (
+            ["collect", "chemical", "--transitions", "9", "--tau", "-1", "--out", str(tmp / "c4")],
+            "tau",
+        ),
+        (
+            ["collect", "chemical", "--policy", "nope", "--transitions", "9", "--out", missing],
+            "nope",
+        ),
+        (
+            [
+                "collect",
+                "manipulation",
+                "--policy",
+                "preddiff",
+                "--transitions",
+                "9",
+                "--out",
+                missing,
+            ],
+            "--policy",
+        ),
+        (["reproduce", "policies", "--seeds", "0", "--serial", "--out", str(tmp / "r4")], "seeds"),
         # task
         (["task", "--model", missing, "--out", str(tmp / "k1")], "missing"),
         (["task", "--model", str(empty_dir), "--out", str(tmp / "k2")], "empty"),

@@ -201,3 +201,34 @@ def test_preddiff_concentrates_on_transitions_that_expose_a_missed_edge() -> Non
     test = mannwhitneyu(reward[exposing], reward[~exposing], alternative="greater")
     assert test.pvalue < 1e-3
     assert reward[exposing].mean() > 1.5 * reward[~exposing].mean()
+
+
+def test_cdl_collect_runs_the_joint_loop_on_chemical(tmp_path: Path) -> None:
+    from cdl.cli import main
+    from cdl.data import TransitionDataset
+
+    argv = ["collect", "chemical", "--policy", "curiosity", "--num-objects", "3", "--graph"]
+    argv += ["collider", "--transitions", "200", "--num-envs", "4", "--updates-per-iteration"]
+    argv += ["10", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 0
+    data = TransitionDataset.load(tmp_path / "data")
+    assert len(data) == 200 and data.env_kwargs["num_objects"] == 3
+    assert (tmp_path / "result.json").exists() and any((tmp_path / "tb").iterdir())
+
+
+def test_the_policy_comparison_trains_on_each_policys_data_and_skips_finished_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cdl.policies.compare import PolicyBudget, compare_policies
+
+    budget = PolicyBudget("test", 800, 10, 20, 1, graph="collider", num_objects=3)
+    report = compare_policies(tmp_path, budget, serial=True)
+    text = report.read_text()
+    for needle in ("PredDiff", "Uniform", "Curiosity", "ROC AUC", "descendant share", "ppo"):
+        assert needle in text
+    assert all((tmp_path / "figures" / f"{p}.png").exists() for p in ("preddiff", "uniform"))
+    capsys.readouterr()
+    compare_policies(tmp_path, budget, serial=True)
+    assert "3 already finished" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="another budget"):
+        compare_policies(tmp_path, PolicyBudget("test", 800, 10, 30, 1), serial=True)

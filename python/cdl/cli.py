@@ -68,9 +68,13 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         help="collect a transition dataset (parallel, chunked, resumable)",
         description="Collect transitions with the environment's collection policy into DIR "
         "(spec.json + chunk-NNNNNN.npz). Rerunning the same command continues an interrupted "
-        "collection; the data do not depend on --workers.",
+        "collection; the data do not depend on --workers. On chemical and physical, --policy "
+        "preddiff|curiosity learns the policy jointly with CDL (DIR/data is the dataset; see "
+        "docs/collection-policies.md).",
     )
-    p.add_argument("env", choices=["manipulation"], help="environment")
+    from cdl.policies.cli import JOINT_ENVS, add_arguments
+
+    p.add_argument("env", choices=["manipulation", *JOINT_ENVS], help="environment")
     p.add_argument(
         "--transitions", type=int, required=True, metavar="N", help="number of transitions N"
     )
@@ -84,11 +88,18 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         "--episodes-per-chunk", type=int, default=4, help="episodes per chunk file (default 4)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_arguments(p)
     add_config_argument(p)
     p.set_defaults(func=_run_collect)
 
 
 def _run_collect(args: argparse.Namespace) -> int:
+    from cdl.policies.cli import JOINT_ENVS, run
+
+    if args.env in JOINT_ENVS:
+        return run(args)
+    if args.policy != "uniform":
+        raise ValueError(f"--policy {args.policy}: on {args.env} only uniform collection exists")
     from cdl.envs.manipulation.collect import collect
 
     result = collect(
@@ -154,7 +165,8 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "env",
         help="environment family with a reproduction grid: chemical, physical, or one "
-        "registered with cdl.envs.register_family",
+        "registered with cdl.envs.register_family; or 'policies', the collection-policy "
+        "comparison on chemical full10 (PredDiff, Uniform, Curiosity)",
     )
     p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-BUDGET])")
     p.add_argument(
@@ -190,6 +202,10 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_reproduce(args: argparse.Namespace) -> int:
+    if args.env == "policies":  # the collection-policy comparison (cdl.policies.compare)
+        from cdl.policies.compare import main as compare_main
+
+        return compare_main(args)
     from cdl.reproduce import main
 
     return main(args)

@@ -57,13 +57,13 @@ from cdl.data.dataset import (
     write_spec,
 )
 from cdl.models.cdl import CDL
+from cdl.policies import POLICIES
 from cdl.policies.ppo import FactorisedAgent, PPOConfig, Rollout, gae, ppo_update
 from cdl.policies.rewards import IntrinsicReward, RewardKind
 from cdl.train.config import TrainConfig
 
 __all__ = ["POLICIES", "CollectConfig", "CollectResult", "collect_jointly"]
 
-POLICIES = ("preddiff", "curiosity", "uniform")
 PHASES = ("env", "policy", "cdl", "reward", "ppo")
 """Phases whose wall time a run records: env steps, the policy's action sampling, CDL updates
 (and CMI estimates), the intrinsic reward, the PPO update."""
