@@ -232,3 +232,68 @@ def test_the_policy_comparison_trains_on_each_policys_data_and_skips_finished_ru
     assert "3 already finished" in capsys.readouterr().out
     with pytest.raises(ValueError, match="another budget"):
         compare_policies(tmp_path, PolicyBudget("test", 800, 10, 30, 1), serial=True)
+
+
+class _PointMassTable:
+    """A stand-in with the manipulation layout (23 variables, a 4-D action) and no robosuite:
+    the end-effector moves by ``0.05 * a[:3]``, carries ``mov`` when within 4 cm, markers walk."""
+
+    def __init__(self, num_envs: int) -> None:
+        state = [Variable(f"v{i}", "continuous") for i in range(23)]
+        self.variables = VariableSpec(state, ActionSpec("continuous", 4))
+        self.num_envs, self.horizon = num_envs, 25
+        self.rng = np.random.default_rng(0)
+        self.obs = np.zeros((num_envs, 23), dtype=np.float32)
+
+    def reset(self, seed: int) -> tuple[np.ndarray, dict]:
+        self.rng = np.random.default_rng(seed)
+        self.obs = self.rng.uniform(-0.3, 0.3, (self.num_envs, 23)).astype(np.float32)
+        self.obs[:, 2] = 0.1
+        return self.obs.copy(), {}
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        o = self.obs
+        move = 0.05 * np.clip(action[:, :3], -1, 1)
+        near = np.linalg.norm(o[:, 0:3] - o[:, 5:8], axis=1) < 0.04
+        o[:, 0:3] += move
+        o[near, 5:8] += move[near]
+        o[:, 3:5] = 0.04 * action[:, 3:4]
+        o[:, 14:23] += self.rng.normal(0, 0.01, (self.num_envs, 9))
+        b = self.num_envs
+        return o.copy(), np.zeros(b), np.zeros(b, bool), np.zeros(b, bool), {}
+
+
+def test_the_skill_agent_runs_the_joint_loop_on_any_env_with_the_manipulation_layout(
+    tmp_path: Path,
+) -> None:
+    """HiPPO rule: the actor's rows are the steps where a skill was chosen (a skill lasts
+    several atomic steps), the critic's every step; resume is exact here too."""
+    pytest.importorskip("robosuite")  # the skills module's constants come from the scene
+    from cdl.policies.hippo import HiPPOAgent, SkillRunner
+
+    agent = HiPPOAgent(PPOConfig())
+    runner = SkillRunner(agent, 3)
+    env = _PointMassTable(3)
+    obs, _ = env.reset(seed=1)
+    chosen = []
+    for _ in range(25):
+        action, fresh, choice, log_prob = runner.act(obs)
+        assert action.shape == (3, 4) and np.all(np.abs(action) <= 1)
+        chosen.append(fresh)
+        chosen_at, obs = obs, env.step(action)[0]
+    assert np.mean(chosen) < 0.8 and np.all(np.array(chosen)[0])
+    inputs = {"obs": torch.from_numpy(chosen_at), **choice}
+    lp, entropy = agent.log_prob_entropy(inputs)
+    assert torch.allclose(lp, log_prob, atol=1e-5) and torch.isfinite(entropy).all()
+
+    small = {"feature_dim": 16, "predictor_hidden": (16,)}
+    train = TrainConfig(env="manipulation", seed=0, horizon=1, model=small, progress=False)
+    settings = {"transitions": 150, "num_envs": 2, "updates_per_iteration": 3, "progress": False}
+    config = CollectConfig(train=train, policy="preddiff", **settings)  # type: ignore[arg-type]
+    whole = collect_jointly(config, tmp_path / "a", env=_PointMassTable(2))
+    collect_jointly(config, tmp_path / "b", env=_PointMassTable(2), stop_after=1)
+    resumed = collect_jointly(config, tmp_path / "b", env=_PointMassTable(2))
+    assert np.array_equal(whole.dataset.action, resumed.dataset.action)
+    assert {"moves_mov", "near_unm", "near_rand"} <= set(whole.summary["choices"])

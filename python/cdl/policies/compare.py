@@ -81,7 +81,12 @@ def run_pair(root: str, policy: str, seed: int, budget: dict[str, Any]) -> dict[
     torch.set_num_threads(1)
     b = PolicyBudget(**budget)
     collect_dir, train_dir = _dirs(Path(root), policy, seed)
-    env: dict[str, Any] = {"env": "chemical", "graph": b.graph, "num_objects": b.num_objects, "seed": seed}
+    env: dict[str, Any] = {
+        "env": "chemical",
+        "graph": b.graph,
+        "num_objects": b.num_objects,
+        "seed": seed,
+    }
     if not (collect_dir / "result.json").exists():
         joint = TrainConfig(**env, horizon=1, model={"ema_discount": 0.95}, **JOINT_TRAIN)
         config = CollectConfig(

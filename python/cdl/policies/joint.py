@@ -58,6 +58,7 @@ from cdl.data.dataset import (
 )
 from cdl.models.cdl import CDL
 from cdl.policies import POLICIES
+from cdl.policies.hippo import STATE_DIM, HiPPOAgent, SkillRunner
 from cdl.policies.ppo import FactorisedAgent, PPOConfig, Rollout, gae, ppo_update
 from cdl.policies.rewards import IntrinsicReward, RewardKind
 from cdl.train.config import TrainConfig
@@ -103,7 +104,8 @@ class CollectConfig:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         IntrinsicReward(tau=self.tau)  # checks tau
         self.ppo.validate()
-        self.train.validate()
+        # The joint loop makes the data: a family that trains on collected data only is fine.
+        dataclasses.replace(self.train, data=self.train.data or "joint loop").validate()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready settings (``progress`` left out: it changes nothing)."""
@@ -131,6 +133,15 @@ def _seeded(seed: int, k: int) -> int:
     return int(np.random.SeedSequence([seed, k]).generate_state(1, np.uint32)[0])
 
 
+def episode_length(env: Any) -> int:
+    """Steps of one episode of ``env`` (``episode_length``, or ``horizon`` as the manipulation
+    scene calls it); ``ValueError`` where it has neither."""
+    steps = getattr(env, "episode_length", getattr(env, "horizon", None))
+    if steps is None:
+        raise ValueError(f"env {env!r} has no episode_length: the joint loop runs whole episodes")
+    return int(steps)
+
+
 def _factors(env: Any) -> tuple[int, int]:
     """``(objects, colours)`` of a factorised discrete action, or ``(n, 1)``."""
     n = int(env.variables.action.n)
@@ -148,15 +159,25 @@ class _Run:
         self.config = config
         self.env = env
         self.spec = env.variables
-        if not self.spec.action.is_discrete:
-            raise ValueError("the joint loop's agent needs a discrete action (chemical, physical)")
+        self.hippo = not self.spec.action.is_discrete
+        if self.hippo and (len(self.spec) != STATE_DIM or self.spec.action.n != 4):
+            raise ValueError(
+                f"a continuous-action env needs the manipulation layout ({STATE_DIM} variables, "
+                f"a 4-D action) for the skill agent, got {len(self.spec)} and "
+                f"{self.spec.action.n}"
+            )
         torch.manual_seed(tc.seed)
         self.rng = np.random.default_rng(tc.seed)
         self.model = CDL(self.spec, tc.model_config())
         self.model.use_fused_step = tc.fused_update
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, fused=True)
-        objects, colors = _factors(env)
-        self.agent = FactorisedAgent(self.spec, objects, colors, config.ppo)
+        self.agent: FactorisedAgent | HiPPOAgent
+        if self.hippo:
+            self.agent = HiPPOAgent(config.ppo, skills=getattr(env, "skills", None))
+            self.runner = SkillRunner(self.agent, config.num_envs)
+        else:
+            objects, colors = _factors(env)
+            self.agent = FactorisedAgent(self.spec, objects, colors, config.ppo)
         self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=config.ppo.lr)
         self.critic_opt = torch.optim.Adam(self.agent.critic.parameters(), lr=config.ppo.lr)
         kind: RewardKind = "curiosity" if config.policy == "curiosity" else "preddiff"
@@ -202,23 +223,17 @@ class _Run:
     def collect(self) -> tuple[dict[str, npt.NDArray[Any]], dict[str, torch.Tensor]]:
         """One episode per env with the current policy (step 1 of the module docstring)."""
         env, b, k = self.env, self.config.num_envs, self.iteration
-        steps = int(env.episode_length)
+        steps = episode_length(env)
         obs, _ = env.reset(seed=_seeded(self.config.train.seed, k))
         obs = np.asarray(obs, dtype=np.float32)
         rows: dict[str, list[Any]] = {"obs": [], "action": [], "next_obs": []}
-        record: dict[str, list[torch.Tensor]] = {"obj": [], "color": [], "log_prob": []}
-        learned = self.config.policy != "uniform"
-        n_actions = self.spec.action.n
+        record: dict[str, list[torch.Tensor]] = {}
+        act = self._policy()
         for _ in range(steps):
             t0 = time.perf_counter()
-            if learned:
-                actions, choice, log_prob = self.agent.act(torch.from_numpy(obs))
-                action = actions.numpy().astype(np.int64)
-                record["obj"].append(choice["obj"])
-                record["color"].append(choice["color"])
-                record["log_prob"].append(log_prob)
-            else:
-                action = self.rng.integers(0, n_actions, size=b, dtype=np.int64)
+            action, choice = act(obs)
+            for key, value in choice.items():
+                record.setdefault(key, []).append(value)
             t1 = time.perf_counter()
             next_obs, _, _, _, _ = env.step(action)
             next_obs = np.asarray(next_obs, dtype=np.float32)
@@ -233,7 +248,35 @@ class _Run:
             key: np.stack(v, axis=1).reshape(b * steps, *v[0].shape[1:]) for key, v in rows.items()
         }
         chunk["episode"] = np.repeat(np.arange(k * b, (k + 1) * b, dtype=np.int64), steps)
-        return chunk, {key: torch.stack(v) for key, v in record.items() if v}
+        return chunk, {key: torch.stack(v) for key, v in record.items()}
+
+    def _policy(self) -> Any:
+        """``act(obs) -> (actions, choices)`` of this iteration's episodes: the agent's choices
+        (time-major tensors to record) or uniform actions / skills (nothing to record)."""
+        b, learned = self.config.num_envs, self.config.policy != "uniform"
+        if self.hippo and learned:
+            self.runner.reset()
+
+            def skills(obs: npt.NDArray[np.float32]) -> tuple[Any, dict[str, torch.Tensor]]:
+                action, chosen, choice, log_prob = self.runner.act(obs)
+                return action, {**choice, "chosen": torch.from_numpy(chosen), "log_prob": log_prob}
+
+            return skills
+        if self.hippo:
+            from cdl.envs.manipulation.skills import UniformPolicy
+
+            uniform = [UniformPolicy(self.rng) for _ in range(b)]
+            return lambda obs: (np.stack([u.act(o) for u, o in zip(uniform, obs, strict=True)]), {})
+        agent = self.agent
+        if learned and isinstance(agent, FactorisedAgent):
+
+            def factored(obs: npt.NDArray[np.float32]) -> tuple[Any, dict[str, torch.Tensor]]:
+                actions, choice, log_prob = agent.act(torch.from_numpy(obs))
+                return actions.numpy().astype(np.int64), {**choice, "log_prob": log_prob}
+
+            return factored
+        n = self.spec.action.n
+        return lambda obs: (self.rng.integers(0, n, size=b, dtype=np.int64), {})
 
     def dataset(self) -> TransitionDataset:
         tc = self.config.train
@@ -278,33 +321,57 @@ class _Run:
         record: dict[str, torch.Tensor],
         reward: npt.NDArray[np.float64],
     ) -> dict[str, float]:
-        """One PPO update on the iteration's rollout (step 4)."""
-        b, steps = self.config.num_envs, int(self.env.episode_length)
+        """One PPO update on the iteration's rollout (step 4). The chemical agent's critic reads
+        the state, the skill agent's the state and the atomic action (and its actor counts the
+        steps where a skill was chosen only: the HiPPO rule)."""
+        b, steps = self.config.num_envs, episode_length(self.env)
         ppo = self.config.ppo
         obs = torch.from_numpy(chunk["obs"]).reshape(b, steps, -1)
         nxt = torch.from_numpy(chunk["next_obs"]).reshape(b, steps, -1)
+        if self.hippo:
+            act = torch.from_numpy(chunk["action"]).reshape(b, steps, -1)
+            critic_in = torch.cat([obs, act], dim=2)
+            last = torch.cat([nxt[:, -1:], act[:, -1:]], dim=2)  # bootstrap: the last action
+            next_in = torch.cat([critic_in[:, 1:], last], dim=1)
+        else:
+            critic_in, next_in = obs, nxt
         with torch.no_grad():
-            values = self.agent.value(obs.reshape(b * steps, -1)).reshape(b, steps)
-            next_values = self.agent.value(nxt.reshape(b * steps, -1)).reshape(b, steps)
+            values = self.agent.value(critic_in.reshape(b * steps, -1)).reshape(b, steps)
+            next_values = self.agent.value(next_in.reshape(b * steps, -1)).reshape(b, steps)
         r = torch.from_numpy(reward.astype(np.float32)).reshape(b, steps)
-        adv, ret = gae(
-            r.T, values.T, next_values.T, torch.zeros(steps, b), ppo.discount, ppo.gae_lambda
+        zeros = torch.zeros(steps, b)
+        adv, ret = gae(r.T, values.T, next_values.T, zeros, ppo.discount, ppo.gae_lambda)
+
+        # record tensors are time-major [T, B, ...]; the chunk's rows are episode-major.
+        def flat(x: torch.Tensor) -> torch.Tensor:
+            return x.transpose(0, 1).reshape(b * steps, *x.shape[2:])
+
+        choices = {k: flat(v) for k, v in record.items() if k not in ("log_prob", "chosen")}
+        mask = (
+            flat(record["chosen"])
+            if "chosen" in record
+            else torch.ones(b * steps, dtype=torch.bool)
         )
-        # record tensors are time-major [T, B]; the chunk's rows are episode-major.
-        flat = lambda x: x.T.reshape(-1)  # noqa: E731
         rollout = Rollout(
-            actor_inputs={
-                "obs": obs.reshape(b * steps, -1),
-                "obj": flat(record["obj"]),
-                "color": flat(record["color"]),
-            },
-            critic_inputs=obs.reshape(b * steps, -1),
+            actor_inputs={"obs": obs.reshape(b * steps, -1), **choices},
+            critic_inputs=critic_in.reshape(b * steps, -1),
             old_log_prob=flat(record["log_prob"]),
             advantages=adv.T.reshape(-1),
             returns=ret.T.reshape(-1),
-            actor_mask=torch.ones(b * steps, dtype=torch.bool),
+            actor_mask=mask,
         )
         return ppo_update(self.agent, (self.actor_opt, self.critic_opt), ppo, rollout, self.rng)
+
+
+def _log_choices(writer: Any, record: dict[str, torch.Tensor], step: int) -> None:
+    """Histograms of the agent's choices (object / colour; skill / object where chosen)."""
+    if not record:
+        return
+    chosen = record.get("chosen")
+    for key in ("skill", "obj", "color"):
+        if key in record:
+            values = record[key] if chosen is None else record[key][chosen]
+            writer.add_histogram(f"choices/{key}", values.reshape(-1), step)
 
 
 def _graph_metrics(model: CDL, truth: npt.NDArray[np.bool_] | None) -> dict[str, float]:
@@ -349,33 +416,37 @@ def collect_jointly(
     *,
     resume: bool = True,
     stop_after: int | None = None,
+    env: Any = None,
 ) -> CollectResult:
     """Run the joint loop of the module docstring and return the dataset, the jointly trained
     model and the summary. With ``out`` the run lives in that directory; a run found there with
     the same config continues from its newest checkpoint (``resume``). ``stop_after`` ends the
-    call after that many iterations in total (an interruption, for tests)."""
+    call after that many iterations in total (an interruption, for tests). ``env`` is the
+    batched env to collect in (``config.num_envs`` copies; default: built from
+    ``config.train``); a continuous-action env with the manipulation layout gets the skill agent
+    (:mod:`cdl.policies.hippo`; an ``env.skills`` module, where it has one, gives the skills).
+    A resumed run needs the same env."""
     config.validate()
     if out is None:
-        return _collect(config, None, False, stop_after)
+        return _collect(config, None, False, stop_after, env)
     path = Path(out)
     path.mkdir(parents=True, exist_ok=True)
     with DirLock(path, "collection run"):
-        return _collect(config, path, resume, stop_after)
+        return _collect(config, path, resume, stop_after, env)
 
 
 def _collect(
-    config: CollectConfig, out: Path | None, resume: bool, stop_after: int | None
+    config: CollectConfig, out: Path | None, resume: bool, stop_after: int | None, env: Any
 ) -> CollectResult:
     tc = config.train
     torch.set_num_threads(tc.num_threads)
-    env = tc.family().build(config.num_envs, tc.seed, tc.env_arguments())
-    if not hasattr(env, "episode_length"):
-        raise ValueError(
-            f"env {tc.env!r} has no episode_length: the joint loop runs whole episodes"
-        )
+    if env is None:
+        env = tc.family().build(config.num_envs, tc.seed, tc.env_arguments())
+    elif int(env.num_envs) != config.num_envs:
+        raise ValueError(f"env has {env.num_envs} copies but num_envs={config.num_envs}")
     truth = env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
     run = _Run(config, env)
-    total = config.iterations(int(env.episode_length))
+    total = config.iterations(episode_length(env))
     writer = None
     if out is not None:
         config_path = out / "collect_config.json"
@@ -418,9 +489,7 @@ def _collect(
             writer.add_scalar("collect/cdl_loss", float(info.get("loss", np.nan)), step)
             for key, value in {**metrics, **ppo_info}.items():
                 writer.add_scalar(f"collect/{key}", value, step)
-            if record:
-                writer.add_histogram("choices/object", record["obj"].reshape(-1), step)
-                writer.add_histogram("choices/colour", record["color"].reshape(-1), step)
+            _log_choices(writer, record, step)
         bar.set_postfix(
             {"reward": f"{reward.mean():.3f}", "f1": f"{metrics.get('f1', 0):.3f}"}, refresh=False
         )

@@ -12,6 +12,12 @@ many descendants (each descendant's colour is resampled within the step), so
 * ``descendant_share``: the mean number of descendants of the intervened object over the
   largest number any object has (``procrastination`` on chemical: how much a policy favours
   the noisiest interventions), where the env publishes its DAG (``env.dag``, row = child).
+
+On the manipulation layout (23 variables: eef, gripper, then mov, unm, rand, three markers;
+Sec. 5.2.3 says the curiosity agent keeps moving ``mov``) it reports ``moves_mov``, the share of
+steps that move the movable cube by more than 1 mm, and ``near_unm`` / ``near_rand``, the shares
+of steps with the end-effector within ``NEAR`` (6 cm) of the unmovable / the randomly moving
+cube, where contacts expose their edges.
 """
 
 from __future__ import annotations
@@ -22,7 +28,10 @@ import numpy as np
 
 from cdl.data.dataset import TransitionDataset
 
-__all__ = ["choice_shares"]
+__all__ = ["NEAR", "choice_shares"]
+
+NEAR = 0.06
+"""Distance (m) from a cube's centre within which the end-effector counts as touching it."""
 
 
 def _descendants(dag: np.ndarray) -> np.ndarray:
@@ -37,8 +46,10 @@ def _descendants(dag: np.ndarray) -> np.ndarray:
 def choice_shares(data: TransitionDataset, env: Any) -> dict[str, Any]:
     """The module docstring's shares for ``data`` collected in ``env``; ``{}`` where the
     action is not discrete."""
-    if not data.spec.action.is_discrete or len(data) == 0:
+    if len(data) == 0:
         return {}
+    if not data.spec.action.is_discrete:
+        return _manipulation_shares(data) if len(data.spec) == 23 else {}
     n = int(data.spec.action.n)
     objects = int(getattr(env, "num_objects", n))
     colors = n // objects if n % objects == 0 else 1
@@ -57,3 +68,14 @@ def choice_shares(data: TransitionDataset, env: Any) -> dict[str, Any]:
         if desc.max() > 0:
             out["descendant_share"] = float(desc[obj].mean() / desc.max())
     return out
+
+
+def _manipulation_shares(data: TransitionDataset) -> dict[str, Any]:
+    obs, nxt = data.obs, data.next_obs
+    eef = obs[:, 0:3]
+    moved = np.linalg.norm(nxt[:, 5:8] - obs[:, 5:8], axis=1) > 1e-3
+    return {
+        "moves_mov": float(moved.mean()),
+        "near_unm": float((np.linalg.norm(eef - obs[:, 8:11], axis=1) < NEAR).mean()),
+        "near_rand": float((np.linalg.norm(eef - obs[:, 11:14], axis=1) < NEAR).mean()),
+    }
