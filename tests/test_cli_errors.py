@@ -74,17 +74,8 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
             "nope",
         ),
         (
-            [
-                "collect",
-                "manipulation",
-                "--policy",
-                "preddiff",
-                "--transitions",
-                "9",
-                "--out",
-                missing,
-            ],
-            "--policy",
+            ["collect", "chemical", "--num-envs", "0", "--transitions", "9", "--out", missing],
+            "num_envs",
         ),
         (["reproduce", "policies", "--seeds", "0", "--serial", "--out", str(tmp / "r4")], "seeds"),
         # task

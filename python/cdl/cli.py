@@ -68,9 +68,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         help="collect a transition dataset (parallel, chunked, resumable)",
         description="Collect transitions with the environment's collection policy into DIR "
         "(spec.json + chunk-NNNNNN.npz). Rerunning the same command continues an interrupted "
-        "collection; the data do not depend on --workers. On chemical and physical, --policy "
-        "preddiff|curiosity learns the policy jointly with CDL (DIR/data is the dataset; see "
-        "docs/collection-policies.md).",
+        "collection; the data do not depend on --workers. --policy preddiff|curiosity learns the "
+        "policy jointly with CDL (chemical, physical: the intervention; manipulation: the skill "
+        "agent), and on chemical and physical --policy uniform runs the same loop (DIR/data is "
+        "the dataset; see docs/collection-policies.md).",
     )
     from cdl.policies.cli import JOINT_ENVS, add_arguments
 
@@ -96,10 +97,8 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
 def _run_collect(args: argparse.Namespace) -> int:
     from cdl.policies.cli import JOINT_ENVS, run
 
-    if args.env in JOINT_ENVS:
+    if args.env in JOINT_ENVS or args.policy != "uniform":
         return run(args)
-    if args.policy != "uniform":
-        raise ValueError(f"--policy {args.policy}: on {args.env} only uniform collection exists")
     from cdl.envs.manipulation.collect import collect
 
     result = collect(

@@ -11,7 +11,8 @@ machine kind named there). Tests never time anything.
 * ``train`` (:mod:`cdl.bench.train`) -- CDL training updates/s, fused and autograd;
 * ``methods`` (:mod:`cdl.bench.methods`) -- every method's update and prediction cost;
 * ``plan`` (:mod:`cdl.bench.plan`) -- the CEM in Rust vs torch, the true-simulator planner;
-* ``data`` (:mod:`cdl.bench.data`) -- sampling from a dataset in memory vs memory-mapped.
+* ``data`` (:mod:`cdl.bench.data`) -- sampling from a dataset in memory vs memory-mapped;
+* ``policies`` (:mod:`cdl.bench.policies`) -- a learned collection policy's cost vs uniform.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ TARGETS: dict[str, str] = {
     "methods": "methods",
     "plan": "plan",
     "data": "data",
+    "policies": "policies",
 }
 """``cdl bench`` target -> module of :mod:`cdl.bench` (imported when the target runs)."""
 
@@ -41,7 +43,7 @@ DESCRIPTION = (
     "manipulation), kernel (fused feature kernel vs torch), train (CDL training updates/s), "
     "methods (every method's update and prediction cost), plan (the CEM planner, Rust vs torch, "
     "and the true-simulator planner), data [N ...] (sampling from N transitions in memory vs "
-    "memory-mapped)."
+    "memory-mapped), policies (the learned collection policies' cost vs uniform collection)."
 )
 
 
@@ -54,7 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="env steps per timed round (env benches); rows (kernel); updates (train, methods)",
     )
-    p.add_argument("--transitions", type=int, help="transitions to collect (env manipulation)")
+    p.add_argument(
+        "--transitions", type=int, help="transitions to collect (env manipulation, policies)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

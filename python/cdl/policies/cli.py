@@ -1,5 +1,7 @@
-"""``cdl collect ENV --policy preddiff|curiosity|uniform`` on the batched discrete-action envs
-(chemical, physical): the joint loop of :mod:`cdl.policies.joint` into ``--out``."""
+"""``cdl collect ENV --policy preddiff|curiosity|uniform``: the joint loop of
+:mod:`cdl.policies.joint` into ``--out`` (chemical and physical with every policy; manipulation
+with preddiff and curiosity, the skill agent: its uniform collection has its own parallel
+collector, :mod:`cdl.envs.manipulation.collect`)."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=POLICIES,
         default="uniform",
         help="collection policy: preddiff (Eq. 5) or curiosity, learned with PPO jointly with "
-        "CDL, or uniform (default). chemical / physical only but uniform",
+        "CDL, or uniform (default)",
     )
     p.add_argument("--graph", default="full", help="chemical object graph (default full)")
     p.add_argument("--num-objects", type=int, default=10, help="chemical objects (default 10)")
@@ -52,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     env_fields: dict[str, Any] = {"env": args.env, "seed": args.seed}
     fields = get_family(args.env).config_fields
     env_fields.update({k: getattr(args, k) for k in ("graph", "num_objects") if k in fields})
+    if args.env not in JOINT_ENVS:  # the manipulation scene: its episode length
+        env_fields["env_kwargs"] = {"horizon": args.horizon}
     train = TrainConfig(**env_fields, horizon=1, model={"ema_discount": 0.95}, **JOINT_TRAIN)
     config = CollectConfig(
         train=train,

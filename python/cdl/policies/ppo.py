@@ -83,20 +83,21 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
 
 def state_features(spec: VariableSpec, obs: Tensor) -> Tensor:
     """``[B, F]`` policy inputs of ``obs [B, d]``: one-hot categorical variables, raw continuous
-    ones, in state order."""
-    parts = []
-    for i, var in enumerate(spec.state):
-        x = obs[:, i]
-        if var.is_categorical:
-            parts.append(nn.functional.one_hot(x.long(), var.num_classes).to(obs.dtype))
-        else:
-            parts.append(x[:, None])
-    return torch.cat(parts, dim=1)
+    ones, in state order (one scatter for the one-hot entries)."""
+    starts, categorical, width = _layout(spec)
+    out = obs.new_zeros(obs.shape[0], width)
+    out[:, starts[~categorical]] = obs[:, ~categorical]
+    hot = starts[categorical] + obs[:, categorical].long()
+    out.scatter_(1, hot, 1.0)
+    return out
 
 
-def feature_width(spec: VariableSpec) -> int:
-    """Width of :func:`state_features`."""
-    return sum(v.num_classes if v.is_categorical else 1 for v in spec.state)
+def _layout(spec: VariableSpec) -> tuple[Tensor, Tensor, int]:
+    """Where each variable's features start, which are categorical, and the width."""
+    sizes = [v.num_classes if v.is_categorical else 1 for v in spec.state]
+    starts = torch.tensor([0, *sizes[:-1]]).cumsum(0)
+    categorical = torch.tensor([v.is_categorical for v in spec.state], dtype=torch.bool)
+    return starts, categorical, sum(sizes)
 
 
 def gae(
@@ -219,7 +220,7 @@ class FactorisedAgent(nn.Module):
             )
         self.spec = spec
         self.num_objects, self.num_colors = int(num_objects), int(num_colors)
-        width = feature_width(spec)
+        width = _layout(spec)[2]
         self.object_net = mlp(width, config.actor_hidden, self.num_objects)
         self.color_net = mlp(width + self.num_objects, config.actor_hidden, self.num_colors)
         self.actor = nn.ModuleList([self.object_net, self.color_net])
@@ -229,7 +230,7 @@ class FactorisedAgent(nn.Module):
         self, obs: Tensor, obj: Tensor | None
     ) -> tuple[torch.distributions.Categorical, Tensor, Tensor]:
         x = state_features(self.spec, obs)
-        obj_dist = torch.distributions.Categorical(logits=self.object_net(x))
+        obj_dist = torch.distributions.Categorical(logits=self.object_net(x), validate_args=False)
         if obj is None:
             obj = obj_dist.sample()
         onehot = nn.functional.one_hot(obj, self.num_objects).to(x.dtype)
@@ -241,7 +242,7 @@ class FactorisedAgent(nn.Module):
         """Sample ``(actions [B], choices, log_prob [B])`` (torch's generator); ``choices``
         holds ``obj`` and ``color``."""
         obj_dist, obj, color_logits = self._dists(obs, None)
-        color_dist = torch.distributions.Categorical(logits=color_logits)
+        color_dist = torch.distributions.Categorical(logits=color_logits, validate_args=False)
         color = color_dist.sample()
         log_prob = obj_dist.log_prob(obj) + color_dist.log_prob(color)
         return obj * self.num_colors + color, {"obj": obj, "color": color}, log_prob
@@ -250,7 +251,7 @@ class FactorisedAgent(nn.Module):
         """Log-probability and entropy (object's plus the chosen object's colour's) of the
         recorded choices."""
         obj_dist, obj, color_logits = self._dists(inputs["obs"], inputs["obj"])
-        color_dist = torch.distributions.Categorical(logits=color_logits)
+        color_dist = torch.distributions.Categorical(logits=color_logits, validate_args=False)
         log_prob = obj_dist.log_prob(obj) + color_dist.log_prob(inputs["color"])
         return log_prob, obj_dist.entropy() + color_dist.entropy()
 
