@@ -221,7 +221,7 @@ def test_the_policy_comparison_trains_on_each_policys_data_and_skips_finished_ru
 ) -> None:
     from cdl.policies.compare import PolicyBudget, compare_policies
 
-    budget = PolicyBudget("test", 800, 10, 20, 1, graph="collider", num_objects=3)
+    budget = PolicyBudget("test", 400, 10, 20, 1, graph="collider", num_objects=3)
     report = compare_policies(tmp_path, budget, serial=True)
     text = report.read_text()
     for needle in ("PredDiff", "Uniform", "Curiosity", "ROC AUC", "descendant share", "ppo"):
@@ -231,7 +231,7 @@ def test_the_policy_comparison_trains_on_each_policys_data_and_skips_finished_ru
     compare_policies(tmp_path, budget, serial=True)
     assert "3 already finished" in capsys.readouterr().out
     with pytest.raises(ValueError, match="another budget"):
-        compare_policies(tmp_path, PolicyBudget("test", 800, 10, 30, 1), serial=True)
+        compare_policies(tmp_path, PolicyBudget("test", 400, 10, 30, 1), serial=True)
 
 
 class _PointMassTable:

@@ -45,22 +45,28 @@ class PolicyBudget:
     seeds: int
     graph: str = "full"
     num_objects: int = 10
+    num_envs: int = 4
+    """Envs of the joint loop: one PPO update per ``num_envs`` episodes (4: every 200
+    transitions, near the release's 250-step trajectories per update)."""
 
     def validate(self) -> None:
         """Raise a ValueError naming the first number below 1."""
-        for key in ("transitions", "updates_per_iteration", "steps", "seeds", "num_objects"):
+        keys = ("transitions", "updates_per_iteration", "steps", "seeds", "num_objects", "num_envs")
+        for key in keys:
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
 
 
 POLICY_BUDGETS = {
-    "quick": PolicyBudget("quick", 3_200, 50, 300, 1),
-    "standard": PolicyBudget("standard", 20_000, 100, 2_500, 3),
-    "paper": PolicyBudget("paper", 100_000, 100, 500_000, 3),
+    "quick": PolicyBudget("quick", 1_600, 25, 300, 1),
+    "standard": PolicyBudget("standard", 8_000, 25, 1_000, 3),
+    "paper": PolicyBudget("paper", 100_000, 25, 500_000, 3),
 }
-"""Named budgets: ``quick`` (a smoke test), ``standard`` (20K transitions per policy and seed,
-2,500 training updates at ``cdl train --fast`` settings), ``paper`` (chemical's 100K transitions
-and 500K updates at the paper's settings)."""
+"""Named budgets: ``quick`` (a smoke test), ``standard`` (8,000 transitions per policy and seed:
+40 PPO updates; 1,000 training updates at ``cdl train --fast`` settings; what fits a few hours
+of a shared 2-core machine), ``paper`` (chemical's 100K transitions and 500K updates at the
+paper's settings). The joint loop makes 25 CDL updates per iteration of 4 episodes (one per 8
+transitions; the release makes one per step of 16 envs)."""
 
 JOINT_TRAIN: dict[str, Any] = {"batch_size": 128, "lr": 1e-3, "eval_every": 5, "eval_batch": 128}
 """CDL settings inside the joint loop (short runs: larger batches, a constant learning rate)."""
@@ -94,6 +100,7 @@ def run_pair(root: str, policy: str, seed: int, budget: dict[str, Any]) -> dict[
             policy=policy,
             transitions=b.transitions,
             updates_per_iteration=b.updates_per_iteration,
+            num_envs=b.num_envs,
             progress=False,
         )
         collect_jointly(config, collect_dir)
@@ -216,7 +223,8 @@ def build_report(root: Path, budget: PolicyBudget, policies: tuple[str, ...] = O
         "",
         f"`cdl reproduce policies --budget {budget.name}`: chemical {budget.graph}"
         f"{budget.num_objects}, {budget.transitions:,} transitions per policy and seed "
-        f"(joint loop: {budget.updates_per_iteration} CDL updates per 16 episodes), then a "
+        f"(joint loop: {budget.updates_per_iteration} CDL updates and one PPO update per "
+        f"{budget.num_envs} episodes), then a "
         f"fresh CDL trained for {budget.steps:,} updates on each dataset; mean ± std over "
         f"seeds ({', '.join(f'{LABELS[p]} {len(trained[p])}' for p in policies)}).",
         "",
