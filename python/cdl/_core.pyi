@@ -431,3 +431,72 @@ class CemCore:
         """Reset the beliefs where ``mask`` is true (all with ``None``)."""
     def belief(self, index: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """Problem ``index``'s belief: ``(mean, std)`` or ``(probabilities, empty)``."""
+
+@final
+class TableTopCore:
+    """``B`` rapier table-top scenes in Rust (Python API: ``cdl.envs.TableTopEnv``)."""
+
+    def __new__(
+        cls,
+        num_envs: int,
+        episode_length: int,
+        min_separation: float,
+        seed: int,
+        num_threads: int | None,
+    ) -> TableTopCore: ...
+    @property
+    def num_envs(self) -> int: ...
+    @property
+    def episode_length(self) -> int: ...
+    @property
+    def min_separation(self) -> float: ...
+    def reset(
+        self,
+        obs: npt.NDArray[np.float32],
+        seeds: npt.NDArray[np.uint64] | None,
+        mask: npt.NDArray[np.bool_] | None,
+    ) -> None:
+        """Reset the envs of ``mask`` (all if None), reseeding from ``seeds``; write ``obs``."""
+    def step(
+        self,
+        actions: npt.NDArray[np.float32],
+        obs: npt.NDArray[np.float32],
+        reward: npt.NDArray[np.float64],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+    ) -> None:
+        """One step of every env (``actions`` ``[B, 4]``), written into the buffers; reward and
+        ``terminated`` are zeroed (NEXT_STEP autoreset)."""
+    def set_state(self, obs: npt.NDArray[np.float32]) -> None:
+        """Put env ``i`` into state ``obs[i]`` and start a fresh episode there."""
+    def observe(self) -> npt.NDArray[np.float32]:
+        """The current observations ``[B, 23]``."""
+    def elapsed_steps(self) -> npt.NDArray[np.int64]:
+        """Steps taken in the current episode of each env ``[B]``."""
+    def ground_truth_graph(self) -> npt.NDArray[np.bool_]:
+        """The structural graph ``(23, 24)``."""
+    def snapshot(
+        self,
+    ) -> tuple[
+        npt.NDArray[np.float32],
+        npt.NDArray[np.int64],
+        npt.NDArray[np.bool_],
+        npt.NDArray[np.uint64],
+    ]:
+        """``(states [B, 23], elapsed [B], needs_reset [B], rng_states [B, 2])``."""
+    def restore(
+        self,
+        states: npt.NDArray[np.float32],
+        elapsed: npt.NDArray[np.int64],
+        needs_reset: npt.NDArray[np.bool_],
+        rng_states: npt.NDArray[np.uint64],
+    ) -> None:
+        """Restore a :meth:`snapshot` of an env with the same number of envs."""
+
+def tabletop_structural_graph() -> npt.NDArray[np.bool_]:
+    """The table-top scene's structural graph ``(23, 24)``."""
+
+def tabletop_check_graph(
+    samples: int, seed: int, tolerance: float, num_threads: int | None
+) -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.bool_]]:
+    """Interventional check: ``(seen [23, 24], structural [23, 24])``."""

@@ -39,6 +39,12 @@ impl From<cdl_physical::PhysicalError> for CoreError {
     }
 }
 
+impl From<cdl_tabletop::TableTopError> for CoreError {
+    fn from(err: cdl_tabletop::TableTopError) -> Self {
+        CoreError(PyValueError::new_err(err.to_string()))
+    }
+}
+
 impl From<cdl_plan::PlanError> for CoreError {
     fn from(err: cdl_plan::PlanError) -> Self {
         match err {

@@ -12,6 +12,7 @@ mod graph;
 mod nn;
 mod physical;
 mod plan;
+mod tabletop;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -21,5 +22,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     nn::register(m)?;
     physical::register(m)?;
     plan::register(m)?;
+    tabletop::register(m)?;
     Ok(())
 }

@@ -13,14 +13,17 @@ that tells the rest of the package about each environment family.
 * ``ManipulationEnv`` -- the robosuite manipulation environment (:mod:`cdl.envs.manipulation`;
   Sec. 4.1, App. C.1.2); registered as ``cdl/Manipulation-v0`` when robosuite is installed and
   imported on first access (robosuite takes seconds to import).
+* :class:`TableTopEnv` -- the manipulation scene's causal structure on rapier3d, batched in
+  Rust with continuous actions, a structural ground truth checked by interventions, the same
+  variables, skills and tasks (:mod:`cdl.envs.tabletop`); registered as ``cdl/TableTop-v0``.
 * :mod:`cdl.envs.registry` -- :class:`EnvFamily`, one record per family, and
   :func:`get_family`, which every other module uses instead of comparing names.
 
 * ``env="data"`` -- a user's own system known only from its transitions (:mod:`cdl.envs.own`):
   no simulator, no ground truth.
 
-Each family is one folder (``chemical/``, ``physical/``, ``manipulation/``, ``own/``) whose
-``FAMILY`` record is registered by one line below.
+Each family is one folder (``chemical/``, ``physical/``, ``manipulation/``, ``tabletop/``,
+``own/``) whose ``FAMILY`` record is registered by one line below.
 """
 
 import importlib.util
@@ -28,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
-from cdl.envs import chemical, manipulation, own, physical
+from cdl.envs import chemical, manipulation, own, physical, tabletop
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.envs.chemical import ChemicalEnv
 from cdl.envs.physical import PhysicalEnv
@@ -41,6 +44,7 @@ from cdl.envs.registry import (
     register_family,
     unregister_family,
 )
+from cdl.envs.tabletop import TableTopEnv
 
 if TYPE_CHECKING:
     from cdl.envs.manipulation import ManipulationEnv
@@ -48,6 +52,7 @@ if TYPE_CHECKING:
 register_family(chemical.FAMILY)
 register_family(physical.FAMILY)
 register_family(manipulation.FAMILY)
+register_family(tabletop.FAMILY)
 register_family(own.FAMILY)
 
 
@@ -60,6 +65,7 @@ def _register_gym(env_id: str, entry_point: str, vector_entry_point: str) -> Non
 
 _register_gym("cdl/Chemical-v0", "cdl.envs.chemical:make_single", "cdl.envs.chemical:ChemicalEnv")
 _register_gym("cdl/Physical-v0", "cdl.envs.physical:make_single", "cdl.envs.physical:PhysicalEnv")
+_register_gym("cdl/TableTop-v0", "cdl.envs.tabletop:make_single", "cdl.envs.tabletop:TableTopEnv")
 if importlib.util.find_spec("robosuite") is not None:
     _register_gym(
         "cdl/Manipulation-v0",
@@ -82,6 +88,7 @@ __all__ = [
     "PredictionProtocol",
     "RustVectorEnv",
     "SingleEnv",
+    "TableTopEnv",
     "TaskSpec",
     "families",
     "get_family",

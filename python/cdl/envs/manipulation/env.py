@@ -43,8 +43,14 @@ import numpy.typing as npt
 
 from cdl.envs._vector import RustVectorEnv, SingleEnv
 from cdl.envs.manipulation import tasks
+from cdl.envs.manipulation.layout import (
+    ACTION_RELEVANT_OBJECTS,
+    CONTROLLABLE_OBJECTS,
+    OBJECT_NAMES,
+    object_slices,
+    variables,
+)
 from cdl.envs.manipulation.scene import TableTopScene
-from cdl.spec import ActionSpec, Variable, VariableSpec
 
 __all__ = [
     "OBJECT_NAMES",
@@ -54,32 +60,6 @@ __all__ = [
     "object_slices",
     "variables",
 ]
-
-OBJECT_NAMES = ("eef", "gripper", "mov", "unm", "rand", "mkr1", "mkr2", "mkr3")
-_OBJECT_FIELDS = {"eef": ("x", "y", "z"), "gripper": ("l", "r")}
-CONTROLLABLE_OBJECTS = ("eef", "gripper", "mov")
-ACTION_RELEVANT_OBJECTS = ("unm", "rand")
-ACTION_IRRELEVANT_OBJECTS = ("mkr1", "mkr2", "mkr3")
-
-
-def object_slices() -> dict[str, slice]:
-    """Where each object's variables sit in the 23-variable state."""
-    out, start = {}, 0
-    for name in OBJECT_NAMES:
-        width = len(_OBJECT_FIELDS.get(name, ("x", "y", "z")))
-        out[name] = slice(start, start + width)
-        start += width
-    return out
-
-
-def variables() -> VariableSpec:
-    """The ``VariableSpec`` of the manipulation env (23 continuous variables, 4-D action)."""
-    state = [
-        Variable(f"{name}_{field}", "continuous")
-        for name in OBJECT_NAMES
-        for field in _OBJECT_FIELDS.get(name, ("x", "y", "z"))
-    ]
-    return VariableSpec(state, ActionSpec("continuous", 4, -1.0, 1.0))
 
 
 def ground_truth_graph() -> npt.NDArray[np.bool_]:

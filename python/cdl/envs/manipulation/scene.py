@@ -44,6 +44,21 @@ from robosuite.models.objects import BoxObject, CylinderObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
+from cdl.envs.manipulation.layout import (
+    CUBE_HALF_SIZE,
+    EEF_HIGH,
+    EEF_LOW,
+    MARKER_HALF_HEIGHT,
+    MARKER_HIGH,
+    MARKER_LOW,
+    MARKER_RADIUS,
+    MARKER_STEP_VARIANCE,
+    MAX_DISPLACEMENT,
+    OBJECT_HIGH,
+    OBJECT_LOW,
+    RAND_STEP_VARIANCE,
+)
+
 logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
 
 __all__ = [
@@ -59,19 +74,6 @@ __all__ = [
     "osc_position_config",
 ]
 
-OBJECT_LOW = np.array([-0.3, -0.4])
-OBJECT_HIGH = np.array([0.3, 0.4])
-MARKER_LOW = np.array([-0.35, -0.5])
-MARKER_HIGH = np.array([0.35, 0.5])
-EEF_LOW = np.array([-0.3, -0.4, 0.0])
-EEF_HIGH = np.array([0.3, 0.4, 0.2])
-RAND_STEP_VARIANCE = 4e-6
-MARKER_STEP_VARIANCE = 1e-4
-CUBE_HALF_SIZE = 0.02
-MARKER_RADIUS = 0.025
-MARKER_HALF_HEIGHT = 0.001
-MAX_DISPLACEMENT = 0.05
-"""Metres of end-effector displacement per unit of action (OSC_POSITION ``output_max``)."""
 TABLE_TOP = np.array([0.0, 0.0, 0.8])
 TABLE_FULL_SIZE = (0.8, 1.2, 0.05)
 ROBOT_BASE_X = -0.5

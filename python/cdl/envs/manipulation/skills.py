@@ -30,7 +30,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from cdl.envs.manipulation.scene import CUBE_HALF_SIZE, EEF_HIGH, EEF_LOW, MAX_DISPLACEMENT
+from cdl.envs.manipulation.layout import CUBE_HALF_SIZE, EEF_HIGH, EEF_LOW, MAX_DISPLACEMENT
 
 __all__ = [
     "OBJECTS",

@@ -7,6 +7,8 @@ All functions are vectorised over a batch of 23-variable states ``[B, 23]`` (tab
   reward distance; the authors' release uses ``1 - tanh``, which rewards closeness.
 * **Lift**: ``0.3 + 0.5 * (1 - L1(mov, g) / 1.2)`` while ``mov`` is grasped, otherwise
   ``0.1 * (1 - L1(eef, mov) / 1.2) * [gripper is open]``.
+* **Push** (no paper counterpart; added for the table-top scene): ``1 - tanh(10 * L1(mov, g))``
+  with the goal on the table, like Reach's shaping for ``mov`` instead of the end-effector.
 * **Stack**: ``0.35 + 1.0 * (1 - L1(mov, g) / 1.2)`` while ``mov`` is grasped, ``2.0`` when
   ``mov`` rests (not grasped) on top of ``unm``, otherwise the Lift shaping term. The goal is the
   resting position on top of ``unm``.
@@ -16,8 +18,8 @@ Predicates (functions of the state only): ``mov`` is *grasped* when the end-effe
 is *open* when the finger opening (left minus right finger joint) exceeds ``OPEN_OPENING``.
 
 Goals: Reach uniform in the end-effector box (no lower than a cube's centre); Lift ``x, y``
-uniform in the object range and ``z`` uniform in ``[LIFT_MIN_HEIGHT, 0.2]``; Stack on top of
-``unm``.
+uniform in the object range and ``z`` uniform in ``[LIFT_MIN_HEIGHT, 0.2]``; Push ``x, y``
+uniform in the object range on the table; Stack on top of ``unm``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from cdl.envs.manipulation.scene import CUBE_HALF_SIZE, EEF_HIGH, OBJECT_HIGH, OBJECT_LOW
+from cdl.envs.manipulation.layout import CUBE_HALF_SIZE, EEF_HIGH, OBJECT_HIGH, OBJECT_LOW
 from cdl.envs.manipulation.skills import POINT_HIGH, POINT_LOW
 
 __all__ = [
@@ -37,7 +39,7 @@ __all__ = [
     "sample_goal",
 ]
 
-TASKS = ("reach", "lift", "stack")
+TASKS = ("reach", "lift", "stack", "push")
 GRASP_DISTANCE = 0.02
 GRASP_OPENING = 0.01
 OPEN_OPENING = 0.015
@@ -94,6 +96,9 @@ def sample_goal(
         return rng.uniform(low, high, size=(b, 3))
     if task == "stack":
         return s[:, UNM] + np.array([0.0, 0.0, 2 * CUBE_HALF_SIZE])
+    if task == "push":
+        xy = rng.uniform(OBJECT_LOW, OBJECT_HIGH, size=(b, 2))
+        return np.concatenate([xy, np.full((b, 1), CUBE_HALF_SIZE)], axis=1)
     raise ValueError(f"task must be one of {TASKS}, got {task!r}")
 
 
@@ -105,6 +110,8 @@ def reward(task: str, state: npt.ArrayLike, goal: npt.ArrayLike) -> npt.NDArray[
         raise ValueError(f"goal must have shape [{s.shape[0]}, 3], got {g.shape}")
     if task == "reach":
         return 1.0 - np.tanh(10.0 * _l1(s[:, EEF], g))
+    if task == "push":
+        return 1.0 - np.tanh(10.0 * _l1(s[:, MOV], g))
     if task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
     approach = 0.1 * (1.0 - _l1(s[:, EEF], s[:, MOV]) / 1.2) * gripper_open(s)

@@ -1,0 +1,174 @@
+"""The rapier table-top env: gymnasium API, determinism, set_state, copies, tasks, the skills
+policy, the ground-truth check and errors (the mechanism's rules are tested in Rust:
+crates/cdl-tabletop/tests/mechanism.rs)."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import cdl
+from cdl.envs import TableTopEnv, get_family
+from cdl.envs.manipulation import tasks
+from cdl.envs.manipulation.env import ground_truth_graph as robosuite_graph
+from cdl.envs.tabletop import check_ground_truth, ground_truth_graph
+
+
+def _actions(t: int, b: int) -> np.ndarray:
+    return np.random.default_rng(t).uniform(-1, 1, size=(b, 4)).astype(np.float32)
+
+
+def _rollout(env: TableTopEnv, steps: int = 60) -> np.ndarray:
+    out = []
+    for t in range(steps):
+        obs, *_ = env.step(_actions(t, env.num_envs))
+        out.append(obs)
+    return np.stack(out)
+
+
+def test_layout_and_graph_are_the_robosuite_scenes() -> None:
+    env = TableTopEnv(2, seed=0)
+    assert env.variables.names == cdl.envs.manipulation.variables().names
+    assert env.single_action_space.shape == (4,)
+    np.testing.assert_array_equal(env.ground_truth_graph(), robosuite_graph())
+    np.testing.assert_array_equal(ground_truth_graph(), robosuite_graph())
+
+
+def test_reset_distribution_matches_the_ranges() -> None:
+    env = TableTopEnv(400, seed=3)
+    obs, _ = env.reset(seed=3)
+    cubes = obs[:, 5:14].reshape(-1, 3, 3)
+    assert np.all(np.abs(cubes[..., 0]) <= 0.3) and np.all(np.abs(cubes[..., 1]) <= 0.4)
+    gaps = np.linalg.norm(cubes[:, :, None, :2] - cubes[:, None, :, :2], axis=-1)
+    assert gaps[:, [0, 0, 1], [1, 2, 2]].min() >= 0.1 - 1e-6
+    # Uniform x of the cubes: a chi-square test over 6 bins (fixed seed, alpha = 0.001).
+    counts, _ = np.histogram(cubes[..., 0].ravel(), bins=6, range=(-0.3, 0.3))
+    chi2 = ((counts - counts.mean()) ** 2 / counts.mean()).sum()
+    assert chi2 < 20.5  # chi-square(5) quantile 0.999
+    np.testing.assert_allclose(obs[:, 3], 0.020833, atol=1e-6)
+
+
+def test_same_seed_same_trajectories_whatever_the_threads() -> None:
+    a = _rollout(TableTopEnv(70, seed=11, num_threads=1))
+    b = _rollout(TableTopEnv(70, seed=11, num_threads=2))
+    np.testing.assert_array_equal(a, b)
+    c = _rollout(TableTopEnv(70, seed=12, num_threads=2))
+    assert not np.array_equal(a, c)
+
+
+def test_set_state_round_trip_and_exact_copies() -> None:
+    env = TableTopEnv(3, seed=1)
+    _rollout(env, 20)
+    state = env.reset(seed=5)[0] + np.float32(0.01)
+    env.set_state(state)
+    np.testing.assert_array_equal(env._table.rust.observe(), state)
+    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        np.testing.assert_array_equal(_rollout(clone, 30), _rollout(copy.deepcopy(env), 30))
+    twin = pickle.loads(pickle.dumps(env))
+    np.testing.assert_array_equal(_rollout(env, 30), _rollout(twin, 30))
+
+
+def test_far_out_of_distribution_states_are_accepted() -> None:
+    env = TableTopEnv(1, seed=0)
+    state = env.reset(seed=0)[0]
+    state[0, 14:23] = 5.0  # markers far off the table
+    env.set_state(state)
+    obs, *_ = env.step(np.zeros((1, 4), np.float32))
+    assert np.isfinite(obs).all()
+
+
+def test_gymnasium_make_and_check_env() -> None:
+    env = gymnasium.make("cdl/TableTop-v0", seed=0)
+    check_env(env.unwrapped, skip_render_check=True)
+    vec = gymnasium.make_vec("cdl/TableTop-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    assert isinstance(vec.unwrapped, TableTopEnv) and vec.unwrapped.num_envs == 3
+
+
+def test_rgb_array_frames() -> None:
+    env = TableTopEnv(2, seed=0, render_mode="rgb_array")
+    frames = env.render()
+    assert frames is not None and len(frames) == 2
+    assert frames[0].dtype == np.uint8 and frames[0].ndim == 3 and frames[0].shape[2] == 3
+
+
+@pytest.mark.parametrize("task", tasks.TASKS)
+def test_task_rewards_are_the_manipulation_rewards(task: str) -> None:
+    env = TableTopEnv(8, seed=2, task=task, horizon=5)
+    env.reset(seed=2)
+    for t in range(12):
+        goal = env.goal
+        obs, reward, *_ = env.step(_actions(t, 8))
+        stepped = env.elapsed_steps() != 0
+        expected = tasks.reward(task, obs, goal)
+        np.testing.assert_allclose(reward[stepped], expected[stepped])
+
+
+def test_skills_policy_grasps_and_collects_with_cdl_collect() -> None:
+    env = TableTopEnv(16, seed=4)
+    env.reset(seed=4)
+    held = 0
+    for _ in range(250):
+        obs, *_ = env.step(env.policy_actions("skills"))
+        held += int(tasks.mov_grasped(obs).sum())
+    assert held > 0, "the uniform skill policy grasps mov at some point"
+    data = cdl.data.collect(TableTopEnv(8, seed=0), 2_000, policy="skills", seed=0)
+    again = cdl.data.collect(TableTopEnv(8, seed=0), 2_000, policy="skills", seed=0)
+    np.testing.assert_array_equal(data.obs, again.obs)
+    assert len(data) == 2_000
+
+
+def test_ground_truth_check_confirms_the_structure() -> None:
+    check = check_ground_truth(samples=1_000, seed=0)
+    assert check.outside == []
+    assert check.confirmed.sum() > 0.9 * check.structural.sum()
+    # Markers are seen only on their own rows; the action drives the interacting group.
+    assert check.seen[14:, :14].sum() == 0 and check.seen[:5, 23].min() > 100
+    one = check_ground_truth(samples=300, seed=1, num_threads=1)
+    np.testing.assert_array_equal(one.seen, check_ground_truth(300, 1, num_threads=2).seen)
+
+
+def test_registry_family() -> None:
+    family = get_family("tabletop")
+    env = family.make(2, 0)
+    assert isinstance(env, TableTopEnv)
+    assert family.model_defaults("cdl", None)["threshold"] == 0.002
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"num_envs": 0}, "num_envs"),
+        ({"horizon": 0}, "horizon"),
+        ({"task": "fly"}, "task"),
+        ({"seed": -1}, "seed"),
+        ({"min_separation": 0.9}, "min_separation"),
+        ({"num_threads": 0}, "num_threads"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(kwargs: dict[str, object], message: str) -> None:
+    args = {"num_envs": 1, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        TableTopEnv(**args)  # type: ignore[arg-type]
+
+
+def test_bad_actions_and_states_name_the_problem() -> None:
+    env = TableTopEnv(2, seed=0)
+    bad = np.zeros((2, 4), np.float32)
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="env 1"):
+        env.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros((2, 3), np.float32))
+    state = env.reset(seed=0)[0]
+    state[0, 6] = np.inf
+    with pytest.raises(ValueError, match="mov_y"):
+        env.set_state(state)
+    with pytest.raises(ValueError, match="policy"):
+        env.policy_actions("greedy")
+    with pytest.raises(ValueError, match="samples"):
+        check_ground_truth(samples=0)
