@@ -6,7 +6,7 @@ reference figures of the authors' release (:mod:`cdl.bench.reference`, measured 
 machine kind named there). Tests never time anything.
 
 * ``graph`` (:mod:`cdl.bench.graph`) -- the causal-graph partition, Rust vs pure Python;
-* ``env`` (:mod:`cdl.bench.envs`) -- ``cdl bench env chemical|physical|manipulation``;
+* ``env`` (:mod:`cdl.bench.envs`) -- ``cdl bench env chemical|physical|manipulation|tabletop``;
 * ``kernel`` (:mod:`cdl.bench.kernel`) -- the fused feature kernel vs the tensor formulation;
 * ``train`` (:mod:`cdl.bench.train`) -- CDL training updates/s, fused and autograd;
 * ``methods`` (:mod:`cdl.bench.methods`) -- every method's update and prediction cost;

@@ -20,7 +20,7 @@ from cdl.bench.timing import best_times
 from cdl.envs.chemical import ChemicalEnv
 from cdl.envs.physical import OUTCOMES, PhysicalEnv, ground_truth
 
-__all__ = ["ENV_BENCHES", "chemical", "manipulation", "physical", "run"]
+__all__ = ["ENV_BENCHES", "chemical", "manipulation", "physical", "run", "tabletop"]
 
 
 def _print_context() -> None:
@@ -144,10 +144,19 @@ def manipulation(args: argparse.Namespace) -> None:
     run_manipulation(args)
 
 
+def tabletop(args: argparse.Namespace) -> None:
+    """The rapier table-top beside plain robosuite Lift (:mod:`cdl.bench.tabletop`)."""
+    from cdl.bench.tabletop import run as run_tabletop
+
+    _print_context()
+    run_tabletop(args)
+
+
 ENV_BENCHES: dict[str, Callable[[argparse.Namespace], None]] = {
     "chemical": chemical,
     "physical": physical,
     "manipulation": manipulation,
+    "tabletop": tabletop,
 }
 """``cdl bench env NAME``: one benchmark per environment."""
 
