@@ -225,7 +225,7 @@ impl Scene {
     ///    `mov`, and a held `mov` moves with it and blocks it like part of it.
     /// 4. `mov` falls under gravity when it is neither supported nor held.
     ///
-    /// Steps in which no two shapes can come within [`FREE_MARGIN`] of each other (and `mov`
+    /// Steps in which no two shapes can come within 1 cm of each other (and `mov`
     /// rests on the table) skip the solver: the gripper reaches its target, and nothing else
     /// moves but the random walks. The action must be finite (the caller checks).
     pub fn step(&mut self, state: &mut [f32], action: &[f32], noise: &Noise) -> StepInfo {
