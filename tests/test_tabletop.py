@@ -10,6 +10,7 @@ import pickle
 import gymnasium
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 import cdl
@@ -172,3 +173,33 @@ def test_bad_actions_and_states_name_the_problem() -> None:
         env.policy_actions("greedy")
     with pytest.raises(ValueError, match="samples"):
         check_ground_truth(samples=0)
+
+
+def test_ood_reset_draws_the_markers_far_and_keeps_the_rest() -> None:
+    env = TableTopEnv(300, seed=0)
+    base, _ = env.reset(seed=9)
+    ood, _ = env.reset(seed=9, options={"ood_marker_std": 1.0})
+    np.testing.assert_array_equal(ood[:, :14], base[:, :14])
+    xy = ood[:, 14:23].reshape(-1, 3, 3)[..., :2].ravel()
+    # N(0, 1) draws: the sample variance within a 99.9% chi-square interval (fixed seed).
+    n = xy.size
+    assert 0.89 < xy.var() < 1.12, f"variance {xy.var():.3f} of {n} draws"
+    with pytest.raises(ValueError, match="ood_marker_std"):
+        env.reset(options={"ood_marker_std": -1.0})
+
+
+def test_tasks_are_registered_with_continuous_goals() -> None:
+    from cdl.tasks.reward import RewardPredictor
+
+    family = get_family("tabletop")
+    assert set(family.tasks) == set(tasks.TASKS)
+    lift = family.tasks["lift"]
+    env = family.make(4, 0, **lift.env_kwargs)
+    assert env.task == "lift" and lift.goal_classes(env) == (0, 0, 0)
+    predictor = RewardPredictor(env.variables, lift.goal_classes(env), lift.reward_hidden)
+    obs = torch.as_tensor(env.reset(seed=0)[0])
+    goal = torch.as_tensor(env.goal, dtype=torch.float32)
+    action = torch.zeros(4, 4)
+    assert predictor(obs, action, goal).shape == (4,)
+    # A continuous goal entry enters as its value: moving the goal changes the prediction.
+    assert not torch.equal(predictor(obs, action, goal), predictor(obs, action, goal + 0.1))

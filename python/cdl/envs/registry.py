@@ -83,12 +83,15 @@ class TaskSpec:
     the number of objects, so the task reward counts the objects on their goal colors)."""
     goal_classes: Callable[[Any], tuple[int, ...]]
     """``goal_classes(env)``: the number of classes of each goal entry (one-hot encoded for the
-    reward predictor)."""
+    reward predictor; 0 for a continuous entry, given as its value)."""
     reward_hidden: tuple[int, ...] = (64, 64)
     """The reward predictor's hidden widths (Table 10)."""
     ood_reset: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """``reset(options=...)`` of out-of-distribution episodes (chemical: positions from the far
     distribution of the prediction evaluation)."""
+    env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Keyword arguments the task adds to the env's (table-top: ``task="lift"``, which selects
+    the env's reward)."""
 
 
 def in_distribution_protocol(spec: VariableSpec) -> PredictionProtocol:

@@ -273,7 +273,7 @@ def _learn(
     task = family.tasks[config.task]
     params_path = run / "env_params.npz"
     params = load_params(params_path) if params_path.exists() else None
-    kwargs = train_config.env_arguments()
+    kwargs = {**train_config.env_arguments(), **task.env_kwargs}
 
     def make_env(n: int = config.num_envs) -> Any:
         """``n`` envs with the run's mechanism (the run's seed fixes it where no parameters

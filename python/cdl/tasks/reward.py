@@ -1,7 +1,7 @@
 """The reward predictor ``R(phi(s), a, g)`` of downstream task learning (paper Sec. 3.5, Eq. 7,
 App. D.4, Table 10): an MLP over the abstract state (categorical variables one-hot, continuous
-ones as values), the action (one-hot or its values) and the goal (each entry one-hot), trained
-with the L1 loss."""
+ones as values), the action (one-hot or its values) and the goal (each categorical entry
+one-hot, a continuous one as its value), trained with the L1 loss."""
 
 from __future__ import annotations
 
@@ -18,20 +18,26 @@ __all__ = ["RewardPredictor"]
 
 class RewardPredictor(torch.nn.Module):
     """``R(phi(s), a, g)`` over the variables of ``spec`` (the kept ones of an abstraction) and
-    a goal whose entry ``i`` has ``goal_classes[i]`` classes; ReLU between the ``hidden`` layers
-    (Table 10)."""
+    a goal whose entry ``i`` has ``goal_classes[i]`` classes (0: a continuous entry); ReLU
+    between the ``hidden`` layers (Table 10)."""
 
     def __init__(
         self, spec: VariableSpec, goal_classes: Sequence[int], hidden: Sequence[int] = (64, 64)
     ) -> None:
         super().__init__()
         check_widths("hidden", hidden, allow_empty=False)
-        if any(int(c) < 1 for c in goal_classes):
-            raise ValueError(f"goal_classes must be >= 1 each, got {tuple(goal_classes)}")
+        if any(int(c) < 0 for c in goal_classes):
+            raise ValueError(
+                f"goal_classes must be >= 0 each (0: continuous), got {tuple(goal_classes)}"
+            )
         self.spec = spec
         self.goal_classes = tuple(int(c) for c in goal_classes)
         self._classes = [v.num_classes if v.is_categorical else 0 for v in spec.state]
-        width = sum(c or 1 for c in self._classes) + spec.action.input_size + sum(self.goal_classes)
+        width = (
+            sum(c or 1 for c in self._classes)
+            + spec.action.input_size
+            + sum(c or 1 for c in self.goal_classes)
+        )
         layers: list[torch.nn.Module] = []
         for w_in, w_out in zip((width, *hidden), hidden, strict=False):
             layers += [torch.nn.Linear(w_in, w_out), torch.nn.ReLU()]
@@ -63,7 +69,12 @@ class RewardPredictor(torch.nn.Module):
         else:
             parts.append(action.reshape(n, -1).float())
         for i, classes in enumerate(self.goal_classes):
-            parts.append(torch.nn.functional.one_hot(goal[:, i].long(), classes).float())
+            g = goal[:, i]
+            parts.append(
+                torch.nn.functional.one_hot(g.long(), classes).float()
+                if classes
+                else g[:, None].float()
+            )
         return torch.cat(parts, dim=1)
 
     def forward(self, obs: Tensor, action: Tensor, goal: Tensor) -> Tensor:

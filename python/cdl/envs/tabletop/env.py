@@ -213,17 +213,41 @@ class TableTopEnv(RustVectorEnv):
         """``[B, 3]`` goals of the current episodes (zeros without a task)."""
         return self._table.goal.copy()
 
+    @property
+    def episode_length(self) -> int:
+        """Steps per episode (``horizon``)."""
+        return self.horizon
+
     def reset(
         self, *, seed: int | Any = None, options: dict[str, Any] | None = None
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
         """See :meth:`cdl.envs._vector.RustVectorEnv.reset`; a seed also reseeds the skill
-        policies of :meth:`policy_actions`."""
+        policies of :meth:`policy_actions`.
+
+        ``options["ood_marker_std"] = sigma`` starts out-of-distribution episodes: the markers'
+        ``x, y`` are drawn from ``N(0, sigma^2)`` (the OOD states of the prediction protocol and
+        of the tasks), for every env (no ``reset_mask`` with it)."""
+        options = dict(options or {})
+        sigma = options.pop("ood_marker_std", None)
+        if sigma is not None:
+            if not isinstance(sigma, (int, float)) or not np.isfinite(sigma) or sigma <= 0:
+                raise ValueError(f"ood_marker_std must be a positive number, got {sigma!r}")
+            if "reset_mask" in options:
+                raise ValueError("ood_marker_std resets every env: give no reset_mask with it")
         obs, info = super().reset(seed=seed, options=options)
         seeds = self._seeds(seed)
         if seeds is not None:
             self._policies = [
                 UniformPolicy(np.random.default_rng([int(s), 1])) for s in seeds.tolist()
             ]
+        if sigma is not None:
+            state = np.array(self._table.rust.observe())
+            draws = self._table._goal_rng.normal(0.0, float(sigma), size=(self.num_envs, 3, 2))
+            state[:, 14:23].reshape(self.num_envs, 3, 3)[..., :2] = draws
+            self.set_state(state)
+            obs = state.copy() if self.copy else self._obs
+            if not self.copy:
+                self._obs[:] = state
         return obs, info
 
     def policy_actions(self, name: str) -> npt.NDArray[np.float32]:

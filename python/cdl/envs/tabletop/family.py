@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from cdl.envs.manipulation.family import FAMILY as _MANIPULATION
-from cdl.envs.registry import EnvFamily
+from cdl.envs.registry import EnvFamily, TaskSpec
 
 __all__ = ["FAMILY"]
 
@@ -18,6 +18,31 @@ def _make(num_envs: int, seed: int, **kwargs: Any) -> Any:
     from cdl.envs.tabletop.env import TableTopEnv
 
     return TableTopEnv(num_envs, seed=seed, **kwargs)
+
+
+def _task(name: str, description: str, hidden: tuple[int, ...]) -> TaskSpec:
+    return TaskSpec(
+        name=name,
+        description=description,
+        reward_scale=lambda env: 1.0,
+        goal_classes=lambda env: (0, 0, 0),
+        reward_hidden=hidden,
+        # OOD episodes: the markers from N(0, 1), as in the prediction protocol.
+        ood_reset={"ood_marker_std": 1.0},
+        env_kwargs={"task": name},
+    )
+
+
+TASKS = {
+    "reach": _task("reach", "Reach (App. D.4): 1 - tanh(10 * L1(eef, goal))", (128, 64)),
+    "lift": _task("lift", "Lift (App. D.4): grasp mov and carry it to the goal", (64, 64, 64)),
+    "stack": _task("stack", "Stack (App. D.4): put mov on top of unm", (64, 64, 64)),
+    "push": _task(
+        "push", "Push: 1 - tanh(10 * L1(mov, goal)), the goal on the table", (64, 64, 64)
+    ),
+}
+"""The manipulation tasks of :mod:`cdl.envs.manipulation.tasks`; reward predictors of Table 10
+(Reach [128, 64], Lift and Stack [64, 64, 64])."""
 
 
 FAMILY = EnvFamily(
@@ -32,4 +57,5 @@ FAMILY = EnvFamily(
     standard_steps=20_000,
     gym_id="cdl/TableTop-v0",
     planner=_MANIPULATION.planner,
+    tasks=TASKS,
 )
