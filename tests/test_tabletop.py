@@ -5,7 +5,9 @@ crates/cdl-tabletop/tests/mechanism.rs)."""
 from __future__ import annotations
 
 import copy
+import json
 import pickle
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -203,3 +205,17 @@ def test_tasks_are_registered_with_continuous_goals() -> None:
     assert predictor(obs, action, goal).shape == (4,)
     # A continuous goal entry enters as its value: moving the goal changes the prediction.
     assert not torch.equal(predictor(obs, action, goal), predictor(obs, action, goal + 0.1))
+
+
+def test_reproduce_grid_on_the_tabletop(tmp_path: Path) -> None:
+    from cdl.reproduce import Budget, reproduce
+
+    budget = Budget(steps=10, num_transitions=1_500, seeds=1, num_starts=50, horizon=2)
+    path = reproduce("tabletop", tmp_path, budget, methods=("cdl", "mlp"), serial=True)
+    text = path.read_text()
+    assert "Evaluated runs: 2 of 2." in text and "Table-top (rapier)" in text
+    result = json.loads((tmp_path / "runs/tabletop/cdl/seed0/result.json").read_text())
+    assert result["env"] == "tabletop" and result["steps"] == 10
+    # Scored against the structural graph, with OOD states from the manipulation protocol.
+    np.testing.assert_array_equal(np.array(result["ground_truth"]), ground_truth_graph())
+    assert "ood" in json.dumps(result["evaluation"]["prediction"]).lower()

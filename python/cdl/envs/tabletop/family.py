@@ -54,6 +54,8 @@ FAMILY = EnvFamily(
     model_defaults=_MANIPULATION.model_defaults,
     prediction_protocol=_MANIPULATION.prediction_protocol,
     ood_note=_MANIPULATION.ood_note,
+    # The paper's manipulation training (1.8M updates) is the "paper" budget of `cdl reproduce`.
+    paper_steps=1_800_000,
     standard_steps=20_000,
     gym_id="cdl/TableTop-v0",
     planner=_MANIPULATION.planner,
