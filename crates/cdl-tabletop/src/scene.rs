@@ -69,6 +69,17 @@ fn boxes_near(
     (0..3).all(|k| (centre[k] - other[k]).abs() < half[k] + other_half[k] + margin)
 }
 
+/// The positions one step moves between, and whether `mov` is held during it.
+struct Motion {
+    eef: Vector3<f32>,
+    target: Vector3<f32>,
+    mov: Vector3<f32>,
+    unm: Vector3<f32>,
+    rand_old: Vector3<f32>,
+    rand_new: Vector3<f32>,
+    held: bool,
+}
+
 /// Margin by which two shapes must stay apart over a step for it to skip the contact solver.
 const FREE_MARGIN: f32 = 0.01;
 
@@ -291,10 +302,18 @@ impl Scene {
         // The fingertips stop on the table.
         target.z = target.z.max(EEF_FLOOR);
         let offset = mov - eef;
-        let contact =
-            !self.skip_free || !self.free(&eef, &target, &mov, &unm, &rand_old, &rand_new, held);
+        let m = Motion {
+            eef,
+            target,
+            mov,
+            unm,
+            rand_old,
+            rand_new,
+            held,
+        };
+        let contact = !self.skip_free || !Self::free(&m);
         let (eef_new, mov_new) = if contact {
-            self.solve(&eef, &target, &mov, &unm, &rand_old, &rand_new, q_new, held)
+            self.solve(&m, q_new)
         } else if held {
             (target, target + offset)
         } else {
@@ -311,17 +330,17 @@ impl Scene {
     /// Whether nothing can touch anything during the step: the gripper's swept box (palm,
     /// fingers and a held cube) stays [`FREE_MARGIN`] away from the table and the cubes, `rand`'s
     /// swept box from `mov`, and `mov` rests on the table (or is held).
-    #[allow(clippy::too_many_arguments)]
-    fn free(
-        &self,
-        eef: &Vector3<f32>,
-        target: &Vector3<f32>,
-        mov: &Vector3<f32>,
-        unm: &Vector3<f32>,
-        rand_old: &Vector3<f32>,
-        rand_new: &Vector3<f32>,
-        held: bool,
-    ) -> bool {
+    fn free(m: &Motion) -> bool {
+        let Motion {
+            eef,
+            target,
+            mov,
+            unm,
+            rand_old,
+            rand_new,
+            held,
+        } = m;
+        let held = *held;
         let cube = Vector3::repeat(CUBE_HALF);
         // The gripper's bounding box at the end-effector point, over the whole sweep.
         let top = PALM_OFFSET + PALM_HALF[2];
@@ -361,18 +380,17 @@ impl Scene {
 
     /// The contact solver's step: places every body at rest, drives the gripper towards
     /// `target` and returns the end-effector's and `mov`'s new positions.
-    #[allow(clippy::too_many_arguments)]
-    fn solve(
-        &mut self,
-        eef: &Vector3<f32>,
-        target: &Vector3<f32>,
-        mov: &Vector3<f32>,
-        unm: &Vector3<f32>,
-        rand_old: &Vector3<f32>,
-        rand_new: &Vector3<f32>,
-        q: f32,
-        held: bool,
-    ) -> (Vector3<f32>, Vector3<f32>) {
+    fn solve(&mut self, m: &Motion, q: f32) -> (Vector3<f32>, Vector3<f32>) {
+        let Motion {
+            eef,
+            target,
+            mov,
+            unm,
+            rand_old,
+            rand_new,
+            held,
+        } = m;
+        let held = *held;
         self.template.copy_into(&mut self.world);
         let w = &mut self.world;
         let offset = mov - eef;
