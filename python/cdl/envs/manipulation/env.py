@@ -188,16 +188,7 @@ class ManipulationEnv(RustVectorEnv):
         seed: int | None = None,
         copy: bool = True,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)):
-            raise TypeError(f"num_envs must be an int, got {type(num_envs).__name__}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
-        if task is not None and task not in tasks.TASKS:
-            raise ValueError(f"task must be None or one of {tasks.TASKS}, got {task!r}")
-        if seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ValueError(f"seed must be None or an int >= 0, got {seed!r}")
+        tasks.check_env_arguments(num_envs, horizon, task, seed)
         self._scene_core = _SceneCore(int(num_envs), int(horizon), robot, task, seed)
         self.horizon = int(horizon)
         self.task = task

@@ -32,6 +32,7 @@ from cdl.envs.manipulation.skills import POINT_HIGH, POINT_LOW
 
 __all__ = [
     "TASKS",
+    "check_env_arguments",
     "gripper_open",
     "mov_grasped",
     "mov_on_unm",
@@ -47,6 +48,23 @@ LIFT_MIN_HEIGHT = 0.1
 STACK_TOLERANCE = 0.01
 
 EEF, MOV, UNM = slice(0, 3), slice(5, 8), slice(8, 11)
+
+
+def check_env_arguments(num_envs: object, horizon: object, task: object, seed: object) -> None:
+    """The argument checks both table-top scenes' envs (robosuite and rapier) share: one
+    ``TypeError`` / ``ValueError`` naming the argument."""
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)):
+        raise TypeError(f"num_envs must be an int, got {type(num_envs).__name__}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+    if task is not None and task not in TASKS:
+        raise ValueError(f"task must be None or one of {TASKS}, got {task!r}")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+    ):
+        raise ValueError(f"seed must be None or an int >= 0, got {seed!r}")
 
 
 def _batch(state: npt.ArrayLike) -> npt.NDArray[np.float64]:

@@ -184,18 +184,7 @@ class TableTopEnv(RustVectorEnv):
         copy: bool = True,
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)):
-            raise TypeError(f"num_envs must be an int, got {type(num_envs).__name__}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
-        if task is not None and task not in tasks.TASKS:
-            raise ValueError(f"task must be None or one of {tasks.TASKS}, got {task!r}")
-        if seed is not None and (
-            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
-        ):
-            raise ValueError(f"seed must be None or an int >= 0, got {seed!r}")
+        tasks.check_env_arguments(num_envs, horizon, task, seed)
         if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be None or an int >= 1, got {num_threads!r}")
         base = int(np.random.default_rng().integers(2**62)) if seed is None else int(seed)
