@@ -411,3 +411,52 @@ def test_fit_normalization_validates_shapes_and_is_saved(tmp_path) -> None:
     model.fit_normalization(const, const)
     assert float(model.encoder.input_scale[1]) == 1.0
     assert float(model.encoder.input_loc[1]) == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+def test_a_variable_that_never_changes_has_no_cause_but_itself(action: str, tmp_path) -> None:
+    """``fit_normalization`` marks the variables with ``s_j(t+1) == s_j(t)`` in every transition;
+    CDL's CMI (fused and tensor paths) and Reg's and NPS's scores are 0 off the diagonal in
+    their rows, and the mark survives save / load."""
+    torch.manual_seed(0)
+    spec = mixed_spec(action)
+    d = len(spec)
+    gen = torch.Generator().manual_seed(4)
+    obs, act = random_batch(spec, 64, gen)
+    nxt, _ = random_batch(spec, 64, gen)
+    nxt[:, 1] = obs[:, 1]  # x0 never changes (it still varies across transitions)
+    nxt[:, 3] = obs[:, 3]  # c2 never changes
+    nxt[:-1, 4] = obs[:-1, 4]  # x1 changes in one transition only: not static
+    static = [1, 3]
+    for extractor_hidden in [(), (8,)]:
+        model = CDL(spec, CDLConfig(feature_dim=16, predictor_hidden=(16,),
+                                    extractor_hidden=extractor_hidden))
+        model.fit_normalization(obs.numpy(), nxt.numpy())
+        assert model.static_targets.tolist() == [j in static for j in range(d)]
+        cmi = model.cmi_batch(obs, act, nxt)
+        model.static_targets.fill_(False)
+        raw = model.cmi_batch(obs, act, nxt)
+        assert float(raw[static][:, [0, 2, 4, 5]].abs().max()) > 0  # a test of something
+        expected = raw.clone()
+        for j in static:
+            expected[j, [i for i in range(d + 1) if i != j]] = 0.0
+        torch.testing.assert_close(cmi, expected, rtol=0, atol=0)
+    for method in ["reg", "nps"]:
+        klass = METHODS[method]
+        other = klass(spec, klass.Config())
+        raw = other.graph_scores().copy()
+        other.fit_normalization(obs.numpy(), nxt.numpy())
+        scores = other.graph_scores()
+        expected = raw.copy()
+        for j in static:
+            expected[j, [i for i in range(d + 1) if i != j]] = 0.0
+        np.testing.assert_array_equal(scores, expected)
+        other.save(tmp_path / method)
+        assert DynamicsModel.load(tmp_path / method).static_targets.tolist() == (
+            other.static_targets.tolist()
+        )
+    # Weights written before the mark existed load with nothing marked static.
+    state = {k: v for k, v in model.state_dict().items() if k != "static_targets"}
+    fresh = CDL(spec, model.config)
+    fresh.load_state_dict(state)
+    assert not fresh.static_targets.any()

@@ -97,6 +97,7 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
 
     spec: VariableSpec
     config: ModelConfig
+    static_targets: Tensor
     threshold: float | None
     """Edge threshold on :meth:`graph_scores`; ``None`` for methods without a graph."""
 
@@ -112,6 +113,11 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         self.spec = spec
         self.config = config
         self.threshold = None
+        self.register_buffer("static_targets", torch.zeros(len(spec), dtype=torch.bool))
+        """``[d]`` bool: the variables whose value never changed in a training transition
+        (``s_j(t+1) == s_j(t)`` in every one), set by :meth:`fit_normalization`. Their
+        next value is their current one in all the data, so the data shows no cause of them
+        but themselves: graph scores put 0 in their rows off the diagonal."""
 
     # ------------------------------------------------------------------ training / prediction
     @abc.abstractmethod
@@ -187,8 +193,8 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         a variable with std 0.01 is predicted as precisely, relative to its spread, as one
         with std 1. The statistics are buffers (saved with the weights). A constant variable
         gets scale 1. Categorical variables are untouched, and so is a model without an
-        ``encoder`` and ``heads``. :func:`cdl.train.train` calls this once, before the first
-        update.
+        ``encoder`` and ``heads``. It also records :attr:`static_targets`, for every model.
+        :func:`cdl.train.train` calls this once, before the first update.
         """
         x = np.asarray(obs, dtype=np.float64)
         y = np.asarray(next_obs, dtype=np.float64)
@@ -198,6 +204,7 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
                 f"obs and next_obs must both have shape [N, {d}] with N >= 1, "
                 f"got {x.shape} and {y.shape}"
             )
+        self.static_targets.copy_(torch.from_numpy(np.all(x == y, axis=0)))
         encoder, heads = getattr(self, "encoder", None), getattr(self, "heads", None)
         if encoder is None or heads is None:
             return
@@ -223,6 +230,31 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
     def graph_scores(self) -> npt.NDArray[np.float64] | None:
         """``(d, d + 1)`` float edge scores, or ``None`` for methods without a graph."""
         return None
+
+    def zero_static_rows(self, scores: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """``scores (d, d + 1)`` with 0 off the diagonal in the rows of :attr:`static_targets`
+        (a copy; the scores of methods with a graph pass through it)."""
+        out = np.array(scores, dtype=np.float64)
+        d = len(self.spec)
+        off = self.static_targets.cpu().numpy()[:, None] & ~np.eye(d, d + 1, dtype=bool)
+        out[off] = 0.0
+        return out
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        # Weights saved before ``static_targets`` existed load with none marked static.
+        state_dict.setdefault(prefix + "static_targets", torch.zeros_like(self.static_targets))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def causal_graph(self) -> npt.NDArray[np.bool_] | None:
         """Boolean ``(d, d + 1)`` graph: ``scores >= threshold``, the diagonal on (A3)."""

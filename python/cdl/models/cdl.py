@@ -480,7 +480,8 @@ class CDL(DynamicsModel):
             cmi = self._fused_network().cmi(
                 arrays, norm, states.numpy(), action.to(torch.int32).contiguous().numpy()
             )  # [J, S] in slot order
-            return torch.from_numpy(cmi).to(obs.dtype)[:, self.encoder._slot_of_input]
+            cmi_t = torch.from_numpy(cmi).to(obs.dtype)[:, self.encoder._slot_of_input]
+            return self._zero_static_cmi(cmi_t)
         slots, n = self.encoder.num_slots, obs.shape[0]
         pooled = self.features.pool_each_dropped(self.encoder.encode(obs, action))
         out = self._out(pooled)
@@ -489,7 +490,16 @@ class CDL(DynamicsModel):
         lp = self.heads.log_prob(out, target, current)  # [J, (S + 1) * N]
         full, rest = lp[:, :n], lp[:, n:].reshape(-1, slots, n)
         cmi_slots = (full[:, None, :] - rest).mean(dim=2)  # [J, S]
-        return cmi_slots[:, self.encoder._slot_of_input]
+        return self._zero_static_cmi(cmi_slots[:, self.encoder._slot_of_input])
+
+    def _zero_static_cmi(self, cmi: Tensor) -> Tensor:
+        """``cmi`` with 0 off the diagonal in the rows of :attr:`static_targets`: a variable
+        whose next value equals its current one in all the training data has
+        ``H(s_j(t+1) | s_j(t)) = 0`` there, so no other input carries information about it. The
+        estimate itself is not 0 there: the head's std sits at its floor, and tiny differences
+        in the predicted mean become large log-likelihood gaps."""
+        off = self.static_targets[:, None] & ~self._diag
+        return cmi.masked_fill(off, 0.0)
 
     def on_eval(self, obs: Tensor, action: Tensor, next_obs: Tensor, step: int) -> dict[str, float]:
         """Update the CMI moving average with one held-out batch."""
@@ -623,6 +633,7 @@ def _restricted(model: CDL, kept: npt.NDArray[np.int64]) -> CDL:
         )
         sub.heads.set_normalization(model.heads.target_loc[rows], model.heads.target_scale[rows])
         columns = torch.as_tensor(inputs)
+        sub.static_targets.copy_(model.static_targets[rows])
         sub.cmi_ema.copy_(model.cmi_ema[rows][:, columns])
         sub.cmi_last.copy_(model.cmi_last[rows][:, columns])
         sub.num_evals.copy_(model.num_evals)

@@ -280,4 +280,4 @@ class NPS(PredictorModel):
         scores = self.parent_freq.detach().cpu().numpy().astype(np.float64)
         d = scores.shape[0]
         scores[np.arange(d), np.arange(d)] = 1.0
-        return scores
+        return self.zero_static_rows(scores)

@@ -93,7 +93,7 @@ class Reg(Modular):
         return torch.sigmoid(self.edge_logits)
 
     def graph_scores(self) -> npt.NDArray[np.float64]:
-        return self.edge_probs().detach().cpu().numpy().astype(np.float64)
+        return self.zero_static_rows(self.edge_probs().detach().cpu().numpy())
 
     def training_context(self, batch_size: int, device: torch.device) -> object:
         """A straight-through Gumbel-sigmoid mask per sample, ``[S, J, B]`` in slot order: 0/1
