@@ -429,8 +429,10 @@ def test_a_variable_that_never_changes_has_no_cause_but_itself(action: str, tmp_
     nxt[:-1, 4] = obs[:-1, 4]  # x1 changes in one transition only: not static
     static = [1, 3]
     for extractor_hidden in [(), (8,)]:
-        model = CDL(spec, CDLConfig(feature_dim=16, predictor_hidden=(16,),
-                                    extractor_hidden=extractor_hidden))
+        model = CDL(
+            spec,
+            CDLConfig(feature_dim=16, predictor_hidden=(16,), extractor_hidden=extractor_hidden),
+        )
         model.fit_normalization(obs.numpy(), nxt.numpy())
         assert model.static_targets.tolist() == [j in static for j in range(d)]
         cmi = model.cmi_batch(obs, act, nxt)
