@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,7 +13,8 @@ import torch
 from cdl.cli import main as cli_main
 from cdl.data import SegmentSampler, TransitionDataset, collect, make_env
 from cdl.eval.metrics import score_metrics
-from cdl.models import CDL, DynamicsModel
+from cdl.models import CDL, METHODS, DynamicsModel
+from cdl.spec import ActionSpec, Variable, VariableSpec
 from cdl.train import FAST_SETTINGS, TrainConfig, load_run, train, train_dynamics
 
 
@@ -434,3 +436,235 @@ def test_progress_is_plain_lines_in_a_log_and_off_with_tqdm_disable(
     with pytest.raises(SystemExit) as exit_info:
         cli(["--version"])
     assert exit_info.value.code == 0 and capsys.readouterr().out.startswith("cdl ")
+
+
+# ---------------------------------------------------------------------------------- device
+def test_device_cpu_trains_bit_for_bit_as_the_default(tmp_path: Path) -> None:
+    """``device="cpu"`` is the default and changes nothing: the same weights, checkpoint
+    contents (but the wall time) and result.json numbers as a run that does not name it (CDL
+    on its fused path, and NPS with weight averaging, whose sums stay on the device)."""
+    for name, extra in (
+        ("cdl", {}),
+        ("nps", {"method": "nps", "model": {}, "average_weights_from": 0.5}),
+    ):
+        default = train(small_config(tmp_path / f"{name}-default", 12, **extra))
+        cpu = train(small_config(tmp_path / f"{name}-cpu", 12, device="cpu", **extra))
+        for (key, a), (_, b) in zip(
+            default.model.state_dict().items(), cpu.model.state_dict().items(), strict=True
+        ):
+            assert a.device.type == "cpu"
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=key)
+        for key in ("metrics", "scores", "graph", "score_metrics"):
+            assert default.summary.get(key) == cpu.summary.get(key), key
+        step = tmp_path / f"{name}-default" / "checkpoints" / "step-000000012"
+        other = tmp_path / f"{name}-cpu" / "checkpoints" / "step-000000012"
+        weights = "model.safetensors"
+        assert (step / weights).read_bytes() == (other / weights).read_bytes()
+        a_state, b_state = (torch.load(p / "state.pt", weights_only=True) for p in (step, other))
+        assert a_state.keys() == b_state.keys() and a_state["optimizer"]["state"]
+        for key in ("optimizer", "torch_rng", "weight_average"):
+            if key in a_state:
+                torch.testing.assert_close(a_state[key], b_state[key], rtol=0, atol=0, msg=key)
+        for key in ("step", "samplers", "identity"):
+            assert a_state[key] == b_state[key], key
+
+
+def test_device_is_checked_before_any_data_is_collected(tmp_path: Path, monkeypatch) -> None:
+    """One-line errors naming ``device``: a malformed value, and a cuda device where torch sees
+    none (``torch.cuda.is_available`` patched to say either)."""
+    for bad in ("tpu", "gpu", "CPU", "cuda:", "cuda:x", "cuda0", "meta"):
+        with pytest.raises(ValueError, match=r"^device must be 'cpu', 'cuda' or 'cuda:N'") as e:
+            TrainConfig(device=bad).validate()
+        assert "\n" not in str(e.value)
+    with pytest.raises(TypeError, match=r"TrainConfig\.device must be a string"):
+        TrainConfig(device=0)  # type: ignore[arg-type]
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for device in ("cuda", "cuda:0"):
+        with pytest.raises(ValueError, match=f"^device '{device}' needs a CUDA GPU") as e:
+            TrainConfig(device=device).validate()
+        assert "\n" not in str(e.value)
+    config = small_config(tmp_path / "run", 5, device="cuda")
+    with pytest.raises(ValueError, match="device 'cuda' needs a CUDA GPU"):
+        train(config)
+    assert not (tmp_path / "run" / "data").exists()
+    assert not (tmp_path / "run" / "train_config.json").exists()
+    TrainConfig(device="cpu").validate()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    TrainConfig(device="cuda").validate()
+    TrainConfig(device="cuda:0").validate()
+    with pytest.raises(ValueError, match=r"^device 'cuda:1': torch sees 1 CUDA device"):
+        TrainConfig(device="cuda:1").validate()
+
+
+def test_cli_device_flag(tmp_path: Path, capsys, monkeypatch) -> None:
+    """``cdl train --device tpu`` (and ``cuda`` without a GPU) ends with one line and exit
+    status 2; ``--device`` may change when a run resumes."""
+    from cdl.cli import build_parser
+    from cdl.train.cli import config_from_args
+
+    out = tmp_path / "run"
+    assert cli_main(["train", "--device", "tpu", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cdl train: error: device must be") and "\n" not in err
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert cli_main(["train", "--device", "cuda", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "device 'cuda' needs a CUDA GPU" in err and "\n" not in err
+    assert not (out / "data").exists()
+    stored = TrainConfig(num_objects=3, device="cuda", out=str(tmp_path))
+    (tmp_path / "train_config.json").write_text(json.dumps(stored.to_dict()))
+    args = build_parser().parse_args(["train", "--resume", str(tmp_path), "--device", "cpu"])
+    config, resume = config_from_args(args)
+    assert resume and config.device == "cpu" and config.num_objects == 3
+
+
+class _DeviceMix:
+    """A torch dispatch mode that records every op whose tensor arguments (0-dim ones aside,
+    which any device takes) lie on more than one device, but the copies between devices."""
+
+    def __init__(self) -> None:
+        from torch.utils._python_dispatch import TorchDispatchMode
+        from torch.utils._pytree import tree_leaves
+
+        copies = (torch.ops.aten._to_copy.default, torch.ops.aten.copy_.default)
+        mixed: list[str] = []
+        self.mixed = mixed
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+                kwargs = kwargs or {}
+                devices = {
+                    t.device.type
+                    for t in tree_leaves((args, kwargs))
+                    if isinstance(t, torch.Tensor) and t.dim() > 0
+                }
+                if len(devices) > 1 and func not in copies:
+                    mixed.append(f"{func} on {sorted(devices)}")
+                return func(*args, **kwargs)
+
+        self.mode = Mode()
+
+
+@pytest.fixture
+def meta_reads(monkeypatch) -> _DeviceMix:
+    """Meta tensors (torch's shape-only device) have no values: reading one (``float``,
+    ``int``, ``item``, ``tolist``, ``.cpu()``: the scalars to log and the graph scores) gives a
+    placeholder (NaN, 0, ones on the CPU), so that a model on the meta device runs everything
+    a cuda model runs. Every Rust entry point raises, for no Rust call may see such a model."""
+    from cdl import _core
+
+    real = {k: getattr(torch.Tensor, k) for k in ("__float__", "__int__", "item", "tolist", "cpu")}
+
+    def cpu(t: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        if t.is_meta:
+            return torch.ones(t.shape, dtype=t.dtype)
+        return real["cpu"](t, *args, **kwargs)
+
+    def tolist(t: torch.Tensor) -> object:
+        return cpu(t).tolist() if t.is_meta else real["tolist"](t)
+
+    monkeypatch.setattr(torch.Tensor, "cpu", cpu)
+    monkeypatch.setattr(torch.Tensor, "tolist", tolist)
+    for key, value in (("__float__", float("nan")), ("__int__", 0), ("item", 0)):
+        monkeypatch.setattr(
+            torch.Tensor, key, lambda t, k=key, v=value: v if t.is_meta else real[k](t)
+        )
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a Rust pass was called for a model off the CPU")
+
+    for name in ("FactoredNetwork", "adam_step", "max_features_forward", "max_features_dropped"):
+        monkeypatch.setattr(_core, name, refuse)
+    return _DeviceMix()
+
+
+def _meta_spec(action: str) -> VariableSpec:
+    state = [
+        Variable("c0", "categorical", 3),
+        Variable("x0", "continuous"),
+        Variable("c1", "categorical", 4),
+        Variable("x1", "continuous"),
+    ]
+    return VariableSpec(state, ActionSpec(action, 5 if action == "discrete" else 2))
+
+
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_model_runs_on_a_non_cpu_device(method: str, action: str, meta_reads) -> None:
+    """The audit's check without a GPU: moved to the meta device, every method runs ``loss``,
+    an update (autograd, then Adam), ``on_eval``, ``log_prob``, ``predict``, rollouts and its
+    graph with no op that mixes devices and no Rust call (tensors created inside the models
+    follow the inputs' or the parameters' device); its state stays on the device."""
+    spec = _meta_spec(action)
+    model = METHODS[method](spec, METHODS[method].Config()).to("meta")
+    assert not getattr(model, "fused_step_available", False)
+    gen = torch.Generator().manual_seed(0)
+    b, d = 6, len(spec)
+    obs = torch.rand(b, 3, d, generator=gen).to("meta")  # values do not matter on meta
+    if spec.action.is_discrete:
+        actions = torch.randint(spec.action.n, (b, 2), generator=gen).to("meta")
+    else:
+        actions = torch.rand(b, 2, spec.action.n, generator=gen).to("meta")
+    one, act, nxt = obs[:, 0], actions[:, 0], obs[:, 1]
+    # Fused Adam has no meta kernel (it runs on cpu and cuda): the plain one on the meta tensors.
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    with meta_reads.mode:
+        loss, info = model.loss(obs, actions, 1)
+        assert loss.device.type == "meta" and set(info)
+        for step in (0, 1):  # with and without CDL's causal variant
+            model.update(obs, actions, step, optimizer)
+        model.on_eval(one, act, nxt, 3)
+        assert model.log_prob(one, act, nxt).device.type == "meta"
+        assert model.predict(one, act).device.type == "meta"
+        assert model.rollout(one, actions).shape == (b, 2, d)
+        model.causal_graph()
+        if isinstance(model, CDL):
+            model.estimate_cmi(one, act, nxt, batch_size=4)
+            full, causal = model.dense_and_causal_log_prob(one, act, nxt)
+            assert full.device.type == causal.device.type == "meta"
+            abstract = model.abstract_model()
+            assert abstract.rollout(one, actions).device.type == "meta"
+    assert meta_reads.mixed == []
+    assert all(t.device.type == "meta" for t in model.state_dict().values())
+    assert all(
+        t.device.type == "meta"
+        for state in optimizer.state.values()
+        for k, t in state.items()
+        if k != "step"
+    )
+
+
+def test_training_on_a_non_cpu_device_moves_every_batch_and_saves_cpu_checkpoints(
+    tmp_path: Path, monkeypatch, meta_reads
+) -> None:
+    """The loop on the meta device (its check and fused Adam, which has no meta kernel, patched
+    out): every batch reaches the model on the device (no op mixes devices), the returned model
+    is on the CPU, the checkpoint holds CPU tensors only, and it resumes on the CPU."""
+    import cdl.train.config as config_module
+    from cdl.train.checkpoint import read_state
+
+    class PlainAdam(torch.optim.Adam):
+        def __init__(self, params: object, **kwargs: object) -> None:
+            kwargs.pop("fused", None)
+            super().__init__(params, **kwargs)  # type: ignore[arg-type]
+
+    checked: list[str] = []
+    monkeypatch.setattr(config_module, "check_device", checked.append)
+    monkeypatch.setattr(torch.optim, "Adam", PlainAdam)
+    config = small_config(tmp_path / "run", 6, device="meta", checkpoint_every=3)
+    with meta_reads.mode:
+        result = train(config)
+    assert checked == ["meta"] and meta_reads.mixed == []
+    assert all(t.device.type == "cpu" for t in result.model.state_dict().values())
+    state = read_state(tmp_path / "run" / "checkpoints" / "step-000000006" / "state.pt")
+    stored = torch.load(
+        tmp_path / "run" / "checkpoints" / "step-000000006" / "state.pt", weights_only=True
+    )
+    assert state["step"] == 6 and "cuda_rng" not in stored
+    tensors = [t for s in stored["optimizer"]["state"].values() for t in s.values()]
+    assert tensors and all(t.device.type == "cpu" for t in tensors)
+    monkeypatch.undo()  # the real reads, Rust passes, check and Adam: resume on the CPU
+    resumed = train(dataclasses.replace(config, device="cpu", steps=9), resume=True)
+    assert resumed.summary["steps"] == 9 and resumed.summary["config"]["device"] == "cpu"
+    assert all(bool(torch.isfinite(p).all()) for p in resumed.model.parameters())

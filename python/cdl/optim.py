@@ -83,7 +83,8 @@ def adam_step(
     if not rust_adam_supports(optimizer):
         if grads is not None:
             for p, given in grads.items():
-                p.grad = torch.from_numpy(np.ascontiguousarray(given, dtype=np.float32))
+                grad = torch.from_numpy(np.ascontiguousarray(given, dtype=np.float32))
+                p.grad = grad.to(p.device)
         optimizer.step()
         return
     from cdl import _core
@@ -195,14 +196,14 @@ def fused_adam_step(
 class WeightAverage:
     """The uniform running average of a list of parameters (Polyak-Ruppert averaging).
 
-    Sums are kept in float64, so the average of many float32 snapshots is exact to float32
-    rounding whatever their number. :attr:`state` (sums and count) goes into checkpoints and
-    is restored by assigning it, so that a resumed run averages exactly what an
-    uninterrupted one would.
+    Sums are kept in float64, on the parameters' devices, so the average of many float32
+    snapshots is exact to float32 rounding whatever their number. :attr:`state` (sums, as CPU
+    tensors, and count) goes into checkpoints and is restored by assigning it (onto the sums'
+    devices), so that a resumed run averages exactly what an uninterrupted one would.
     """
 
     def __init__(self, params: Sequence[torch.Tensor]) -> None:
-        self._sums = [torch.zeros(p.shape, dtype=torch.float64) for p in params]
+        self._sums = [torch.zeros(p.shape, dtype=torch.float64, device=p.device) for p in params]
         self.count = 0
         """Number of snapshots added."""
 
@@ -223,7 +224,7 @@ class WeightAverage:
 
     @property
     def state(self) -> dict[str, object]:
-        return {"sums": [t.clone() for t in self._sums], "count": self.count}
+        return {"sums": [t.to("cpu", copy=True) for t in self._sums], "count": self.count}
 
     @state.setter
     def state(self, value: Mapping[str, object]) -> None:

@@ -474,7 +474,7 @@ class CDL(DynamicsModel):
         """CMI estimate ``(d, d + 1)`` on one batch of transitions (no smoothing). Where the
         fused update applies, one Rust pass (``FactoredNetwork.cmi``) computes it."""
         self.check_batch(obs, action, next_obs)
-        if self._fused and obs.dtype == torch.float32:
+        if self._fused and obs.dtype == torch.float32 and obs.device.type == "cpu":
             states = torch.stack([obs, next_obs], dim=1).contiguous()
             arrays, norm = self._fused_arrays()
             cmi = self._fused_network().cmi(
@@ -525,7 +525,7 @@ class CDL(DynamicsModel):
         n = obs.shape[0]
         if n == 0:
             raise ValueError("estimate_cmi needs at least one transition, got 0")
-        total = torch.zeros(self.cmi_ema.shape, dtype=torch.float64)
+        total = torch.zeros(self.cmi_ema.shape, dtype=torch.float64, device=self.cmi_ema.device)
         for start in range(0, n, batch_size):
             stop = min(n, start + batch_size)
             cmi = self.cmi_batch(obs[start:stop], action[start:stop], next_obs[start:stop])
@@ -571,7 +571,8 @@ class AbstractDynamics(torch.nn.Module):
         assert graph_now is not None
         cols = np.append(self.kept, d)
         self.graph = graph_now[np.ix_(self.kept, cols)]
-        self.register_buffer("_kept", torch.as_tensor(self.kept), persistent=False)
+        device = model.cmi_ema.device
+        self.register_buffer("_kept", torch.as_tensor(self.kept, device=device), persistent=False)
         self.sub: CDL | None = _restricted(model, self.kept) if model.features.linear else None
 
     def _full(self, obs: Tensor) -> Tensor:
@@ -604,7 +605,8 @@ def _restricted(model: CDL, kept: npt.NDArray[np.int64]) -> CDL:
     same output and input (linear extractors): the kept outputs' rows, the kept inputs' columns
     and biases, the CMI of the kept edges, the normalisation of the kept variables."""
     spec = VariableSpec([model.spec.state[i] for i in kept], model.spec.action)
-    sub = CDL(spec, model.config)
+    device = model.cmi_ema.device
+    sub = CDL(spec, model.config).to(device)
     sub.use_fused_step = model.use_fused_step
     d, k = len(model.spec), len(kept)
     inputs = [*kept.tolist(), d]  # sub input i' is full input inputs[i'] (the action last)
@@ -612,7 +614,7 @@ def _restricted(model: CDL, kept: npt.NDArray[np.int64]) -> CDL:
     sub_slot = sub.encoder._slot_of_input.tolist()
     full_start = model.features._slot_start.tolist()
     sub_start = sub.features._slot_start.tolist()
-    rows = torch.as_tensor(kept)
+    rows = torch.as_tensor(kept, device=device)
     with torch.no_grad():
         weight, bias = model.features.weight[rows], model.features.bias[rows]
         for i_sub, i_full in enumerate(inputs):
@@ -632,7 +634,7 @@ def _restricted(model: CDL, kept: npt.NDArray[np.int64]) -> CDL:
             model.encoder.input_loc[rows], model.encoder.input_scale[rows]
         )
         sub.heads.set_normalization(model.heads.target_loc[rows], model.heads.target_scale[rows])
-        columns = torch.as_tensor(inputs)
+        columns = torch.as_tensor(inputs, device=device)
         sub.static_targets.copy_(model.static_targets[rows])
         sub.cmi_ema.copy_(model.cmi_ema[rows][:, columns])
         sub.cmi_last.copy_(model.cmi_last[rows][:, columns])

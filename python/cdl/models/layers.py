@@ -193,10 +193,15 @@ class PerInputFeatures(nn.Module):
 
     def _fused(self, x: Tensor) -> bool:
         """Whether the fused Rust kernel pools these inputs (``x``, one of the groups): linear
-        extractors on float32 CPU tensors. The one test behind :meth:`pool`,
-        :meth:`pool_zeroed` and :meth:`pool_each_dropped`; otherwise they take the tensor
-        formulation."""
-        return self.linear and x.device.type == "cpu" and x.dtype == torch.float32
+        extractors, inputs and weights float32 CPU tensors. The one test behind :meth:`pool`,
+        :meth:`pool_zeroed` and :meth:`pool_each_dropped`; otherwise (a cuda model, say) they
+        take the tensor formulation, so the kernel never sees a tensor off the CPU."""
+        return (
+            self.linear
+            and x.device.type == "cpu"
+            and x.dtype == torch.float32
+            and self.weight.device.type == "cpu"
+        )
 
     def pool(
         self, groups: Sequence[Tensor], mask: Tensor | None = None, repeats: int = 1

@@ -257,14 +257,18 @@ class NPS(PredictorModel):
     def parent_frequency(self, obs: Tensor, action: Tensor) -> npt.NDArray[np.float64]:
         """``(d, d + 1)``: entry ``(j, i)`` is the fraction of the transitions ``(obs, action)``
         in which slot ``j`` selects input ``i`` as its contextual parent (rows sum to 1)."""
+        return self._parent_frequency(obs, action).cpu().numpy()
+
+    def _parent_frequency(self, obs: Tensor, action: Tensor) -> Tensor:
+        """:meth:`parent_frequency` as a float64 tensor on the inputs' device."""
         _, parents = self.selections(obs, action)
         d = len(self.spec)
         counts = F.one_hot(parents, d + 1).sum(dim=0).to(torch.float64)
-        return (counts / max(1, parents.shape[0])).cpu().numpy()
+        return counts / max(1, parents.shape[0])
 
     def on_eval(self, obs: Tensor, action: Tensor, next_obs: Tensor, step: int) -> dict[str, float]:
         """Update the moving average of the parent-selection frequencies on a held-out batch."""
-        freq = torch.from_numpy(self.parent_frequency(obs, action)).to(self.parent_freq)
+        freq = self._parent_frequency(obs, action).to(self.parent_freq)
         if int(self.num_evals) == 0:
             self.parent_freq.copy_(freq)
         else:
@@ -272,7 +276,8 @@ class NPS(PredictorModel):
             self.parent_freq.mul_(gamma).add_(freq, alpha=1.0 - gamma)
         self.num_evals += 1
         rules, _ = self.selections(obs, action)
-        return {"rules_used": float(torch.unique(rules).numel())}
+        used = F.one_hot(rules.reshape(-1), self.config.num_rules).any(dim=0)
+        return {"rules_used": float(used.sum())}
 
     def graph_scores(self) -> npt.NDArray[np.float64]:
         """``(d, d + 1)`` parent-selection frequencies (moving average over :meth:`on_eval`),

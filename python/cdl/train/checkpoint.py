@@ -3,11 +3,16 @@ exactly, and loaded without running code from the run directory.
 
 ``DIR/checkpoints/step-N/`` holds ``model.safetensors`` + ``model.json`` (the raw weights, what a
 resumed run continues from) and ``state.pt`` (optimizer, torch RNG, sampler states, step, wall
-time, the weights' running average, and the identity of the run it belongs to); a finished run
+time, the weights' running average, and the identity of the run it belongs to; on a cuda device
+also that device's generator state); a finished run
 that averaged its weights also has ``final_model.safetensors`` + ``.json``, the model it
 returned; ``manifest.json``, written last, lists the SHA-256 of each of them, so that a changed
 or corrupted file is refused. ``DIR/checkpoint`` names the newest complete checkpoint and is
 written last.
+
+Device independence: every tensor of a checkpoint is stored on the CPU and loaded onto the
+device of the run that resumes it, so a checkpoint written on one device (``TrainConfig.device``)
+resumes on another. Resuming on the device that wrote it continues the random streams exactly.
 
 Safe loading: ``state.pt`` holds only tensors and plain Python values (numpy generator states
 are dicts of ints and strings), so it is read with ``torch.load(..., weights_only=True)``, which
@@ -104,11 +109,14 @@ def save_checkpoint(
     state: dict[str, Any] = {
         "step": step,
         "wall_time": wall_time,
-        "optimizer": optimizer.state_dict(),
+        "optimizer": _on_cpu(optimizer.state_dict()),
         "torch_rng": torch.get_rng_state(),
         "samplers": {k: s.state for k, s in samplers.items()},
         "identity": dict(identity or {}),
     }
+    device = _device_of(model)
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
     if averager is not None:
         state["weight_average"] = averager.state
 
@@ -119,6 +127,28 @@ def save_checkpoint(
         atomic_write(tmp / "state.pt", lambda fh: torch.save(state, fh))
 
     write_checkpoint(run_dir, step, files)
+
+
+def _device_of(model: DynamicsModel) -> torch.device:
+    """The device of ``model``'s parameters (the CPU for a model without any)."""
+    first = next(iter(model.parameters()), None)
+    return first.device if first is not None else torch.device("cpu")
+
+
+def _on_cpu(value: Any) -> Any:
+    """``value`` with every tensor nested in dicts, lists and tuples on the CPU; ``value``
+    itself (the same objects) where they all are already."""
+    if isinstance(value, torch.Tensor):
+        return value if value.is_cpu else value.cpu()
+    if isinstance(value, dict):
+        items = {k: _on_cpu(v) for k, v in value.items()}
+        return value if all(items[k] is v for k, v in value.items()) else items
+    if isinstance(value, (list, tuple)):
+        moved = [_on_cpu(v) for v in value]
+        if all(a is b for a, b in zip(moved, value, strict=True)):
+            return value
+        return moved if isinstance(value, list) else tuple(moved)
+    return value
 
 
 def write_checkpoint(run_dir: Path, step: int, files: Callable[[Path], None]) -> Path:
@@ -230,9 +260,10 @@ def restore(
     averager: WeightAverage | None,
     identity: dict[str, str | None] | None = None,
 ) -> Restored | None:
-    """Load the newest checkpoint of ``run_dir`` into the given objects (in place); ``None``
-    when the run has no checkpoint yet. With ``identity``, a checkpoint stored for another
-    run identity is refused."""
+    """Load the newest checkpoint of ``run_dir`` into the given objects (in place, onto the
+    devices of ``model``'s parameters and the optimizer's); ``None`` when the run has no
+    checkpoint yet. With ``identity``, a checkpoint stored for another run identity is
+    refused."""
     path = checkpoint_dir(run_dir)
     if path is None:
         return None
@@ -254,6 +285,9 @@ def restore(
             sampler.state = state["samplers"][key]
         if averager is not None and "weight_average" in state:
             averager.state = state["weight_average"]
+        device = _device_of(model)
+        if "cuda_rng" in state and device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"], device)
         step, wall_time = int(state["step"]), float(state["wall_time"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ValueError(f"{path / 'state.pt'}: does not fit the run ({exc})") from exc

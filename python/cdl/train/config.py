@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import types
 import typing
 from pathlib import Path
@@ -16,7 +17,14 @@ import numpy as np
 
 from cdl._config_fields import check_fields
 
-__all__ = ["FAST_SETTINGS", "RESUMABLE", "TrainConfig", "check_dataclass", "fast_settings"]
+__all__ = [
+    "FAST_SETTINGS",
+    "RESUMABLE",
+    "TrainConfig",
+    "check_dataclass",
+    "check_device",
+    "fast_settings",
+]
 
 FAST_SETTINGS: dict[str, Any] = {
     "batch_size": 128,
@@ -125,8 +133,39 @@ def check_dataclass(obj: Any, only: Any = None) -> None:
             check_value(cls.__name__, f.name, getattr(obj, f.name), hints[f.name])
 
 
-RESUMABLE = ("steps", "max_minutes", "progress", "out", "checkpoint_minutes", "checkpoint_every")
-"""The fields a resumed run may change; every other one must equal the stored run's."""
+RESUMABLE = (
+    "steps",
+    "max_minutes",
+    "progress",
+    "out",
+    "checkpoint_minutes",
+    "checkpoint_every",
+    "device",
+)
+"""The fields a resumed run may change; every other one must equal the stored run's (a
+checkpoint written on one ``device`` resumes on another)."""
+
+_DEVICE = re.compile(r"cpu|cuda(:\d+)?")
+"""The accepted ``device`` values."""
+
+
+def check_device(device: str) -> None:
+    """``ValueError`` naming ``device`` unless it is ``"cpu"``, ``"cuda"`` or ``"cuda:N"`` and,
+    for a cuda device, torch sees a cuda device of that index."""
+    if not isinstance(device, str) or not _DEVICE.fullmatch(device):
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if device == "cpu":
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {device!r} needs a CUDA GPU, but torch.cuda.is_available() is False on "
+            "this machine (a CPU-only torch build or no visible GPU): use device 'cpu'"
+        )
+    count = torch.cuda.device_count()
+    if ":" in device and int(device.partition(":")[2]) >= count:
+        raise ValueError(f"device {device!r}: torch sees {count} CUDA device(s) on this machine")
 
 
 def _flag(name: str, **extra: Any) -> dict[str, Any]:
@@ -220,6 +259,11 @@ class TrainConfig:
     (``cdl bench train`` measures the ratio)."""
     progress: bool = True
     """Show a progress bar."""
+    device: str = "cpu"
+    """Where the model trains: cpu, cuda or cuda:N. The fused Rust passes (``fused_update``)
+    run on the CPU only, so a cuda run trains with torch autograd; its results match a CPU
+    run's in distribution, not bit for bit. The returned model, saved weights and checkpoints
+    are on the CPU, and a run may resume on another device."""
 
     def __post_init__(self) -> None:
         check_dataclass(self)
@@ -276,6 +320,7 @@ class TrainConfig:
             )
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        check_device(self.device)
         self.model_config()  # unknown or invalid model fields
 
     def env_arguments(self) -> dict[str, Any]:

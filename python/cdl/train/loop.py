@@ -8,7 +8,10 @@ reads top to bottom:
 2. build the env, collect its transitions with the env's default policy (chemical: random;
    physical: scripted; :attr:`cdl.envs.EnvFamily.default_policy`) or load a dataset, and
    split it into train / held-out data by episode (10% held out);
-3. build the model from the env's variable spec (``METHODS[config.method]``);
+3. build the model from the env's variable spec (``METHODS[config.method]``) on
+   ``config.device``, where every sampled batch is moved too (the fused Rust passes run on the
+   CPU only: a cuda model trains with autograd); what follows the loop (the returned model, the
+   summary, saved weights and checkpoints) is on the CPU;
 4. per update: sample ``H``-step segments, take an Adam step on ``model.loss``; every
    ``eval_every`` updates call ``model.on_eval`` on a held-out batch (CDL: the CMI estimate and
    its moving average); log to TensorBoard and the progress bar (steps/s, losses, graph F1);
@@ -222,8 +225,9 @@ def _train(
         "heldout": SegmentSampler(heldout, 1, seed=config.seed + 2),
     }
 
-    # 3. Model and optimizer.
-    model = METHODS[config.method](env.variables, config.model_config())
+    # 3. Model and optimizer, on the device (the optimizer's state follows the parameters).
+    device = torch.device(config.device)
+    model = METHODS[config.method](env.variables, config.model_config()).to(device)
     if isinstance(model, CDL):
         model.use_fused_step = config.fused_update
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
@@ -266,7 +270,7 @@ def _train(
         if config.lr_schedule == "cosine":
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
-        obs, actions = samplers["train"].sample(config.batch_size)
+        obs, actions = _to(device, *samplers["train"].sample(config.batch_size))
         loss, info = model.update(obs, actions, step, optimizer)
         last_loss = float(loss)
         step += 1
@@ -274,9 +278,9 @@ def _train(
             averager.add(weights)
 
         if step % config.eval_every == 0:
-            info.update(
-                model.on_eval(*samplers["heldout"].sample_transitions(config.eval_batch), step)
-            )
+            held = samplers["heldout"].sample_transitions(config.eval_batch)
+            held_obs, held_action, held_next = _to(device, *held)
+            info.update(model.on_eval(held_obs, held_action, held_next, step))
         if step % config.log_every == 0 or step == config.steps:
             info["loss"] = loss
             info["lr"] = float(optimizer.param_groups[0]["lr"])
@@ -308,6 +312,8 @@ def _train(
 
     # 5. Final checkpoint, then the results: the trained weights are on disk before anything
     # after training can fail, and result.json is written only after the final checkpoint.
+    # What follows works on the CPU: the returned model is a CPU model whatever the device
+    # (the averaged one is built there; the trained one moves there after its checkpoints).
     if run_dir is not None and last_saved != step:
         save_checkpoint(
             run_dir, model, optimizer, samplers, step, wall_time, averager, identity=ident
@@ -319,6 +325,8 @@ def _train(
             save_checkpoint(
                 run_dir, model, optimizer, samplers, step, wall_time, averager, final, ident
             )
+    if device.type != "cpu":
+        model.cpu()
     summary = _summary(config, final, truth, step, wall_time, env)
     summary["num_transitions"] = len(dataset)
     if truth is None:  # no ground truth: what the held-out data say instead
@@ -381,6 +389,11 @@ def _log_hparams(
     writer.add_hparams(hparams, numbers, run_name="hparams", global_step=int(summary["steps"]))
 
 
+def _to(device: torch.device, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``tensors`` on ``device`` (the same tensors on the CPU, no copy)."""
+    return tuple(t.to(device) for t in tensors)
+
+
 def _train_sampler(
     train_data: Any, horizon: int, seed: int
 ) -> SegmentSampler | MappedSegmentSampler:
@@ -402,8 +415,8 @@ def _normalization_data(train_data: Any, seed: int) -> tuple[Any, Any]:
 def _averaged_model(
     model: DynamicsModel, averager: WeightAverage, heldout: TransitionDataset
 ) -> DynamicsModel:
-    """A copy of ``model`` with the averaged weights; a CDL copy gets its CMI estimated on all
-    of ``heldout``."""
+    """A copy of ``model`` with the averaged weights, on the CPU (whatever ``model``'s device);
+    a CDL copy gets its CMI estimated on all of ``heldout``."""
     final = type(model)(model.spec, model.config)
     final.load_state_dict(model.state_dict())
     with torch.no_grad():
