@@ -86,6 +86,9 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["data", "inspect", str(bad_json)], "bad.json"),
         (["stability", missing, missing], "missing"),
         (["bench", "nope"], "nope"),
+        (["bench", "train", "--env", "foo"], "--env"),
+        (["bench", "graph", "--env", "manipulation"], "--env"),
+        (["bench", "train", "--steps", "0"], "--steps"),
     ]
 
 

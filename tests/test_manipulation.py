@@ -469,3 +469,76 @@ def test_cdl_trains_on_a_collected_manipulation_dataset(tmp_path) -> None:
     assert set(result["metrics"]) >= {"accuracy", "precision", "recall", "f1"}
     with pytest.raises(ValueError, match="cdl collect manipulation"):
         TrainConfig(env="manipulation").validate()
+
+
+def test_cdl_finds_the_action_edges_and_no_marker_edge_on_a_reduced_scene(tmp_path) -> None:
+    """A short CDL run on 600 robosuite transitions must get the scene's structure right.
+
+    The reduced scene keeps the robot (``eef_x/y/z``, ``gripper_l/r``) and the markers' ``x, y``
+    (``mkr1..3``), 11 variables with the 4-d action, through the own-data path (``env="data"``):
+    half the variables, so 300 updates of a small network take seconds. The markers' ``z``
+    never changes in the data (nor do ``unm_*``, ``rand_z`` and, in these short episodes,
+    ``mov_*``: they would be ``model.static_targets``), so their rows would carry no edge by
+    that rule alone; the markers' ``x, y`` move every step and their rows have to be learned.
+    Episodes of 10 steps (60 of them) vary the markers between episodes: with 25-step episodes
+    a marker identifies its episode, and the short run learned spurious marker -> robot edges
+    from that. The heads are the manipulation family's (residual, std in [0.001, 0.01] of the
+    table-frame units), not own data's relative std.
+
+    The threshold is 0.15, not the paper's 0.002 (meant for full-length runs): after 300
+    updates the CMI of a non-edge is noisy. Offline (collection seeds 11-13, training seeds 0-1) the
+    action -> eef CMIs were 0.29 to 1.35 and the largest CMI of a marker to a robot variable
+    or of a robot variable to a marker 0.08; with the action column shuffled the action's
+    CMIs fell to 0.008 or less, below the threshold, so this test fails for a learner that
+    does not use the action.
+    """
+    from cdl.train import TrainConfig, train_dynamics
+
+    keep = ["eef_x", "eef_y", "eef_z", "gripper_l", "gripper_r"]
+    keep += [f"mkr{k}_{c}" for k in (1, 2, 3) for c in "xy"]
+    collect(tmp_path / "data", 600, workers=1, seed=11, horizon=10, progress=False)
+    data = TransitionDataset.load(tmp_path / "data")
+    static = np.all(data.obs == data.next_obs, axis=0)
+    names = variables().names
+    static_names = {names[i] for i in np.flatnonzero(static)}
+    assert {"mkr1_z", "mkr2_z", "mkr3_z", "unm_x", "unm_y", "unm_z"} <= static_names
+    assert not static_names & set(keep)
+    cols = [names.index(n) for n in keep]
+    np.savez(
+        tmp_path / "reduced.npz",
+        obs=data.obs[:, cols],
+        action=data.action,
+        next_obs=data.next_obs[:, cols],
+        episode=data.episode,
+    )
+    description = {"state": keep, "action": {"kind": "continuous", "n": 4, "low": -1, "high": 1}}
+    (tmp_path / "reduced.json").write_text(json.dumps(description))
+    config = TrainConfig(
+        env="data",
+        data=str(tmp_path / "reduced.npz"),
+        variables=str(tmp_path / "reduced.json"),
+        heldout_fraction=0.2,
+        steps=300,
+        batch_size=64,
+        lr=3e-3,
+        eval_every=2,
+        eval_batch=64,
+        seed=0,
+        progress=False,
+        model={
+            "feature_dim": 32,
+            "predictor_hidden": [32],
+            "ema_discount": 0.9,
+            "std_relative": False,
+            "std_range": [0.001, 0.01],
+            "threshold": 0.15,
+        },
+    )
+    model = train_dynamics(config)
+    assert not model.static_targets.any()
+    cmi, g = model.cmi(), model.causal_graph()
+    action, robot, markers = len(keep), range(5), range(5, 11)
+    shown = np.array2string(cmi, precision=3, suppress_small=True, max_line_width=200)
+    assert g[:3, action].all(), f"action -> eef not found; CMI:\n{shown}"
+    assert not g[np.ix_(robot, markers)].any(), f"a marker is a parent of the robot:\n{shown}"
+    assert not g[np.ix_(markers, robot)].any(), f"the robot is a parent of a marker:\n{shown}"

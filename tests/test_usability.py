@@ -234,3 +234,20 @@ def test_restoring_a_bad_snapshot_is_refused() -> None:
     state[0][0, 1] = state[0][0, 0]  # two objects on one cell
     with pytest.raises(ValueError, match="two objects on cell"):
         phys._phys.restore(*state)
+
+
+def test_bench_train_on_manipulation_prints_every_row(capsys: pytest.CaptureFixture[str]) -> None:
+    """``cdl bench train --env manipulation``: the table-top data carries the robosuite scene's
+    spec, the fused pass is reported unavailable, and there is a row for each method and the
+    chemical reference pair (rates are not checked: tests never time anything)."""
+    assert cli_main(["bench", "train", "--env", "manipulation", "--steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "are the robosuite scene's: yes" in out
+    assert "fused Rust pass: not available for CDL here (CDL.fused_step_available is False" in out
+    assert "a continuous 4-d action, residual continuous heads" in out
+    for method in ("CDL", "Reg", "Modular", "Monolithic"):
+        assert f"manipulation: {method}, autograd " in out
+    assert "manipulation: CDL, fused" not in out
+    for path in ("autograd", "fused"):
+        assert f"chemical collider10: CDL, {path} " in out
+    assert "the fused pass runs" in out
