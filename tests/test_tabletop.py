@@ -219,3 +219,43 @@ def test_reproduce_grid_on_the_tabletop(tmp_path: Path) -> None:
     # Scored against the structural graph, with OOD states from the manipulation protocol.
     np.testing.assert_array_equal(np.array(result["ground_truth"]), ground_truth_graph())
     assert "ood" in json.dumps(result["evaluation"]["prediction"]).lower()
+
+
+def test_cdl_task_reach_runs_end_to_end_and_the_ceiling_beats_random(tmp_path: Path) -> None:
+    """`cdl task` on the table-top: a tiny CDL run (10-step episodes, so task episodes are 10
+    steps too), Reach with the Gaussian CEM of Table 10. The true-simulator planner (rapier
+    copies) beats random actions over the same 16 start states and goals by more than its
+    99.9% confidence bound; the learned agent's rewards and figures are written."""
+    from cdl.tasks import TaskConfig, learn_task
+    from cdl.train import FAST_SETTINGS, TrainConfig, train
+
+    run = tmp_path / "run"
+    settings = {**FAST_SETTINGS, "model": {"feature_dim": 16, "predictor_hidden": (16,)}}
+    train(TrainConfig(
+        env="tabletop", **settings, steps=30, num_transitions=2_000, collect_envs=16,
+        env_kwargs={"horizon": 10}, out=str(run), progress=False,
+    ))  # fmt: skip
+    config = TaskConfig(
+        model=str(run), task="reach", num_envs=8, env_steps=20, eval_episodes=16,
+        curve_every=10, out=str(tmp_path / "task"), progress=False,
+    )  # fmt: skip
+    summary = learn_task(config).summary
+    assert summary["env"] == "tabletop" and summary["task"] == "reach"
+    assert [p["env_steps"] for p in summary["curve"]] == [80, 160]
+    for cond in ("id", "ood"):
+        ev = summary["evaluation"][cond]
+        ceiling, rand = (np.asarray(ev[k]["episodes"]) for k in ("ceiling", "random"))
+        assert len(ceiling) == len(rand) == 16
+        # Reach pays at most 1 per step: a 10-step episode at most 10.
+        assert ((ceiling >= 0) & (ceiling <= 10)).all() and ((rand >= 0) & (rand <= 10)).all()
+        diff = ceiling - rand
+        assert diff.mean() > 3.29 * diff.std(ddof=1) / np.sqrt(len(diff)), (cond, ceiling, rand)
+    for name in ("curve.png", "rewards.png", "agent.safetensors", "result.json"):
+        assert (tmp_path / "task" / name).stat().st_size > 100
+    env = TableTopEnv(2, seed=0, task="reach")
+    env.set_goal([[0.1, 0.2, 0.05], [0.0, 0.0, 0.1]])
+    np.testing.assert_array_equal(env.goal, [[0.1, 0.2, 0.05], [0.0, 0.0, 0.1]])
+    with pytest.raises(ValueError, match=r"goal must have shape \(2, 3\)"):
+        env.set_goal(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="goal must be finite"):
+        env.set_goal([[np.nan, 0, 0], [0, 0, 0]])

@@ -192,6 +192,7 @@ class TableTopEnv(RustVectorEnv):
             int(num_envs), int(horizon), float(min_separation), base, num_threads
         )
         self.horizon = int(horizon)
+        self.min_separation = float(min_separation)
         self.task = task
         self._table = _Core(rust, task, base)
         self._policies = [UniformPolicy(np.random.default_rng([base, i])) for i in range(num_envs)]
@@ -201,6 +202,20 @@ class TableTopEnv(RustVectorEnv):
     def goal(self) -> npt.NDArray[np.float64]:
         """``[B, 3]`` goals of the current episodes (zeros without a task)."""
         return self._table.goal.copy()
+
+    def set_goal(self, goal: npt.ArrayLike) -> None:
+        """Replace the goals of the current episodes (``[B, 3]`` finite numbers, table frame;
+        the true-simulator planner's copies take their problems' goals this way)."""
+        arr = np.asarray(goal, dtype=np.float64)
+        if arr.shape != (self.num_envs, 3):
+            raise ValueError(f"goal must have shape ({self.num_envs}, 3), got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise ValueError("goal must be finite (it holds NaN or infinite values)")
+        self._table.goal[:] = arr
+
+    def observation(self) -> npt.NDArray[np.float32]:
+        """The current states float32 ``[B, 23]`` (a copy)."""
+        return np.array(self._table.rust.observe(), dtype=np.float32)
 
     @property
     def episode_length(self) -> int:

@@ -20,6 +20,21 @@ def _make(num_envs: int, seed: int, **kwargs: Any) -> Any:
     return TableTopEnv(num_envs, seed=seed, **kwargs)
 
 
+def _simulator(env: Any, num_envs: int, seed: int) -> Any:
+    """``num_envs`` copies of ``env``'s scene and task for the true-simulator planner (exact:
+    a table-top step is a function of the state, the action and the random-walk draws)."""
+    from cdl.envs.tabletop.env import TableTopEnv
+
+    return TableTopEnv(
+        num_envs,
+        horizon=env.horizon,
+        min_separation=env.min_separation,
+        task=env.task,
+        seed=seed,
+        copy=False,
+    )
+
+
 def _task(name: str, description: str, hidden: tuple[int, ...]) -> TaskSpec:
     return TaskSpec(
         name=name,
@@ -59,5 +74,6 @@ FAMILY = EnvFamily(
     standard_steps=20_000,
     gym_id="cdl/TableTop-v0",
     planner=_MANIPULATION.planner,
+    simulator=_simulator,
     tasks=TASKS,
 )
