@@ -542,3 +542,17 @@ def test_cdl_finds_the_action_edges_and_no_marker_edge_on_a_reduced_scene(tmp_pa
     assert g[:3, action].all(), f"action -> eef not found; CMI:\n{shown}"
     assert not g[np.ix_(robot, markers)].any(), f"a marker is a parent of the robot:\n{shown}"
     assert not g[np.ix_(markers, robot)].any(), f"the robot is a parent of a marker:\n{shown}"
+
+
+def test_physical_limit_times_only_mujocos_step_and_restores_the_module() -> None:
+    """``cdl bench env manipulation``'s physical limit: MuJoCo's sub-step rate on the scene's own
+    states, the scene's 50 sub-steps per action, physics a fraction of a step; the scene module
+    gets its ``mujoco`` back."""
+    import mujoco
+
+    from cdl.bench.manipulation import physical_limit
+    from cdl.envs.manipulation import scene as scene_module
+
+    rate, substeps, share = physical_limit(actions=10)
+    assert substeps == 50 and rate > 0 and 0 < share < 1
+    assert scene_module.mujoco is mujoco

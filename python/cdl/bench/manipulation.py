@@ -28,6 +28,7 @@ import argparse
 import multiprocessing as mp
 import os
 import tempfile
+from typing import Any
 
 import numpy as np
 import robosuite
@@ -96,6 +97,54 @@ def step_rates(steps: int, rounds: int = 3, seed: int = 0) -> dict[str, float]:
     return best
 
 
+def physical_limit(actions: int = 300, seed: int = 0) -> tuple[float, int, float]:
+    """``(physics sub-steps/s, sub-steps per action, physics share of a step)`` of the scene.
+
+    The scene steps ``actions`` random actions on its fast path. Every sub-step goes through
+    ``mujoco.mj_step1`` / ``mj_step2``, and only those calls are timed. So the first number is
+    MuJoCo's own rate on the states the scene visits. Divided by the sub-steps per action, it
+    is the most actions/s any collector of this scene could reach on one core."""
+    import time
+
+    from cdl.envs.manipulation import scene as scene_module
+
+    spent = [0.0]
+
+    class _Timed:
+        """``mujoco`` with its two step halves timed."""
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(mujoco, name)
+
+        @staticmethod
+        def mj_step1(model: Any, data: Any) -> None:
+            t = time.perf_counter()
+            mujoco.mj_step1(model, data)
+            spent[0] += time.perf_counter() - t
+
+        @staticmethod
+        def mj_step2(model: Any, data: Any) -> None:
+            t = time.perf_counter()
+            mujoco.mj_step2(model, data)
+            spent[0] += time.perf_counter() - t
+
+    import mujoco
+
+    scene = TableTopScene(seed=seed)
+    scene.reset()
+    moves = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(actions, 4))
+    scene_module.mujoco = _Timed()
+    try:
+        begin = time.perf_counter()
+        for a in moves:
+            scene.step_atomic(a)
+        total = time.perf_counter() - begin
+    finally:
+        scene_module.mujoco = mujoco
+    substeps = int(scene._substeps)
+    return actions * substeps / spent[0], substeps, spent[0] / total
+
+
 def collection_rates(
     transitions: int, workers: tuple[int, ...] = (1, 2)
 ) -> dict[int, tuple[float, float, float]]:
@@ -156,6 +205,18 @@ def run(args: argparse.Namespace) -> None:
             f"{w:>8} {total:>13.1f} {total / col[1][0]:>5.2f}x "
             f"{steady:>9.1f} {steady / col[1][1]:>5.2f}x "
             f"{per_cpu:>10.1f} {per_cpu / col[1][2]:>5.2f}x"
+        )
+    raw, substeps, share = physical_limit(steps)
+    limit = raw / substeps
+    print(
+        f"physical limit: mujoco's mj_step1 + mj_step2 on the scene's states {raw:,.0f} "
+        f"sub-steps/s / {substeps} per action = {limit:.1f} actions/s per core (physics: "
+        f"{share:.0%} of a fast-path step)"
+    )
+    for w, (_, steady, _) in col.items():
+        print(
+            f"  {w} worker(s), steady state: {steady / (w * limit):.1%} of {w} x the limit "
+            f"({w * limit:.1f}/s)"
         )
     ind = independent_rates(2 * steps)
     print(
