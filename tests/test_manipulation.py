@@ -556,3 +556,26 @@ def test_physical_limit_times_only_mujocos_step_and_restores_the_module() -> Non
     rate, substeps, share = physical_limit(actions=10)
     assert substeps == 50 and rate > 0 and 0 < share < 1
     assert scene_module.mujoco is mujoco
+
+
+def test_reproduce_grid_on_the_robosuite_scene(tmp_path) -> None:
+    """`cdl reproduce manipulation` collects with robosuite workers, trains, scores against the
+    scene's structural graph and sets the paper's manipulation numbers beside ours."""
+    from cdl.reproduce import Budget, reproduce
+
+    quick = Budget.for_env("manipulation", "quick")
+    assert (quick.steps, quick.num_transitions) == (400, 20_000)
+    paper = Budget.for_env("manipulation", "paper")
+    assert (paper.steps, paper.num_transitions) == (1_800_000, 1_800_000)
+    assert Budget.for_env("manipulation", "standard").num_transitions == 100_000
+    budget = Budget(steps=10, num_transitions=300, seeds=1, num_starts=40, horizon=2)
+    path = reproduce("manipulation", tmp_path, budget, methods=("cdl", "reg"), serial=True)
+    text = path.read_text()
+    assert "Evaluated runs: 2 of 2." in text
+    # The paper's CDL row (no spread given) and Reg's accuracy.
+    assert "90.2" in text and "84.4" in text and "0.754" in text
+    result = json.loads((tmp_path / "runs/manipulation/cdl/seed0/result.json").read_text())
+    assert result["env"] == "manipulation" and result["num_transitions"] == 300
+    np.testing.assert_array_equal(np.array(result["ground_truth"]), ground_truth_graph())
+    data = TransitionDataset.load(tmp_path / "data/manipulation-seed0")
+    assert len(data) == 300

@@ -163,8 +163,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "env",
-        help="environment family with a reproduction grid: chemical, physical, or one "
-        "registered with cdl.envs.register_family; or 'policies', the collection-policy "
+        help="environment family with a reproduction grid: chemical, physical, manipulation "
+        "(robosuite), tabletop, or one registered with cdl.envs.register_family; or "
+        "'policies', the collection-policy "
         "comparison on chemical full10 (PredDiff, Uniform, Curiosity)",
     )
     p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-BUDGET])")
@@ -173,9 +174,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         choices=["quick", "standard", "paper"],
         default="standard",
         help="quick: 1 seed, 400 updates (a smoke test); standard (default): the whole grid "
-        "with 3 seeds, 2,500 updates at batch 128; paper: the paper's 500K / 2M updates at batch "
-        "32 and its network sizes (thousands of core-hours on a CPU); BENCHMARKS.md has the "
-        "measured times",
+        "with 3 seeds, 2,500 updates at batch 128 (manipulation 5,000, tabletop 20,000); "
+        "paper: the paper's 500K / 2M / 1.8M updates at batch 32 and its network sizes "
+        "(thousands of core-hours on a CPU); BENCHMARKS.md has the measured times",
     )
     p.add_argument("--quick", action="store_true", help="shorthand for --budget quick")
     p.add_argument("--steps", type=int, help="training updates per run (paper 500K / 2M)")

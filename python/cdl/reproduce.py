@@ -136,8 +136,10 @@ class Budget:
         if budget == "quick":
             base = cls(400, 20_000, 1, num_starts=500, name=budget, **_short_run())
         elif budget == "standard":
+            transitions = family.standard_transitions or transitions
             base = cls(family.standard_steps, transitions, 3, name=budget, **_short_run())
         else:
+            transitions = family.paper_transitions or transitions
             base = cls(family.paper_steps, transitions, 3, name=budget)
         return dataclasses.replace(
             base,
@@ -263,8 +265,11 @@ def collect_data(job: Job) -> None:
 
     if (Path(job.data_dir) / "spec.json").exists() and any(Path(job.data_dir).glob("chunk-*")):
         return
+    family = _family(job.env)
+    if family.collect_dataset is not None:
+        family.collect_dataset(job.data_dir, job.train["num_transitions"], job.seed)
+        return
     config = TrainConfig.from_dict({**job.train, "data": None})
-    family = config.family()
     env = family.make(config.collect_envs, config.seed, **config.env_arguments())
     collect(
         env,
@@ -463,10 +468,12 @@ def _ms(values: Sequence[float], scale: float = 1.0, digits: int = 3) -> str:
 def _paper(
     family: Any, graph: str | None, method: str, key: str, scale: float = 1.0, digits: int = 3
 ) -> str:
-    entry = family.paper_results.get((graph, method))
+    entry = family.paper_results.get((graph, method), {}).get(key)
     if entry is None:
         return "n/a"
-    mean, std = entry[key]
+    mean, std = entry
+    if std is None:  # the paper gives no spread
+        return f"{mean * scale:.{digits}f}"
     return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
 
 

@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 Metric = Literal["accuracy", "log_likelihood"]
-PaperMetrics = Mapping[str, tuple[float, float]]
+PaperMetrics = Mapping[str, tuple[float, float | None]]
 """``{metric: (mean, std)}`` of one method on one variant, as the paper reports them."""
 
 
@@ -163,6 +163,14 @@ class EnvFamily:
     """The paper's training updates (the ``paper`` budget of ``cdl reproduce``)."""
     standard_steps: int = 2_500
     """Training updates of the ``standard`` budget of ``cdl reproduce``."""
+    standard_transitions: int | None = None
+    """Transitions per dataset of the ``standard`` budget (None: ``default_transitions``)."""
+    paper_transitions: int | None = None
+    """Transitions per dataset of the ``paper`` budget (None: ``default_transitions``)."""
+    collect_dataset: Callable[[str, int, int], None] | None = None
+    """``collect_dataset(out_dir, transitions, seed)``: how ``cdl reproduce`` collects a grid's
+    dataset for a family whose data come from outside ``cdl train`` (``requires_data``;
+    manipulation: robosuite worker processes). None: the family's env and default policy."""
     paper_results: Mapping[tuple[str | None, str], PaperMetrics] = dataclasses.field(
         default_factory=dict
     )

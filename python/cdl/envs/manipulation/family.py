@@ -4,9 +4,10 @@ This module does not import robosuite: the env is imported when it is first buil
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
-from cdl.envs.registry import EnvFamily, PredictionProtocol
+from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol
 from cdl.spec import VariableSpec
 
 __all__ = ["FAMILY"]
@@ -39,6 +40,29 @@ def _model_defaults(method: str, variant: str | None) -> dict[str, Any]:
     return {}
 
 
+def _collect(out_dir: str, transitions: int, seed: int) -> None:
+    """A ``cdl reproduce`` dataset: Uniform skill-policy transitions from robosuite worker
+    processes, one per core (the data do not depend on the worker count)."""
+    from cdl.envs.manipulation.collect import collect
+
+    collect(out_dir, transitions, workers=os.cpu_count() or 1, seed=seed, progress=False)
+
+
+PAPER_RESULTS: dict[tuple[str | None, str], PaperMetrics] = {
+    # CDL: Table 1 and App. Table 9's PredDiff row (the paper's CDL, 1.8M transitions) at the
+    # best-F1 threshold: accuracy, recall, precision, F1, ROC AUC, without a spread. Reg: its
+    # Table 1 accuracy only.
+    (None, "cdl"): {
+        "accuracy": (0.902, None),
+        "recall": (0.612, None),
+        "precision": (0.980, None),
+        "f1": (0.754, None),
+        "roc_auc": (0.805, None),
+    },
+    (None, "reg"): {"accuracy": (0.844, None)},
+}
+
+
 def _protocol(spec: VariableSpec) -> PredictionProtocol:
     """Markers (variables named ``mkr*``) perturbed with sigma = 1, the other variables scored
     by log-likelihood."""
@@ -64,6 +88,14 @@ FAMILY = EnvFamily(
     ood_note="OOD start states replace the markers by N(0, sigma^2) draws, the other variables "
     "are scored",
     gym_id="cdl/Manipulation-v0",
+    # `cdl reproduce manipulation`: the paper's 1.8M updates and 1.8M transitions (App. Table
+    # 9's dataset); the standard budget is sized for a few hours of a 2-core machine.
+    paper_steps=1_800_000,
+    standard_steps=5_000,
+    standard_transitions=100_000,
+    paper_transitions=1_800_000,
+    collect_dataset=_collect,
+    paper_results=PAPER_RESULTS,
     # Table 10: L = 1, J = 128, K = 32, N = 10; exploration noise 0.03.
     planner={"horizon": 1, "candidates": 128, "elites": 32, "iterations": 10, "noise_std": 0.03},
 )
