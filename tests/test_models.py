@@ -457,6 +457,13 @@ def test_a_variable_that_never_changes_has_no_cause_but_itself(action: str, tmp_
         assert DynamicsModel.load(tmp_path / method).static_targets.tolist() == (
             other.static_targets.tolist()
         )
+    # Data that grow: a variable that moves in a later transition is no longer static.
+    later = nxt.clone()
+    later[0, 1] += 1.0
+    model.mark_static_targets(torch.cat([obs, obs]).numpy(), torch.cat([nxt, later]).numpy())
+    assert model.static_targets.tolist() == [j == 3 for j in range(d)]
+    with pytest.raises(ValueError, match="obs and next_obs"):
+        model.mark_static_targets(np.zeros((2, 3)), np.zeros((2, 3)))
     # Weights written before the mark existed load with nothing marked static.
     state = {k: v for k, v in model.state_dict().items() if k != "static_targets"}
     fresh = CDL(spec, model.config)

@@ -204,7 +204,7 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
                 f"obs and next_obs must both have shape [N, {d}] with N >= 1, "
                 f"got {x.shape} and {y.shape}"
             )
-        self.static_targets.copy_(torch.from_numpy(np.all(x == y, axis=0)))
+        self.mark_static_targets(x, y)
         encoder, heads = getattr(self, "encoder", None), getattr(self, "heads", None)
         if encoder is None or heads is None:
             return
@@ -225,6 +225,21 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         loc, scale = loc_scale(targets)
         out = list(heads.outputs)
         heads.set_normalization(loc[out], scale[out])
+
+    def mark_static_targets(self, obs: npt.ArrayLike, next_obs: npt.ArrayLike) -> None:
+        """Set :attr:`static_targets` from ``obs`` and ``next_obs`` (``[N, d]`` each): the
+        variables equal in both in every row. :meth:`fit_normalization` calls it; a loop whose
+        data grow after the normalisation is fitted (the collection policies' joint loop)
+        calls it again on the new data."""
+        x, y = np.asarray(obs), np.asarray(next_obs)
+        d = len(self.spec)
+        if x.ndim != 2 or x.shape[1] != d or y.shape != x.shape or len(x) == 0:
+            raise ValueError(
+                f"obs and next_obs must both have shape [N, {d}] with N >= 1, "
+                f"got {x.shape} and {y.shape}"
+            )
+        static = torch.from_numpy(np.all(x == y, axis=0))
+        self.static_targets.copy_(static.to(self.static_targets.device))
 
     # ------------------------------------------------------------------ causal graph
     def graph_scores(self) -> npt.NDArray[np.float64] | None:

@@ -291,6 +291,8 @@ class _Run:
         train = data.subset(np.flatnonzero(~held))
         if self.iteration == 0:
             self.model.fit_normalization(train.obs, train.next_obs)
+        else:  # a variable still unchanged in the first chunks may have moved since
+            self.model.mark_static_targets(train.obs, train.next_obs)
         seed = _seeded(tc.seed + 1, self.iteration)
         sampler = SegmentSampler(train, tc.horizon, seed=seed)
         heldout = SegmentSampler(data.subset(np.flatnonzero(held)), 1, seed=seed + 1)
