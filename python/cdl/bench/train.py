@@ -24,6 +24,8 @@ from cdl.models.cdl import CDL
 __all__ = ["ENVS", "bench_manipulation_updates", "bench_updates", "run"]
 
 ENVS = ("chemical", "manipulation", "tabletop")
+_MANIPULATION_SIZED = ENVS[1:]
+"""The targets timed at the manipulation family's sizes (:func:`bench_manipulation_updates`)."""
 """``cdl bench train --env`` values."""
 
 
@@ -177,7 +179,7 @@ def bench_manipulation_updates(
     chemical collider10 at the paper's sizes, autograd and fused, in the same process.
 
     Returns ``{"rows", "spec_matches", "fused_blockers", "transitions"}``; each row has
-    ``setting``, ``group`` (``"manipulation"`` or ``"chemical"``), ``baseline`` (the row of its
+    ``setting``, ``group`` (``"target"`` or ``"reference"``: chemical), ``baseline`` (the row of its
     group the ratios are against), ``method``, ``path`` (``"autograd"`` or ``"fused"``),
     ``params``, ``batch``, ``horizon``, ``updates_per_s``, ``samples_per_s`` and
     ``updates_per_cpu_s``.
@@ -189,8 +191,10 @@ def bench_manipulation_updates(
     from cdl.models.predictor import num_parameters
     from cdl.reproduce import METHOD_LABELS
 
-    if env_name not in ("manipulation", "tabletop"):
-        raise ValueError(f"env_name must be 'manipulation' or 'tabletop', got {env_name!r}")
+    if env_name not in _MANIPULATION_SIZED:
+        raise ValueError(
+            f"env_name must be one of {', '.join(_MANIPULATION_SIZED)}, got {env_name!r}"
+        )
     torch.set_num_threads(1)
     _alloc.keep_freed_memory()
     env = make_env("tabletop", 16, 0)
@@ -243,7 +247,7 @@ def bench_manipulation_updates(
             if isinstance(model, CDL):
                 model.use_fused_step = path == "fused"
             setting = f"{env_name}: {METHOD_LABELS[name]}, {path}"
-            add(setting, "manipulation", cdl_autograd, model, path)
+            add(setting, "target", cdl_autograd, model, path)
 
     chem_env = make_env("chemical", 16, 0, num_objects=10, graph="collider")
     chem_train, chem_held = collect(chem_env, 5000, seed=0).split(0.1)
@@ -253,7 +257,7 @@ def bench_manipulation_updates(
         torch.manual_seed(0)
         model = CDL(chem_env.variables, CDL.Config.for_env("chemical", "collider"))
         model.use_fused_step = path == "fused"
-        add(f"chemical collider10: CDL, {path}", "chemical", chem_autograd, model, path)
+        add(f"chemical collider10: CDL, {path}", "reference", chem_autograd, model, path)
     return {
         "rows": rows,
         "spec_matches": spec == scene_variables(),
@@ -299,7 +303,7 @@ def _run_manipulation(args: argparse.Namespace, env_name: str) -> None:
         f"vs base: {env_name} rows against its CDL autograd row, chemical rows against the "
         "chemical autograd row (both of this process)"
     )
-    chem = {row["path"]: row["updates_per_s"] for row in rows if row["group"] == "chemical"}
+    chem = {row["path"]: row["updates_per_s"] for row in rows if row["group"] == "reference"}
     print(
         f"reference: on chemical (discrete action, no residual heads) the fused pass runs "
         f"{chem['fused'] / chem['autograd']:.2f}x the autograd path in this run"
@@ -319,7 +323,7 @@ def run(args: argparse.Namespace) -> None:
         )
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps must be >= 1, got {args.steps}")
-    if env_name != "chemical":
+    if env_name in _MANIPULATION_SIZED:
         _run_manipulation(args, env_name)
         return
     load = os.getloadavg()[0]
