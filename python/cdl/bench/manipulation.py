@@ -106,6 +106,8 @@ def physical_limit(actions: int = 300, seed: int = 0) -> tuple[float, int, float
     is the most actions/s any collector of this scene could reach on one core."""
     import time
 
+    import mujoco
+
     from cdl.envs.manipulation import scene as scene_module
 
     spent = [0.0]
@@ -127,8 +129,6 @@ def physical_limit(actions: int = 300, seed: int = 0) -> tuple[float, int, float
             t = time.perf_counter()
             mujoco.mj_step2(model, data)
             spent[0] += time.perf_counter() - t
-
-    import mujoco
 
     scene = TableTopScene(seed=seed)
     scene.reset()

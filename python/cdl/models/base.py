@@ -198,13 +198,7 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         """
         x = np.asarray(obs, dtype=np.float64)
         y = np.asarray(next_obs, dtype=np.float64)
-        d = len(self.spec)
-        if x.ndim != 2 or x.shape[1] != d or y.shape != x.shape or len(x) == 0:
-            raise ValueError(
-                f"obs and next_obs must both have shape [N, {d}] with N >= 1, "
-                f"got {x.shape} and {y.shape}"
-            )
-        self.mark_static_targets(x, y)
+        self.mark_static_targets(x, y)  # checks the shapes
         encoder, heads = getattr(self, "encoder", None), getattr(self, "heads", None)
         if encoder is None or heads is None:
             return
