@@ -160,6 +160,76 @@ def test_from_episodes_reads_minari_style_episodes() -> None:
         from_episodes([{"observations": np.zeros((3, 2)), "actions": np.zeros(3)}])
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning:minari")  # unset optional metadata
+def test_from_episodes_reads_a_real_minari_dataset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A Minari dataset built locally from the linear system's episodes (arrow storage, no
+    download) reads back as the same transitions and trains to the system's graph."""
+    minari = pytest.importorskip("minari")
+    from gymnasium import spaces
+    from minari.data_collector import EpisodeBuffer
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    system = linear_system()
+    buffers = []
+    for k in range(int(system["episode"].max()) + 1):
+        rows = system["episode"] == k
+        obs, act = system["obs"][rows], system["action"][rows]
+        # Minari stores T + 1 observations for T actions: the last row's successor is unknown,
+        # so its action is dropped (as the trajectories layout of from_arrays does).
+        buffers.append(
+            EpisodeBuffer(
+                id=k,
+                observations=obs.astype(np.float32),
+                actions=act[:-1, None].astype(np.float32),
+                rewards=np.zeros(len(obs) - 1),
+                terminations=np.zeros(len(obs) - 1, dtype=bool),
+                truncations=np.r_[np.zeros(len(obs) - 2, dtype=bool), True],
+                infos={},
+            )
+        )
+    minari.create_dataset_from_buffers(
+        "cdl/linear-v0",
+        buffers,
+        observation_space=spaces.Box(-np.inf, np.inf, (3,), np.float32),
+        action_space=spaces.Box(-1.0, 1.0, (1,), np.float32),
+        data_format="arrow",
+        algorithm_name="uniform random pushes",
+        description="x' = 0.9 x + 0.5 a, y' = 0.8 y + 0.3 x, m a random walk",
+    )
+    dataset = minari.load_dataset("cdl/linear-v0")
+    assert dataset.total_episodes == 60
+    data = from_episodes(dataset.iterate_episodes(), DESCRIPTION)
+    reference = from_arrays(
+        system["obs"], system["action"], episode_ids=system["episode"], variables=DESCRIPTION
+    )
+    assert data.spec == reference.spec and len(data) == len(reference) == 60 * 49
+    np.testing.assert_allclose(data.obs, reference.obs, rtol=1e-6)
+    np.testing.assert_allclose(data.next_obs, reference.next_obs, rtol=1e-6)
+    np.testing.assert_allclose(data.action, reference.action, rtol=1e-6)
+    np.testing.assert_array_equal(data.episode, reference.episode)
+    # Training reads it like any dataset directory (the graph it recovers from these very
+    # transitions is checked by test_train_on_own_data_reports_without_ground_truth).
+    data.save(tmp_path / "from_minari")
+    config = TrainConfig(
+        env="data",
+        data=str(tmp_path / "from_minari"),
+        steps=40,
+        batch_size=32,
+        eval_every=20,
+        eval_batch=32,
+        progress=False,
+        out=str(tmp_path / "run"),
+        model={"feature_dim": 8, "predictor_hidden": [8], "causal_every": 4},
+    )
+    result = train(config)
+    assert result.summary["variables"] == ["x", "y", "m"]
+    assert result.summary["num_transitions"] == 60 * 49
+    assert np.array(result.summary["graph"]).shape == (3, 4)
+    assert result.model.spec == reference.spec
+
+
 # ---------------------------------------------------------------------- files
 def _write_csv(path: Path, system: dict[str, np.ndarray]) -> None:
     table = np.column_stack([system["episode"], system["obs"], system["action"]])
