@@ -166,7 +166,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         help="environment family with a reproduction grid: chemical, physical, manipulation "
         "(robosuite), tabletop, or one registered with cdl.envs.register_family; or "
         "'policies', the collection-policy "
-        "comparison on chemical full10 (PredDiff, Uniform, Curiosity)",
+        "comparison on chemical full10 (PredDiff, Uniform, Curiosity); or 'tasks', the "
+        "downstream-task grid (Match on the chemical graphs, goal reaching on physical) over "
+        "the dynamics grids of those families",
     )
     p.add_argument("--out", default=None, help="grid directory (default reproduce-ENV[-BUDGET])")
     p.add_argument(
@@ -194,6 +196,24 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         help="subset of the env's variants, the chemical graphs (default all)",
     )
+    tasks = p.add_argument_group("tasks only (cdl reproduce tasks)")
+    tasks.add_argument(
+        "--families",
+        nargs="+",
+        help="families of the task grid (default chemical physical); each family's dynamics "
+        "grid is OUT/FAMILY, as `cdl reproduce FAMILY --out OUT/FAMILY` makes it",
+    )
+    tasks.add_argument(
+        "--task-rounds",
+        type=int,
+        help="episode rounds of task learning per env (quick 1, standard 4; paper: as many as "
+        "Table 10's reward-predictor updates take)",
+    )
+    tasks.add_argument(
+        "--eval-episodes",
+        type=int,
+        help="ID and OOD evaluation episodes per task run (paper 100; quick 4)",
+    )
     p.add_argument("--address", help="address of an existing Ray cluster (default: local)")
     p.add_argument("--num-cpus", type=int, help="local Ray CPUs (default: all cores)")
     p.add_argument("--serial", action="store_true", help="run in this process, without Ray")
@@ -202,6 +222,14 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_reproduce(args: argparse.Namespace) -> int:
+    if args.env == "tasks":  # the downstream-task grid (cdl.tasks.grid)
+        from cdl.tasks.grid import main as tasks_main
+
+        return tasks_main(args)
+    given = [f for f in ("families", "task_rounds", "eval_episodes") if getattr(args, f, None)]
+    if given:
+        flag = "--" + given[0].replace("_", "-")
+        raise ValueError(f"{flag} applies to `cdl reproduce tasks` only")
     if args.env == "policies":  # the collection-policy comparison (cdl.policies.compare)
         from cdl.policies.compare import main as compare_main
 

@@ -39,6 +39,7 @@ __all__ = [
     "kstep_curves",
     "learning_curves",
     "prediction_bars",
+    "task_curves",
     "wrong_edges",
 ]
 
@@ -393,5 +394,51 @@ def score_vs_bound(
     ax.set_ylabel("learned score")
     ax.legend(fontsize=7, loc="upper left")
     ax.set_title(title or f"true edges, threshold {threshold:g}", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def task_curves(
+    curves: Mapping[str, Sequence[tuple[npt.ArrayLike, npt.ArrayLike]]],
+    *,
+    references: Mapping[str, float] | None = None,
+    title: str | None = None,
+    path: str | Path | None = None,
+) -> Figure:
+    """Task learning curves (the paper's Figs. 7 and 24): episode reward against environment
+    steps, one line per method (the mean over seeds) with a band of one standard deviation.
+
+    ``curves[method]`` is a list (one per seed) of ``(env_steps, episode_reward)`` arrays; seeds
+    are averaged on the steps they share. ``references`` draws horizontal lines (e.g. the
+    true-simulator planner's and random actions' ID rewards)."""
+    if not curves:
+        raise ValueError("curves is empty: nothing to plot")
+    fig = Figure(figsize=(5.2, 3.4))
+    ax = fig.add_subplot(1, 1, 1)
+    for mi, (method, runs) in enumerate(curves.items()):
+        pairs = [
+            (np.asarray(s, dtype=np.float64), np.asarray(r, dtype=np.float64)) for s, r in runs
+        ]
+        pairs = [(s, r) for s, r in pairs if len(s)]
+        if not pairs:
+            continue
+        steps = pairs[0][0]
+        for s, _ in pairs[1:]:
+            steps = np.intersect1d(steps, s)
+        if not len(steps):
+            continue
+        values = np.stack([r[np.searchsorted(s, steps)] for s, r in pairs])
+        mean, std = values.mean(axis=0), values.std(axis=0)
+        color = _color(method, mi)
+        ax.plot(steps, mean, color=color, marker="o", markersize=3, label=method)
+        if len(pairs) > 1:
+            ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+    for ri, (name, value) in enumerate((references or {}).items()):
+        ax.axhline(value, color="0.3", linestyle=("--", ":", "-.")[ri % 3], linewidth=1, label=name)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode reward")
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title)
     fig.tight_layout()
     return _save(fig, path)

@@ -92,6 +92,10 @@ class TaskSpec:
     env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """Keyword arguments the task adds to the env's (table-top: ``task="lift"``, which selects
     the env's reward)."""
+    paper_updates: Mapping[str | None, int] = dataclasses.field(default_factory=dict)
+    """The reward predictor's training steps in the paper by variant (Table 10: chemical
+    collider 300K, chain and full 1M; physical 2M), the ``paper`` budget of
+    ``cdl reproduce tasks``; empty where the paper gives none."""
 
 
 def in_distribution_protocol(spec: VariableSpec) -> PredictionProtocol:

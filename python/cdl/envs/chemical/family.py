@@ -98,6 +98,7 @@ MATCH = TaskSpec(
     reward_hidden=(64, 64),
     # OOD episodes: positions from N(0, 1000^2), the far end of the prediction evaluation.
     ood_reset={"ood_position_std": 1000.0},
+    paper_updates={"collider": 300_000, "chain": 1_000_000, "full": 1_000_000},
 )
 
 FAMILY = EnvFamily(

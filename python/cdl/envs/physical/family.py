@@ -55,6 +55,7 @@ GOAL = TaskSpec(
     reward_scale=lambda env: 1.0,
     goal_classes=lambda env: (env.width, env.height) * env.num_objects,
     reward_hidden=(64, 64, 64),
+    paper_updates={None: 2_000_000},
 )
 
 FAMILY = EnvFamily(
