@@ -78,6 +78,13 @@ def _cases(tmp: Path) -> list[tuple[list[str], str]]:
             "num_envs",
         ),
         (["reproduce", "policies", "--seeds", "0", "--serial", "--out", str(tmp / "r4")], "seeds"),
+        (["reproduce", "tasks", "--eval-episodes", "0", "--serial", "--out", missing], "episodes"),
+        (["reproduce", "tasks", "--families", "nope", "--serial", "--out", missing], "nope"),
+        (
+            ["reproduce", "tasks", "--graphs", "ring", "--serial", "--out", str(tmp / "r5")],
+            "ring",
+        ),
+        (["reproduce", "chemical", "--families", "chemical", "--serial"], "--families"),
         # task
         (["task", "--model", missing, "--out", str(tmp / "k1")], "missing"),
         (["task", "--model", str(empty_dir), "--out", str(tmp / "k2")], "empty"),
