@@ -343,20 +343,102 @@ def test_task_rewards_follow_appendix_d4() -> None:
 
 
 def test_env_with_task_returns_rewards_of_its_goal() -> None:
-    import copy
-    import pickle
-
     env = ManipulationEnv(2, horizon=4, task="reach", seed=1)
     env.reset(seed=2)
     obs, reward, *_ = env.step(np.zeros((2, 4), np.float32))
     np.testing.assert_allclose(reward, tasks.reward("reach", obs, env.goal))
     assert (reward > 0).all()
-    # Copies are refused rather than inexact.
-    with pytest.raises(TypeError, match="cannot be copied"):
-        copy.deepcopy(env)
-    with pytest.raises(TypeError, match="cannot be copied"):
-        pickle.dumps(env)
     env.close()
+
+
+def test_scene_snapshot_restores_in_place_and_refuses_what_it_cannot_copy(
+    scene: TableTopScene,
+) -> None:
+    fresh(scene, 5)
+    push = np.array([0.6, -0.3, -0.2, 1.0])
+    for _ in range(3):
+        scene.step_atomic(push)
+    snap = scene.snapshot()
+
+    def steps() -> np.ndarray:
+        out = []
+        for _ in range(4):
+            scene.step_atomic(push)
+            out.append(scene.state())
+        return np.stack(out)
+
+    first = steps()
+    scene.restore(snap)
+    np.testing.assert_array_equal(steps(), first)
+    with pytest.raises(ValueError, match="integration state has shape"):
+        scene.restore({**snap, "integration": snap["integration"][:-1]})
+    with pytest.raises(ValueError, match="MjData fields differ"):
+        scene.restore({**snap, "derived": {}})
+    arm = scene.robots[0].part_controllers["right"]
+    arm.interpolator_pos = object()
+    try:
+        with pytest.raises(TypeError, match="'right' has an interpolator_pos"):
+            scene.snapshot()
+    finally:
+        arm.interpolator_pos = None
+
+
+def _copy_rollout(env: ManipulationEnv, steps: int) -> list[np.ndarray]:
+    """Step ``env`` up for two steps (into the top of the end-effector box, where the
+    command is clipped against the end-effector's position), then with the Uniform policy
+    (one seeded policy per env, restarted at every episode end); return every output of every
+    step, the goals and the elapsed steps."""
+    policies = [UniformPolicy(np.random.default_rng(100 + i)) for i in range(env.num_envs)]
+    up = np.array([0.0, 0.0, 1.0, 1.0], np.float32)
+    obs = env._obs.copy()
+    out = []
+    for k in range(steps):
+        actions = np.stack(
+            [
+                up if k < 2 else p.act(o.astype(np.float64))
+                for p, o in zip(policies, obs, strict=True)
+            ]
+        )
+        obs, reward, terminated, truncated, info = env.step(actions.astype(np.float32))
+        assert info == {}
+        for policy, done in zip(policies, truncated | terminated, strict=True):
+            if done:
+                policy.reset()
+        out += [obs, reward, terminated, truncated, env.goal, env._scene_core.t.copy()]
+    return out
+
+
+def test_copies_and_pickles_step_exactly_like_the_original() -> None:
+    """A deep copy and an unpickled copy, taken while the gripper lifts ``mov`` near the top of
+    the end-effector box (contacts, a moved OSC goal, a clipped next command in play),
+    continue bit for bit like the original through an autoreset (new placements, goals and
+    random walks from the copied streams), and stepping a copy leaves the original alone."""
+    import copy
+    import pickle
+
+    env = ManipulationEnv(2, horizon=50, task="lift", seed=1)
+    env.reset(seed=2)
+    grasps = [Grasp(obj=0), Grasp(obj=0)]
+    up = np.array([0.0, 0.0, 1.0, 1.0], np.float32)
+    obs = env._obs.copy()
+    for _ in range(40):  # grasp mov in both envs, then lift it to z > 0.16
+        actions = [g.act(o.astype(np.float64)) for g, o in zip(grasps, obs, strict=True)]
+        obs, *_ = env.step(np.stack([up if a is None else a for a in actions]))
+        if all(a is None for a in actions) and obs[:, 2].min() > 0.16:
+            break
+    assert obs[:, 2].min() > 0.16 and (obs[:, 7] > CUBE_HALF_SIZE + 0.01).any()  # mov held
+    clone = copy.deepcopy(env)
+    twin = pickle.loads(pickle.dumps(env))
+    np.testing.assert_array_equal(clone.goal, env.goal)
+    copied = _copy_rollout(clone, 60)
+    unpickled = _copy_rollout(twin, 60)
+    original = _copy_rollout(env, 60)
+    assert sum(int(t.sum()) for t in original[3::6]) == 2  # each env truncates and resets once
+    for a, b, c in zip(original, copied, unpickled, strict=True):
+        np.testing.assert_array_equal(b, a)
+        np.testing.assert_array_equal(c, a)
+    for e in (env, clone, twin):
+        e.close()
 
 
 # --- collection -----------------------------------------------------------------------------

@@ -10,7 +10,8 @@ Action (4-D continuous in ``[-1, 1]``): end-effector displacement ``(dx, dy, dz)
 "degree to which the gripper is opened" on a ``[-1, 1]`` scale).
 
 The env follows the conventions of :mod:`cdl.envs._vector` (float32 ``[B, d]`` observations,
-NEXT_STEP autoreset, ``set_state``, ``ground_truth_graph``); ``B = num_envs`` robosuite scenes
+NEXT_STEP autoreset, ``set_state``, ``ground_truth_graph``, exact ``copy.deepcopy`` and
+``pickle``); ``B = num_envs`` robosuite scenes
 are stepped one after another in this process (use worker processes for parallelism, see
 :mod:`cdl.envs.manipulation.collect`). Episodes are truncated after ``horizon`` steps (250).
 
@@ -36,6 +37,7 @@ without a task the reward is 0.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -88,6 +90,7 @@ class _SceneCore:
         self, num_envs: int, horizon: int, robot: str, task: str | None, seed: int | None
     ) -> None:
         self.scenes = [TableTopScene(robot=robot, horizon=horizon) for _ in range(num_envs)]
+        self.robot = robot
         self.horizon = horizon
         self.task = task
         base = int(np.random.default_rng().integers(2**62)) if seed is None else int(seed)
@@ -205,14 +208,51 @@ class ManipulationEnv(RustVectorEnv):
         return self._scene_core.scenes
 
     def __getstate__(self) -> dict[str, Any]:
-        """Not supported: an exact copy would need each scene's MuJoCo data and robosuite's
-        controller state, not only the 23 variables (``set_state`` on a new env places a given
-        state instead)."""
-        raise TypeError(
-            "ManipulationEnv cannot be copied or pickled: its robosuite scenes hold simulator and "
-            "controller state that a copy would not reproduce exactly; build a new env and "
-            "set_state() it instead"
-        )
+        """The state to pickle or copy: the constructor's arguments and the exact dynamic state
+        (each scene's :meth:`~cdl.envs.manipulation.TableTopScene.snapshot`: MuJoCo data,
+        robosuite's controller state, the scene's random stream and clock; each env's episode
+        stream, step counter, pending autoreset and goal; the returned buffers and gymnasium's
+        generator), so that a copy (``copy.deepcopy``, ``pickle``) steps exactly as the original
+        does from here on."""
+        core = self._scene_core
+        return {
+            "settings": {
+                "num_envs": self.num_envs,
+                "horizon": self.horizon,
+                "robot": core.robot,
+                "task": self.task,
+                "copy": self.copy,
+            },
+            "scenes": [scene.snapshot() for scene in core.scenes],
+            "streams": [copy.deepcopy(s.bit_generator.state) for s in core.streams],
+            "t": core.t.copy(),
+            "pending_reset": core.pending_reset.copy(),
+            "goal": core.goal.copy(),
+            "buffers": [b.copy() for b in self._buffers()],
+            "reset_once": self._reset_once,
+            "np_random": copy.deepcopy(self._np_random),
+            "np_random_seed": getattr(self, "_np_random_seed", None),
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        env = ManipulationEnv(**state["settings"], seed=0)
+        self.__dict__.update(env.__dict__)
+        core = self._scene_core
+        for scene, snapshot in zip(core.scenes, state["scenes"], strict=True):
+            scene.restore(snapshot)
+        for stream, bits in zip(core.streams, state["streams"], strict=True):
+            stream.bit_generator.state = copy.deepcopy(bits)
+        core.t[:] = state["t"]
+        core.pending_reset[:] = state["pending_reset"]
+        core.goal[:] = state["goal"]
+        for buffer, value in zip(self._buffers(), state["buffers"], strict=True):
+            buffer[...] = value
+        self._reset_once = state["reset_once"]
+        self._np_random = copy.deepcopy(state["np_random"])
+        self._np_random_seed = state["np_random_seed"]
+
+    def _buffers(self) -> tuple[npt.NDArray[Any], ...]:
+        return self._obs, self._reward, self._terminated, self._truncated
 
     def close_extras(self, **kwargs: Any) -> None:
         for scene in self._scene_core.scenes:

@@ -23,6 +23,7 @@ disabled: they cost time and are not needed), see :meth:`TableTopScene.state`.
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from collections import OrderedDict
@@ -175,6 +176,14 @@ def _osc_kernel(
     torques += nullspace_torques(mass, nullspace, initial_joint, q, qd)
     for k in range(actuators.shape[0]):
         ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
+
+
+def _plain_value(value: Any, views: list[npt.NDArray[Any]]) -> bool:
+    """Whether a controller attribute is state a snapshot copies: an array that is not a view
+    of ``MjData`` (those are restored with the data), a scalar, a string or None."""
+    if isinstance(value, np.ndarray):
+        return not any(np.may_share_memory(value, v) for v in views)
+    return value is None or isinstance(value, (bool, int, float, str, np.generic))
 
 
 class TableTopScene(_RobosuiteManipulationEnv):
@@ -355,7 +364,115 @@ class TableTopScene(_RobosuiteManipulationEnv):
         self.timestep = 0
         self.cur_time = 0.0
 
+    # --- exact copies -----------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything the scene's next steps depend on, as plain picklable values.
+
+        * MuJoCo: the integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``: time,
+          ``qpos``, ``qvel``, ``act``, ``ctrl``, ``qacc_warmstart``, applied forces, mocap
+          poses, ...) and every other fixed-size array of ``MjData``, the derived quantities of
+          the last sub-step included. Those matter: after ``mj_step`` the positions
+          (``site_xpos``, read by :meth:`state` and :meth:`step_atomic`) belong to the ``qpos``
+          of the last sub-step before its integration, so recomputing them from the restored
+          ``qpos`` would give other numbers. The arena (contacts, constraint rows) is not
+          copied: ``mj_step`` rebuilds it from the state before reading it.
+        * robosuite: the plain attributes (arrays and scalars) of the composite controller, its
+          part controllers (OSC goal position and orientation, reference pose, joint state,
+          Jacobians, mass matrix, ``new_update``) and the gripper models, copied together so
+          that arrays shared between attributes stay shared; the robot's history buffers; the
+          episode clock (``timestep``, ``cur_time``, ``done``).
+        * the scene's random stream (random walks, placements, initialization noise).
+
+        Raises TypeError for a controller with an interpolator: its state is not copied.
+        """
+        model, data = self._mj_model, self._mj_data
+        robot = self.robots[0]
+        for name, part in robot.composite_controller.part_controllers.items():
+            for attr in ("interpolator", "interpolator_pos", "interpolator_ori"):
+                if getattr(part, attr, None) is not None:
+                    raise TypeError(
+                        f"TableTopScene cannot be copied exactly: controller {name!r} has an "
+                        f"{attr}, whose state a snapshot does not hold"
+                    )
+        kind = mujoco.mjtState.mjSTATE_INTEGRATION
+        integration = np.empty(mujoco.mj_stateSize(model, kind))
+        mujoco.mj_getState(model, data, integration, kind)
+        derived = {name: np.array(getattr(data, name)) for name in self._fixed_data_fields()}
+        views = [v for v in (getattr(data, n) for n in dir(data)) if isinstance(v, np.ndarray)]
+        plain = {
+            key: {k: v for k, v in vars(obj).items() if _plain_value(v, views)}
+            for key, obj in self._controller_objects().items()
+        }
+        history = {k: v for k, v in vars(robot).items() if k.startswith("recent_")}
+        return {
+            "integration": integration,
+            "derived": derived,
+            "controllers": copy.deepcopy(plain),
+            "history": copy.deepcopy(history),
+            "clock": (int(self.timestep), float(self.cur_time), bool(self.done)),
+            "rng": copy.deepcopy(self.rng.bit_generator.state),
+        }
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Put the scene into the state of a :meth:`snapshot` of a scene built with the same
+        arguments (robot, control frequency); it then steps exactly as the snapshotted one."""
+        model, data = self._mj_model, self._mj_data
+        kind = mujoco.mjtState.mjSTATE_INTEGRATION
+        integration = np.asarray(snapshot["integration"], dtype=np.float64)
+        if integration.shape != (mujoco.mj_stateSize(model, kind),):
+            raise ValueError(
+                f"snapshot's integration state has shape {integration.shape}, this scene's "
+                f"model needs ({mujoco.mj_stateSize(model, kind)},): another robot or model"
+            )
+        derived = snapshot["derived"]
+        fields = self._fixed_data_fields()
+        if set(derived) != set(fields):
+            raise ValueError("snapshot's MjData fields differ from this scene's: another mujoco")
+        for name in fields:
+            if np.shape(derived[name]) != getattr(data, name).shape:
+                raise ValueError(
+                    f"snapshot's MjData.{name} has shape {np.shape(derived[name])}, this "
+                    f"scene's {getattr(data, name).shape}: another robot or model"
+                )
+        mujoco.mj_setState(model, data, integration, kind)
+        for name in fields:
+            getattr(data, name)[...] = derived[name]
+        plain = copy.deepcopy(snapshot["controllers"])
+        for key, obj in self._controller_objects().items():
+            for attr, value in plain[key].items():
+                setattr(obj, attr, value)
+        for attr, value in copy.deepcopy(snapshot["history"]).items():
+            setattr(self.robots[0], attr, value)
+        self.timestep, self.cur_time, self.done = snapshot["clock"]
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = copy.deepcopy(snapshot["rng"])
+
     # --- internals --------------------------------------------------------------------------
+
+    def _fixed_data_fields(self) -> tuple[str, ...]:
+        """Names of the ``MjData`` arrays whose size the model fixes (non-empty in a fresh
+        ``MjData``; the arena's contact and constraint arrays are empty there)."""
+        fields: tuple[str, ...] | None = getattr(self, "_data_fields", None)
+        if fields is None:
+            fresh = mujoco.MjData(self._mj_model)
+            fields = tuple(
+                name
+                for name in dir(fresh)
+                if not name.startswith("_")
+                and isinstance(value := getattr(fresh, name), np.ndarray)
+                and value.size > 0
+            )
+            self._data_fields = fields
+        return fields
+
+    def _controller_objects(self) -> dict[str, Any]:
+        robot = self.robots[0]
+        composite = robot.composite_controller
+        objects: dict[str, Any] = {"composite": composite}
+        objects.update({f"part:{k}": v for k, v in composite.part_controllers.items()})
+        objects.update({f"gripper:{k}": v for k, v in robot.gripper.items()})
+        return objects
 
     def _fast_step(self, action: npt.NDArray[np.floating]) -> None:
         """robosuite's ``step`` (lite physics, no observables, no renderer) with a lean path for
