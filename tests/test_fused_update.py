@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -119,6 +120,73 @@ def test_fused_update_is_used_only_where_it_applies() -> None:
     assert not CDL(spec, CDLConfig(residual=True)).fused_step_available
     continuous_action = VariableSpec(list(spec.state), ActionSpec("continuous", 2))
     assert not CDL(continuous_action).fused_step_available
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc/self/status")
+def test_batches_beyond_memory_raise_memory_error_and_the_process_goes_on() -> None:
+    """The fused passes' buffers grow with the batch (about 40 times its arrays): a batch whose
+    buffers cannot be allocated is a MemoryError naming the buffer, not an abort of the process,
+    which then goes on with the same results. Run in a subprocess whose address space is
+    limited (``RLIMIT_AS``) to 256 MiB above what it uses once the batches exist."""
+    script = textwrap.dedent(
+        """
+        import resource, sys, numpy as np, torch
+        sys.path.insert(0, sys.argv[1])
+        from test_fused_update import mixed_spec, model_for, segments
+        spec = mixed_spec()
+        model = model_for(spec)
+        def grads(obs, actions):
+            model.zero_grad(set_to_none=True)
+            torch.manual_seed(0)
+            model.loss_backward(obs, actions, 1)
+            return [p.grad.clone() for p in model.parameters()]
+        small = segments(spec, 8, 3, seed=1)
+        before = grads(*small)
+        big_obs, big_actions = segments(spec, 100_000, 3, seed=2)
+        cmi_obs, cmi_actions = segments(spec, 1_000_000, 1, seed=3)
+        status = open("/proc/self/status").read()
+        used = int(status.split("VmSize:")[1].split()[0]) << 10
+        resource.setrlimit(resource.RLIMIT_AS, (used + (256 << 20), resource.RLIM_INFINITY))
+        for name, call in [
+            ("update", lambda: model.loss_backward(big_obs, big_actions, 1)),
+            ("cmi", lambda: model.cmi_batch(cmi_obs[:, 0], cmi_actions[:, 0], cmi_obs[:, 1])),
+        ]:
+            try:
+                call()
+            except MemoryError as err:
+                print(name, err)
+            else:
+                print(name, "ran")
+        after = grads(*small)
+        assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+        print("the process went on")
+        """
+    )
+    here = os.path.dirname(__file__)
+    run = subprocess.run(
+        [sys.executable, "-c", script, here], capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, f"exit status {run.returncode}: {run.stderr[-2000:]}"
+    lines = run.stdout.splitlines()
+    assert lines[-1] == "the process went on", run.stdout
+    for name in ("update", "cmi"):
+        line = next(x for x in lines if x.startswith(name + " "))
+        assert re.fullmatch(
+            name + r" not enough memory for the fused pass's [a-z -]+: \d+ elements of \d "
+            r"bytes \(the batch is too large; use a smaller one\)",
+            line,
+        ), line
+
+
+def test_a_layout_beyond_memory_is_a_memory_error() -> None:
+    """Building the network checks its layout with parameters of its shapes, allocated
+    fallibly: sizes whose product overflows are a MemoryError naming the parameter."""
+    with pytest.raises(
+        MemoryError, match=r"network's params\[0\] of shape \[1, 9, 4611686018427387904\]"
+    ):
+        _core.FactoredNetwork(
+            np.array([0, 3, 9]), np.array([0]), np.array([3]), 2**62, [(3, 2**62)], (-1.0, 1.0)
+        )
 
 
 def test_fused_update_does_not_depend_on_the_thread_count(tmp_path) -> None:

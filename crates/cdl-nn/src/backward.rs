@@ -3,9 +3,11 @@
 //! inputs (through the fed-back predictions, into the previous step).
 
 use crate::dims::Dims;
+use crate::error::NnError;
 use crate::gemm::{gemm, gemm_new};
 use crate::isa::{Simd, Stage};
 use crate::net::{FactoredNet, Input, Variable};
+use crate::scratch::{copied, filled, resized};
 use crate::update::Output;
 
 /// Slots of one [`RouteTables`] column: the most [`Simd::route`] handles.
@@ -27,13 +29,13 @@ pub(crate) struct RouteTables {
 
 impl RouteTables {
     /// The tables of `inputs` (`[N, S]`, `S <= ROUTE_SLOTS`) for `K` weight rows of `F`
-    /// features (`K * F` indexable by `i32`).
-    pub(crate) fn new(inputs: &[Input], s: usize, k: usize, f: usize) -> Self {
+    /// features (`K * F` indexable by `i32`), or the error of a buffer that cannot be allocated.
+    pub(crate) fn new(inputs: &[Input], s: usize, k: usize, f: usize) -> Result<Self, NnError> {
         assert!(s <= ROUTE_SLOTS && inputs.len().is_multiple_of(s.max(1)));
         assert!(k.checked_mul(f).is_some_and(|x| x <= i32::MAX as usize));
         let n = inputs.len() / s.max(1);
-        let mut rows = vec![0i32; n * ROUTE_SLOTS];
-        let mut values = vec![0.0f32; n * ROUTE_SLOTS];
+        let mut rows = filled("routing tables", &[n, ROUTE_SLOTS], 0i32)?;
+        let mut values = filled("routing tables", &[n, ROUTE_SLOTS], 0.0f32)?;
         for (col, col_inputs) in inputs.chunks_exact(s).enumerate() {
             for (slot, &Input { row, value }) in col_inputs.iter().enumerate() {
                 // A row outside the weights would route outside the gradient buffer.
@@ -42,12 +44,12 @@ impl RouteTables {
                 values[col * ROUTE_SLOTS + slot] = value;
             }
         }
-        Self {
+        Ok(Self {
             rows,
             values,
             limit: k * f,
             features: f,
-        }
+        })
     }
 }
 
@@ -77,10 +79,10 @@ pub(crate) struct BackwardStep<'a, 'g> {
 }
 
 impl Stage for BackwardStep<'_, '_> {
-    type Output = ();
+    type Output = Result<(), NnError>;
 
     #[inline(always)]
-    fn run<I: Simd>(self, isa: I) {
+    fn run<I: Simd>(self, isa: I) -> Result<(), NnError> {
         let BackwardStep {
             net,
             out,
@@ -111,12 +113,12 @@ impl FactoredNet<'_> {
         dx_next: Option<&[f32]>,
         needs_dx: bool,
         d: &Dims,
-    ) {
+    ) -> Result<(), NnError> {
         let (j, s, f, n, k) = (out.j, d.s, d.f, d.n, d.k);
         let acts = &out.steps[t];
         let last = self.layers.len() - 1;
         let out_dim = self.layers[last].outputs;
-        let mut g = acts.dout.clone();
+        let mut g = copied("output gradients", &acts.dout)?;
         if let Some(dx) = dx_next {
             // The gradient of the fed-back input, into this step's raw outputs.
             let start = self.features.slot_start[self.state_slot[j]];
@@ -167,7 +169,7 @@ impl FactoredNet<'_> {
             }
             let wj = &layer.w[j * o * i..(j + 1) * o * i];
             // d input [N, i] = g [N, o] . W_j [o, i].
-            g = gemm_new(isa, n, o, i, &g, (o, 1), wj, i);
+            g = gemm_new(isa, "layer gradients", n, o, i, &g, (o, 1), wj, i)?;
         }
         // `g` is d loss / d pooled [N, F]: route it to the arg-max slot's bias and weight row,
         // and (for fed-back steps) to the slot's input through its weight rows.
@@ -179,9 +181,9 @@ impl FactoredNet<'_> {
             if !vector_dx {
                 out.dx.clear();
             }
-            out.dx.resize(n * k, 0.0);
+            resized(&mut out.dx, "input gradients", &[n, k], 0.0)?;
             if vector_dx && out.wf.is_empty() {
-                out.wf = self.transposed_state_rows(j, d);
+                out.wf = self.transposed_state_rows(j, d)?;
             }
         }
         let (gw, gb, dx_all, wf) = (&mut out.gw, &mut out.gb, &mut out.dx, &out.wf);
@@ -198,7 +200,7 @@ impl FactoredNet<'_> {
             isa.dx_columns(&g, &acts.arg, f, wf, starts, masks, &mut lanes, dx_all)
         };
         if routed && (dx_done || !needs_dx) {
-            return;
+            return Ok(());
         }
         for col in 0..n {
             let (gr, ar) = (
@@ -242,16 +244,17 @@ impl FactoredNet<'_> {
                 }
             }
         }
+        Ok(())
     }
 
     /// `[F, K + DX_LANES]`: the transpose of output `j`'s feature weights (`[K, F]`), the rows
     /// of state slots only (the action's columns and the padding left 0).
-    fn transposed_state_rows(&self, j: usize, d: &Dims) -> Vec<f32> {
+    fn transposed_state_rows(&self, j: usize, d: &Dims) -> Result<Vec<f32>, NnError> {
         let (f, k) = (d.f, d.k);
         let kp = k + DX_LANES;
         let wj = &self.features.w[j * k * f..(j + 1) * k * f];
         let starts = self.features.slot_start;
-        let mut t = vec![0.0f32; f * kp];
+        let mut t = filled("transposed feature weights", &[f, kp], 0.0f32)?;
         for slot in (0..d.s).filter(|&slot| slot != d.action_slot) {
             for row in starts[slot]..starts[slot + 1] {
                 for (e, &v) in wj[row * f..(row + 1) * f].iter().enumerate() {
@@ -259,6 +262,6 @@ impl FactoredNet<'_> {
                 }
             }
         }
-        t
+        Ok(t)
     }
 }

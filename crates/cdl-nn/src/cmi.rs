@@ -8,6 +8,7 @@ use crate::error::NnError;
 use crate::gemm::gemm;
 use crate::isa::{Simd, Stage};
 use crate::net::{FactoredNet, Input, Segments};
+use crate::scratch::{filled, grow, reserved};
 
 /// Output `j`'s row of the estimate ([`FactoredNet::cmi_impl`]), a stage of the pass.
 struct CmiOutput<'a> {
@@ -19,10 +20,10 @@ struct CmiOutput<'a> {
 }
 
 impl Stage for CmiOutput<'_> {
-    type Output = Vec<f64>;
+    type Output = Result<Vec<f64>, NnError>;
 
     #[inline(always)]
-    fn run<I: Simd>(self, isa: I) -> Vec<f64> {
+    fn run<I: Simd>(self, isa: I) -> Result<Vec<f64>, NnError> {
         self.net
             .cmi_impl(isa, self.j, self.inputs, self.seg, self.d)
     }
@@ -37,7 +38,7 @@ impl FactoredNet<'_> {
     /// the second largest, so one top-2 pass pools all `S + 1` variants.
     pub fn cmi(&self, states: &[f32], actions: &[i32], batch: usize) -> Result<Vec<f64>, NnError> {
         let (j, s) = (self.features.outputs, self.features.slots());
-        let mask = vec![true; batch * j * s];
+        let mask = filled("mask", &[batch, j, s], true)?;
         let seg = Segments {
             batch,
             horizon: 1,
@@ -48,9 +49,10 @@ impl FactoredNet<'_> {
             gumbel: &[],
         };
         let d = self.dims(&seg)?;
-        let mut inputs = self.initial_inputs(&seg, &d);
+        let mut inputs = self.initial_inputs(&seg, &d)?;
         self.set_actions(&mut inputs, &seg, &d, 0);
-        let mut rows: Vec<(usize, Vec<f64>)> = (0..d.j).map(|j| (j, Vec::new())).collect();
+        let mut rows: Vec<(usize, Result<Vec<f64>, NnError>)> =
+            (0..d.j).map(|j| (j, Ok(Vec::new()))).collect();
         Team::current().for_each_mut(&mut rows, |(j, row)| {
             *row = d.isa.run(CmiOutput {
                 net: self,
@@ -60,7 +62,11 @@ impl FactoredNet<'_> {
                 d: &d,
             })
         });
-        Ok(rows.into_iter().flat_map(|(_, row)| row).collect())
+        let mut estimates = Vec::with_capacity(d.j * d.s);
+        for (_, row) in rows {
+            estimates.extend(row?);
+        }
+        Ok(estimates)
     }
 
     /// Output `j`'s row `[S]` of [`Self::cmi`].
@@ -72,11 +78,11 @@ impl FactoredNet<'_> {
         inputs: &[Input],
         seg: &Segments<'_>,
         d: &Dims,
-    ) -> Vec<f64> {
+    ) -> Result<Vec<f64>, NnError> {
         let (s, f, b) = (d.s, d.f, d.b);
-        let table = self.one_hot_table(j, d);
+        let table = self.one_hot_table(j, d)?;
         let all = vec![true; s];
-        let top2 = self.pool::<I, true>(isa, j, &table, inputs, d, b, |_| &all);
+        let top2 = self.pool::<I, true>(isa, j, &table, inputs, d, b, |_| &all)?;
         // The first layer is linear in the pooled features, and dropping a slot changes only
         // the features whose max it holds (to their second largest). So a dropped variant's
         // pre-activation is the full one's plus those changes times their weight columns: all
@@ -87,10 +93,10 @@ impl FactoredNet<'_> {
         let b1 = &first.b[j * o1..(j + 1) * o1];
         // Per layer `[inputs, outputs]`; the first layer's `[F, o1]` has its weight columns
         // contiguous.
-        let wt = self.transposed_layers(j);
+        let wt = self.transposed_layers(j)?;
         let w1t = &wt[0];
         // Rows 0 .. B: the full variant; then one row per (column, slot holding a max).
-        let mut z = vec![0.0f32; b * o1];
+        let mut z = filled("first-layer activations", &[b, o1], 0.0f32)?;
         gemm(isa, b, f, o1, &top2.max, (f, 1), w1t, o1, 0.0, &mut z);
         for row in z.chunks_mut(o1) {
             for (v, &bias) in row.iter_mut().zip(b1) {
@@ -111,7 +117,9 @@ impl FactoredNet<'_> {
                 let slot = arg[e] as usize;
                 if row_of_slot[slot] == usize::MAX {
                     row_of_slot[slot] = b + pairs.len();
+                    grow(&mut pairs, "dropped variants", 1)?;
                     pairs.push((col, slot));
+                    grow(&mut z, "first-layer activations", o1)?;
                     z.extend_from_within(col * o1..(col + 1) * o1);
                 }
                 let row = row_of_slot[slot];
@@ -134,22 +142,21 @@ impl FactoredNet<'_> {
         let raw = match last {
             0 => z,
             _ => self
-                .mlp_layers(isa, j, 1, &wt, &z, rows)
+                .mlp_layers(isa, j, 1, &wt, &z, rows)?
                 .pop()
                 .expect("validated: at least one layer"),
         };
         let out_dim = raw.len() / rows;
-        let lp: Vec<f32> = (0..rows)
-            .map(|row| {
-                let col = if row < b { row } else { pairs[row - b].0 };
-                let target = seg.states[(col * 2 + 1) * d.j + j];
-                self.head_log_prob(j, &raw[row * out_dim..(row + 1) * out_dim], target, None)
-            })
-            .collect();
+        let mut lp: Vec<f32> = reserved("log-likelihoods", &[rows])?;
+        lp.extend((0..rows).map(|row| {
+            let col = if row < b { row } else { pairs[row - b].0 };
+            let target = seg.states[(col * 2 + 1) * d.j + j];
+            self.head_log_prob(j, &raw[row * out_dim..(row + 1) * out_dim], target, None)
+        }));
         let mut total = vec![0.0f64; s];
         for (&(col, slot), &rest) in pairs.iter().zip(&lp[b..]) {
             total[slot] += f64::from(lp[col]) - f64::from(rest);
         }
-        total.into_iter().map(|t| t / b as f64).collect()
+        Ok(total.into_iter().map(|t| t / b as f64).collect())
     }
 }

@@ -136,12 +136,25 @@ impl FactoredNet<'_> {
         let (k, s, j, f) = (feat.width(), feat.slots(), feat.outputs, feat.features);
         let bad = |message: String| Err(NnError::Network { message });
         let (b, h, v) = (seg.batch, seg.horizon, seg.variants);
-        let n = v * b;
         if h == 0 || b == 0 || v == 0 {
             return bad(format!(
                 "batch, horizon and variants must be >= 1, got {b}, {h}, {v}"
             ));
         }
+        // The inputs' sizes below, and the pass's buffers, are products of these.
+        let fits = |factors: &[usize]| {
+            factors
+                .iter()
+                .try_fold(1usize, |acc, &x| acc.checked_mul(x))
+                .is_some()
+        };
+        if !fits(&[v, b, h.saturating_add(1), j, s, c.max(f).max(k)]) {
+            return bad(format!(
+                "batch {b}, horizon {h} and variants {v} are too large: the sizes of the \
+                 inputs overflow"
+            ));
+        }
+        let n = v * b;
         check(
             "states",
             format!("[B={b}, H+1={}, d={j}]", h + 1),

@@ -81,6 +81,20 @@ pub enum NnError {
         /// The number of slots.
         slots: usize,
     },
+    /// A buffer whose size comes from the batch (or the network) cannot be allocated, or its
+    /// size overflows: the pass stops before it computes anything further.
+    #[error(
+        "not enough memory for the fused pass's {what}: {elements} elements of {element_bytes} \
+         bytes (the batch is too large; use a smaller one)"
+    )]
+    Memory {
+        /// The buffer.
+        what: &'static str,
+        /// Its elements (`u128`: the product of its sizes may overflow `usize`).
+        elements: u128,
+        /// Bytes per element.
+        element_bytes: usize,
+    },
 }
 
 /// `Ok` where `name` has the `expected` number of elements of its `shape`.

@@ -5,10 +5,12 @@
 #[cfg(doc)]
 use crate::PerInputLinear;
 use crate::dims::Dims;
+use crate::error::NnError;
 use crate::gemm::gemm_new;
 use crate::isa::{Simd, Stage};
 use crate::net::{FactoredNet, Input, Segments, Variable};
 use crate::pool::{RowInputs, RowOutputs, Source, pool_row};
+use crate::scratch::filled;
 use crate::update::{Activations, Output};
 
 const HALF_LOG_TWO_PI: f32 = 0.918_938_5;
@@ -23,14 +25,14 @@ pub(crate) struct Pooled {
 }
 
 /// `[cols, rows]`: the transpose of the row-major `[rows, cols]` matrix `m`.
-fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut t = vec![0.0f32; rows * cols];
+fn transpose(m: &[f32], rows: usize, cols: usize) -> Result<Vec<f32>, NnError> {
+    let mut t = filled("transposed weights", &[rows, cols], 0.0f32)?;
     for (r, row) in m.chunks_exact(cols).take(rows).enumerate() {
         for (c, &v) in row.iter().enumerate() {
             t[c * rows + r] = v;
         }
     }
-    t
+    Ok(t)
 }
 
 /// Step `t` of one output's rollout ([`FactoredNet::forward_impl`]), a stage of the pass.
@@ -44,10 +46,10 @@ pub(crate) struct ForwardStep<'a, 'g> {
 }
 
 impl Stage for ForwardStep<'_, '_> {
-    type Output = ();
+    type Output = Result<(), NnError>;
 
     #[inline(always)]
-    fn run<I: Simd>(self, isa: I) {
+    fn run<I: Simd>(self, isa: I) -> Result<(), NnError> {
         self.net
             .forward_impl(isa, self.out, self.t, self.inputs, self.seg, self.d)
     }
@@ -74,15 +76,19 @@ impl FactoredNet<'_> {
     }
 
     /// `[N, S]`: the inputs of the segments' first states (action slots unset).
-    pub(crate) fn initial_inputs(&self, seg: &Segments<'_>, d: &Dims) -> Vec<Input> {
-        let mut inputs = vec![Input::default(); d.n * d.s];
+    pub(crate) fn initial_inputs(
+        &self,
+        seg: &Segments<'_>,
+        d: &Dims,
+    ) -> Result<Vec<Input>, NnError> {
+        let mut inputs = filled("inputs", &[d.n, d.s], Input::default())?;
         for n in 0..d.n {
             let row = (n % d.b) * (d.h + 1) * d.j;
             for (i, &value) in seg.states[row..row + d.j].iter().enumerate() {
                 inputs[n * d.s + self.state_slot[i]] = self.observed(i, value);
             }
         }
-        inputs
+        Ok(inputs)
     }
 
     /// Sets the action slot of every column of `inputs` to the action of step `t`.
@@ -97,7 +103,7 @@ impl FactoredNet<'_> {
     }
 
     /// Output `j`'s weights of every layer, transposed: per layer `[inputs, outputs]`.
-    pub(crate) fn transposed_layers(&self, j: usize) -> Vec<Vec<f32>> {
+    pub(crate) fn transposed_layers(&self, j: usize) -> Result<Vec<Vec<f32>>, NnError> {
         self.layers
             .iter()
             .map(|l| {
@@ -109,10 +115,10 @@ impl FactoredNet<'_> {
 
     /// `[K, F]`: the feature `b[j, slot(row)] + W[j, row]` of every one-hot input row of output
     /// `j` (rows of continuous slots are left 0).
-    pub(crate) fn one_hot_table(&self, j: usize, d: &Dims) -> Vec<f32> {
+    pub(crate) fn one_hot_table(&self, j: usize, d: &Dims) -> Result<Vec<f32>, NnError> {
         let (s, f, k) = (d.s, d.f, d.k);
         let (w, bias) = (self.features.w, self.features.b);
-        let mut table = vec![0.0; k * f];
+        let mut table = filled("one-hot feature table", &[k, f], 0.0)?;
         for slot in (0..s).filter(|&slot| d.one_hot[slot]) {
             let br = &bias[(j * s + slot) * f..(j * s + slot + 1) * f];
             let rows = self.features.slot_start[slot]..self.features.slot_start[slot + 1];
@@ -123,7 +129,7 @@ impl FactoredNet<'_> {
                 }
             }
         }
-        table
+        Ok(table)
     }
 
     /// Pooled features of output `j` over the `n` columns of `inputs` (`[n, S]`), column `col`
@@ -140,11 +146,15 @@ impl FactoredNet<'_> {
         d: &Dims,
         n: usize,
         used: impl Fn(usize) -> &'m [bool],
-    ) -> Pooled {
+    ) -> Result<Pooled, NnError> {
         let (s, f, k) = (d.s, d.f, d.k);
-        let mut max = vec![f32::NEG_INFINITY; n * f];
-        let mut arg = vec![0i32; n * f];
-        let mut second = vec![f32::NEG_INFINITY; if TOP2 { n * f } else { 0 }];
+        let mut max = filled("pooled features", &[n, f], f32::NEG_INFINITY)?;
+        let mut arg = filled("arg-max slots", &[n, f], 0i32)?;
+        let mut second = filled(
+            "second largest features",
+            &[if TOP2 { n } else { 0 }, f],
+            f32::NEG_INFINITY,
+        )?;
         let mut active: Vec<(i32, Source)> = vec![(0, Source::Row(0)); s];
         for col in 0..n {
             // Every slot's entry is written, and the count advances only past used ones (no
@@ -182,7 +192,7 @@ impl FactoredNet<'_> {
             };
             pool_row::<I, TOP2>(isa, &row_inputs, f, &mut out);
         }
-        Pooled { max, arg, second }
+        Ok(Pooled { max, arg, second })
     }
 
     /// The activations of output `j`'s MLP on pooled features `[n, F]`: per layer `[n, width]`,
@@ -195,7 +205,7 @@ impl FactoredNet<'_> {
         wt: &[Vec<f32>],
         pooled: &[f32],
         n: usize,
-    ) -> Vec<Vec<f32>> {
+    ) -> Result<Vec<Vec<f32>>, NnError> {
         self.mlp_layers(isa, j, 0, wt, pooled, n)
     }
 
@@ -211,7 +221,7 @@ impl FactoredNet<'_> {
         wt: &[Vec<f32>],
         input: &[f32],
         n: usize,
-    ) -> Vec<Vec<f32>> {
+    ) -> Result<Vec<Vec<f32>>, NnError> {
         let last = self.layers.len() - 1;
         let mut layers: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len() - start);
         for (l, layer) in self.layers.iter().enumerate().skip(start) {
@@ -222,7 +232,7 @@ impl FactoredNet<'_> {
                 &layers[l - start - 1]
             };
             // z [n, o] = input [n, i] . W_j^T (W_j is [o, i], so W_j^T is `wt[l]`).
-            let mut z = gemm_new(isa, n, i, o, input, (i, 1), &wt[l], o);
+            let mut z = gemm_new(isa, "layer activations", n, i, o, input, (i, 1), &wt[l], o)?;
             let bj = &layer.b[j * o..(j + 1) * o];
             for row in z.chunks_mut(o) {
                 for (v, &b) in row.iter_mut().zip(bj) {
@@ -234,7 +244,7 @@ impl FactoredNet<'_> {
             }
             layers.push(z);
         }
-        layers
+        Ok(layers)
     }
 
     /// `log p(target | o)` of output `j` from its raw outputs `o` (`[out]`); with `grad =
@@ -293,23 +303,23 @@ impl FactoredNet<'_> {
         inputs: &[Input],
         seg: &Segments<'_>,
         d: &Dims,
-    ) {
+    ) -> Result<(), NnError> {
         let (j, s, n) = (out.j, d.s, d.n);
         if t == 0 {
-            out.table = self.one_hot_table(j, d);
-            out.wt = self.transposed_layers(j);
+            out.table = self.one_hot_table(j, d)?;
+            out.wt = self.transposed_layers(j)?;
         }
         let mask = &seg.mask;
         let Pooled {
             max: pooled, arg, ..
         } = self.pool::<I, false>(isa, j, &out.table, inputs, d, n, |col| {
             &mask[(col * d.j + j) * s..(col * d.j + j + 1) * s]
-        });
-        let layers = self.mlp_forward(isa, j, &out.wt, &pooled, n);
+        })?;
+        let layers = self.mlp_forward(isa, j, &out.wt, &pooled, n)?;
         let last = self.layers.len() - 1;
         let out_dim = self.layers[last].outputs;
         let raw = &layers[last];
-        let mut dout = vec![0.0f32; n * out_dim];
+        let mut dout = filled("output gradients", &[n, out_dim], 0.0f32)?;
         let feeds_back = t + 1 < d.h;
         let var = self.variables[j];
         let mut soft = Vec::new();
@@ -319,7 +329,7 @@ impl FactoredNet<'_> {
         match var {
             Variable::Categorical { classes } => {
                 if feeds_back {
-                    soft = vec![0.0f32; n * classes];
+                    soft = filled("relaxed samples", &[n, classes], 0.0f32)?;
                 }
                 for col in 0..n {
                     let o = &raw[col * out_dim..(col + 1) * out_dim];
@@ -382,5 +392,6 @@ impl FactoredNet<'_> {
             dout,
             soft,
         });
+        Ok(())
     }
 }

@@ -8,7 +8,9 @@
 //! `C` is one sum over `k` in index order, so the result does not depend on how rows are tiled
 //! (and so not on the number of threads).
 
+use crate::error::NnError;
 use crate::isa::Simd;
+use crate::scratch::{filled, reserved};
 
 /// The operands of one `m`-row product: the raw parts of the slices [`gemm`] checked;
 /// `accumulate` is `beta == 1`.
@@ -63,13 +65,15 @@ pub(crate) fn gemm<I: Simd>(
 }
 
 /// `A[m, k] B[k, n]` (operands as in [`gemm`]) in a new row-major `[m, n]` buffer, written
-/// once: no zero-fill before the product.
+/// once: no zero-fill before the product. The buffer is allocated fallibly: where it cannot
+/// be, the error names it as `what`.
 ///
 /// # Panics
 /// If a slice is too short for its shape.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_new<I: Simd>(
     isa: I,
+    what: &'static str,
     m: usize,
     k: usize,
     n: usize,
@@ -77,11 +81,11 @@ pub(crate) fn gemm_new<I: Simd>(
     a_strides: (usize, usize),
     b: &[f32],
     ldb: usize,
-) -> Vec<f32> {
+) -> Result<Vec<f32>, NnError> {
     if k == 0 {
-        return vec![0.0; m * n];
+        return filled(what, &[m, n], 0.0);
     }
-    let mut c = Vec::with_capacity(m * n);
+    let mut c = reserved(what, &[m, n])?;
     // SAFETY: the buffer has room for `m x n` elements; with `accumulate` false the product
     // only writes them (both kernels write every element of `C` when `k > 0` and never read
     // it: the tiled kernel stores its accumulators, `matrixmultiply` documents that C need not
@@ -90,7 +94,7 @@ pub(crate) fn gemm_new<I: Simd>(
         product(isa, m, k, n, a, a_strides, b, ldb, false, c.as_mut_ptr());
         c.set_len(m * n);
     }
-    c
+    Ok(c)
 }
 
 /// [`gemm`] into `c`, accumulating into it or not.
@@ -288,7 +292,7 @@ mod tests {
             let mut into = vec![0.0f32; m * n];
             gemm(isa, m, k, n, &a, (k, 1), &b, n, 0.0, &mut into);
             assert_eq!(
-                gemm_new(isa, m, k, n, &a, (k, 1), &b, n),
+                gemm_new(isa, "product", m, k, n, &a, (k, 1), &b, n).unwrap(),
                 into,
                 "{m} x {k} x {n}"
             );

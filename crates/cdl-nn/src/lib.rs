@@ -55,6 +55,7 @@ mod isa;
 mod linear;
 mod net;
 mod pool;
+mod scratch;
 mod update;
 
 pub use adam::{Adam, AdamBuffers};

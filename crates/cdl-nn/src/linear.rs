@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use crate::error::{NnError, check};
 use crate::isa::{Isa, Simd, Stage};
 use crate::pool::{RowInputs, RowOutputs, Source, pool_row};
+use crate::scratch::{filled, grow, reserved};
 
 /// Weights of `J x S` linear extractors: `w` is `[J, K, F]`, `b` is `[J, S, F]` (row-major).
 #[derive(Debug, Clone, Copy)]
@@ -74,12 +75,15 @@ enum Kind {
 }
 
 impl Sparse {
-    fn new(x: &[f32], n: usize, slot_start: &[usize]) -> Self {
+    fn new(x: &[f32], n: usize, slot_start: &[usize]) -> Result<Self, NnError> {
         let k = *slot_start.last().unwrap_or(&0);
         let slots = slot_start.len() - 1;
         let mut entries = Vec::new();
-        let mut start = Vec::with_capacity(n * slots + 1);
-        let mut kind = Vec::with_capacity(n * slots);
+        let mut start = reserved(
+            "sparse inputs",
+            &[n.saturating_mul(slots).saturating_add(1)],
+        )?;
+        let mut kind = reserved("sparse inputs", &[n, slots])?;
         start.push(0);
         for row in x.chunks_exact(k.max(1)).take(n) {
             for s in 0..slots {
@@ -87,6 +91,7 @@ impl Sparse {
                 let cols = slot_start[s]..slot_start[s + 1];
                 for (col, &v) in cols.clone().zip(&row[cols]) {
                     if v != 0.0 {
+                        grow(&mut entries, "sparse inputs", 1)?;
                         entries.push((col as u32, v));
                     }
                 }
@@ -98,11 +103,11 @@ impl Sparse {
                 });
             }
         }
-        Sparse {
+        Ok(Sparse {
             entries,
             start,
             kind,
-        }
+        })
     }
 
     fn get(&self, sample: usize, slot: usize, slots: usize) -> &[(u32, f32)] {
@@ -286,9 +291,9 @@ impl PerInputLinear<'_> {
                 });
             }
         }
-        let sparse = Sparse::new(x, n, self.slot_start);
-        let mut out = vec![0.0f32; n * j * f];
-        let mut arg = vec![0i32; n * j * f];
+        let sparse = Sparse::new(x, n, self.slot_start)?;
+        let mut out = filled("pooled features", &[n, j, f], 0.0f32)?;
+        let mut arg = filled("arg-max slots", &[n, j, f], 0i32)?;
         if n * j * f == 0 {
             return Ok((out, arg));
         }
@@ -328,10 +333,10 @@ impl PerInputLinear<'_> {
                 });
             }
         }
-        let sparse = Sparse::new(x, n, self.slot_start);
-        let mut out = vec![0.0f32; n * j * f];
-        let mut arg = vec![0i32; n * j * f];
-        let mut second = vec![0.0f32; n * j * f];
+        let sparse = Sparse::new(x, n, self.slot_start)?;
+        let mut out = filled("pooled features", &[n, j, f], 0.0f32)?;
+        let mut arg = filled("arg-max slots", &[n, j, f], 0i32)?;
+        let mut second = filled("second largest features", &[n, j, f], 0.0f32)?;
         if n * j * f == 0 {
             return Ok((out, arg, second));
         }
@@ -360,10 +365,10 @@ impl PerInputLinear<'_> {
     pub fn forward_dropped(&self, x: &[f32], n: usize) -> Result<Vec<f32>, NnError> {
         // `forward_top2` validates the layer and `x` before anything reads them.
         let (s, j, f) = (self.slots(), self.outputs, self.features);
-        let mask = vec![true; n * j * s];
+        let mask = filled("mask", &[n, j, s], true)?;
         let (top, arg, second) = self.forward_top2(x, n, &mask)?;
         let block = n * f;
-        let mut out = vec![0.0f32; j * (s + 1) * block];
+        let mut out = filled("dropped variants", &[j, s + 1, block], 0.0f32)?;
         if block == 0 {
             return Ok(out);
         }
@@ -423,9 +428,9 @@ impl PerInputLinear<'_> {
                 slots: s,
             });
         }
-        let sparse = Sparse::new(x, n, self.slot_start);
-        let mut gw = vec![0.0f32; j * k * f];
-        let mut gb = vec![0.0f32; j * s * f];
+        let sparse = Sparse::new(x, n, self.slot_start)?;
+        let mut gw = filled("weight gradients", &[j, k, f], 0.0f32)?;
+        let mut gb = filled("bias gradients", &[j, s, f], 0.0f32)?;
         if j * f > 0 {
             gw.par_chunks_mut(k * f)
                 .zip(gb.par_chunks_mut(s * f))
@@ -458,7 +463,7 @@ impl PerInputLinear<'_> {
                     }
                 });
         }
-        let mut gx = vec![0.0f32; n * k];
+        let mut gx = filled("input gradients", &[n, k], 0.0f32)?;
         if input_grad.iter().any(|&b| b) && k > 0 {
             gx.par_chunks_mut(k).enumerate().for_each(|(sample, gx_n)| {
                 for jj in 0..j {

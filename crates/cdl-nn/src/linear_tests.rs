@@ -368,7 +368,7 @@ fn simd_pooling_is_bitwise_the_portable_pooling() {
             c.b[f + t] = 10.0;
             c.b[2 * f + t] = 10.0;
         }
-        let sparse = Sparse::new(&c.x, c.n, &c.slot_start);
+        let sparse = Sparse::new(&c.x, c.n, &c.slot_start).unwrap();
         let l = layer(&c);
         let pool = MaxPool {
             layer: &l,

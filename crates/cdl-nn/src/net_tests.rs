@@ -1,4 +1,5 @@
 use std::cell::Cell;
+use std::process::Command;
 
 use super::*;
 use crate::backward::{DX_LANES, RouteTables, dx_masks};
@@ -28,8 +29,20 @@ struct Problem {
 /// A random problem over `variables`, the action slot placed at `action_at`, `widths` of the
 /// MLP after the `f` features.
 fn problem(seed: u64, variables: Vec<Variable>, action_at: usize, horizon: usize) -> Problem {
+    problem_sized(seed, variables, action_at, horizon, 6, 5)
+}
+
+/// [`problem`] with `f` features and `batch` segments.
+fn problem_sized(
+    seed: u64,
+    variables: Vec<Variable>,
+    action_at: usize,
+    horizon: usize,
+    f: usize,
+    batch: usize,
+) -> Problem {
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
-    let (d, actions, f, batch, variants) = (variables.len(), 4usize, 6usize, 5usize, 2usize);
+    let (d, actions, variants) = (variables.len(), 4usize, 2usize);
     let s = d + 1;
     // Slot order: the variables in order with the action inserted at `action_at`.
     let mut state_slot = Vec::with_capacity(d);
@@ -366,6 +379,13 @@ fn bad_inputs_are_reported() {
     assert!(matches!(err, NnError::Size { name: "gumbel", .. }), "{err}");
     p.gumbel.push(0.0);
     p.net().loss_and_gradients(&p.segments()).unwrap();
+    // Variants whose products with the batch overflow: refused before any size is computed.
+    let seg = Segments {
+        variants: usize::MAX / 2,
+        ..p.segments()
+    };
+    let err = p.net().loss_and_gradients(&seg).unwrap_err();
+    assert!(err.to_string().contains("too large"), "{err}");
     let mut net = p.net();
     net.layers.remove(0);
     let err = net.loss_and_gradients(&p.segments()).unwrap_err();
@@ -541,7 +561,7 @@ fn vector_routing<I: Simd>(isa: I) {
             gw[row as usize * f + e] += g[col * f + e] * value;
         }
     }
-    let tables = RouteTables::new(&inputs, s, k, f);
+    let tables = RouteTables::new(&inputs, s, k, f).unwrap();
     let (mut vw, mut vb) = (gw0, gb0);
     if !isa.route(&g, &arg, &tables, s, f, &mut vw, &mut vb) {
         return;
@@ -549,4 +569,113 @@ fn vector_routing<I: Simd>(isa: I) {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&vw), bits(&gw));
     assert_eq!(bits(&vb), bits(&gb));
+}
+
+/// Set in the child process that [`a_batch_beyond_memory_is_an_error_and_the_process_goes_on`]
+/// runs under an address-space limit.
+const LIMITED_CHILD: &str = "CDL_NN_LIMITED_CHILD";
+
+#[test]
+#[cfg(target_os = "linux")]
+fn a_batch_beyond_memory_is_an_error_and_the_process_goes_on() {
+    if std::env::var_os(LIMITED_CHILD).is_some() {
+        return under_a_memory_limit();
+    }
+    // The limit holds for the whole process, so the check runs in a child: this test binary,
+    // running only this test.
+    let name = concat!(
+        module_path!(),
+        "::a_batch_beyond_memory_is_an_error_and_the_process_goes_on"
+    );
+    let name = name.split_once("::").map_or(name, |(_, rest)| rest);
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args([name, "--exact", "--nocapture", "--test-threads=1"])
+        .env(LIMITED_CHILD, "1")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(
+        out.status.success(),
+        "child: {:?}\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(stdout.contains("the process went on"), "{stdout}\n{stderr}");
+}
+
+/// The child of [`a_batch_beyond_memory_is_an_error_and_the_process_goes_on`]: a batch whose
+/// inputs fit under the limit but whose passes' buffers (about 40 times the inputs) do not.
+#[cfg(target_os = "linux")]
+fn under_a_memory_limit() {
+    let vars = || {
+        vec![
+            Variable::Categorical { classes: 3 },
+            continuous(2.0, 0.5),
+            Variable::Categorical { classes: 4 },
+        ]
+    };
+    // A small pass first, so that the thread pools exist before the limit.
+    let small = problem(9, vars(), 1, 3);
+    let before = small.net().loss_and_gradients(&small.segments()).unwrap();
+    let big = problem_sized(9, vars(), 1, 3, 64, 100_000);
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let vm_kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmSize:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    let limit = (vm_kib << 10) + (256 << 20);
+    let rlimit = libc::rlimit {
+        rlim_cur: limit,
+        rlim_max: libc::RLIM_INFINITY,
+    };
+    // SAFETY: `setrlimit` only reads the struct given.
+    assert_eq!(unsafe { libc::setrlimit(libc::RLIMIT_AS, &rlimit) }, 0);
+    let is_memory = |err: &NnError| {
+        matches!(err, NnError::Memory { .. })
+            && err
+                .to_string()
+                .starts_with("not enough memory for the fused pass's ")
+    };
+    let err = big.net().loss_and_gradients(&big.segments()).unwrap_err();
+    assert!(is_memory(&err), "{err}");
+    println!("update: {err}");
+    // `s`, `s'` of each segment's first transition (`[B, 2, d]` of the `[B, H + 1, d]`
+    // states), ten times: the estimate keeps less per transition than an update.
+    let states: Vec<f32> = big
+        .states
+        .chunks(4 * 3)
+        .flat_map(|segment| &segment[..2 * 3])
+        .copied()
+        .cycle()
+        .take(10 * big.batch * 2 * 3)
+        .collect();
+    let actions: Vec<i32> = big
+        .actions
+        .iter()
+        .step_by(3)
+        .copied()
+        .cycle()
+        .take(10 * big.batch)
+        .collect();
+    let err = big
+        .net()
+        .cmi(&states, &actions, 10 * big.batch)
+        .unwrap_err();
+    assert!(is_memory(&err), "{err}");
+    println!("cmi: {err}");
+    let x = vec![0.5f32; big.batch * 2 * big.net().features.width()];
+    let err = big
+        .net()
+        .features
+        .forward_dropped(&x, big.batch * 2)
+        .unwrap_err();
+    assert!(is_memory(&err), "{err}");
+    println!("forward_dropped: {err}");
+    drop(big);
+    let after = small.net().loss_and_gradients(&small.segments()).unwrap();
+    assert_eq!(before, after);
+    println!("the process went on");
 }

@@ -8,6 +8,7 @@ use crate::backward::{BackwardStep, RouteTables};
 use crate::error::NnError;
 use crate::forward::ForwardStep;
 use crate::net::{FactoredNet, Input, Segments, StepResult};
+use crate::scratch::{copied, filled, reserved};
 
 /// The activations of one output at one step, kept for the backward pass.
 pub(crate) struct Activations {
@@ -43,16 +44,41 @@ pub(crate) struct Output<'g> {
     pub(crate) layers: Vec<(&'g mut [f32], &'g mut [f32])>,
     /// `[H, V]`.
     pub(crate) nll: Vec<f64>,
+    /// The first error of this output's stages (a buffer that could not be allocated); the
+    /// pass stops after the stage.
+    pub(crate) failed: Option<NnError>,
+}
+
+impl Output<'_> {
+    /// Records the error of a stage, if any.
+    pub(crate) fn note(&mut self, result: Result<(), NnError>) {
+        if let Err(err) = result {
+            self.failed.get_or_insert(err);
+        }
+    }
+}
+
+/// The first error the outputs recorded in a stage, in output order.
+fn first_failure(outputs: &mut [Output<'_>]) -> Result<(), NnError> {
+    match outputs.iter_mut().find_map(|out| out.failed.take()) {
+        Some(err) => Err(err),
+        None => Ok(()),
+    }
 }
 
 /// Buffers of `outputs * size` zeros for each of `sizes`, output `j`'s piece of every buffer
 /// zeroed by one task on `team` (so both cores share the pass, and a piece is likely in the
 /// cache of a thread that goes on to write it).
-fn zeroed_per_output(team: &Team, outputs: usize, sizes: &[usize]) -> Vec<Vec<f32>> {
-    let mut buffers: Vec<Vec<f32>> = sizes
+fn zeroed_per_output(
+    team: &Team,
+    outputs: usize,
+    sizes: &[usize],
+) -> Result<Vec<Vec<f32>>, NnError> {
+    let buffers: Result<Vec<Vec<f32>>, NnError> = sizes
         .iter()
-        .map(|&size| Vec::with_capacity(outputs * size))
+        .map(|&size| reserved("gradients", &[outputs, size]))
         .collect();
+    let mut buffers = buffers?;
     let mut pieces: Vec<Vec<&mut [std::mem::MaybeUninit<f32>]>> = (0..outputs)
         .map(|_| Vec::with_capacity(sizes.len()))
         .collect();
@@ -72,7 +98,7 @@ fn zeroed_per_output(team: &Team, outputs: usize, sizes: &[usize]) -> Vec<Vec<f3
         // SAFETY: the first `outputs * size` elements were all written just above.
         unsafe { buffer.set_len(outputs * size) };
     }
-    buffers
+    Ok(buffers)
 }
 
 impl FactoredNet<'_> {
@@ -84,7 +110,7 @@ impl FactoredNet<'_> {
         for l in &self.layers {
             sizes.extend([l.outputs * l.inputs, l.outputs]);
         }
-        let mut buffers = zeroed_per_output(team, d.j, &sizes).into_iter();
+        let mut buffers = zeroed_per_output(team, d.j, &sizes)?.into_iter();
         let mut next = || buffers.next().expect("one buffer per size");
         let (features_w, features_b) = (next(), next());
         let layers = self.layers.iter().map(|_| (next(), next())).collect();
@@ -100,15 +126,17 @@ impl FactoredNet<'_> {
             .zip(&self.layers)
             .map(|((w, b), l)| (w.chunks_mut(l.outputs * l.inputs), b.chunks_mut(l.outputs)))
             .collect();
-        let mut outputs: Vec<Output> = result
+        let mut outputs: Vec<Output> = reserved("outputs", &[d.j])?;
+        for (j, (gw, gb)) in result
             .features_w
             .chunks_mut(d.k * d.f)
             .zip(result.features_b.chunks_mut(d.s * d.f))
             .enumerate()
-            .map(|(j, (gw, gb))| Output {
+        {
+            outputs.push(Output {
                 j,
-                steps: Vec::with_capacity(d.h),
-                next: vec![Input::default(); d.n],
+                steps: reserved("activations", &[d.h])?,
+                next: filled("fed-back inputs", &[d.n], Input::default())?,
                 table: Vec::new(),
                 wt: Vec::new(),
                 dx: Vec::new(),
@@ -124,27 +152,33 @@ impl FactoredNet<'_> {
                         )
                     })
                     .collect(),
-                nll: vec![0.0; d.h * d.v],
-            })
-            .collect();
+                nll: filled("losses", &[d.h, d.v], 0.0)?,
+                failed: None,
+            });
+        }
         // `[N, S]`: every slot's input, per step (the action's slot from the segments).
-        let mut inputs = self.initial_inputs(seg, &d);
-        let mut steps: Vec<Vec<Input>> = Vec::with_capacity(d.h);
-        let mut routes: Vec<Option<RouteTables>> = Vec::with_capacity(d.h);
+        let mut inputs = self.initial_inputs(seg, &d)?;
+        let mut steps: Vec<Vec<Input>> = reserved("step inputs", &[d.h])?;
+        let mut routes: Vec<Option<RouteTables>> = reserved("routing tables", &[d.h])?;
         for t in 0..d.h {
             self.set_actions(&mut inputs, seg, &d, t);
             team.for_each_mut(&mut outputs, |out| {
-                d.isa.run(ForwardStep {
+                let result = d.isa.run(ForwardStep {
                     net: self,
                     out,
                     t,
                     inputs: &inputs,
                     seg,
                     d: &d,
-                })
+                });
+                out.note(result);
             });
-            steps.push(inputs.clone());
-            routes.push(d.route512.then(|| RouteTables::new(&inputs, d.s, d.k, d.f)));
+            first_failure(&mut outputs)?;
+            steps.push(copied("step inputs", &inputs)?);
+            routes.push(match d.route512 {
+                true => Some(RouteTables::new(&inputs, d.s, d.k, d.f)?),
+                false => None,
+            });
             if t + 1 < d.h {
                 for out in &outputs {
                     let slot = self.state_slot[out.j];
@@ -158,7 +192,7 @@ impl FactoredNet<'_> {
         for t in (0..d.h).rev() {
             let needs_dx = t > 0;
             team.for_each_mut(&mut outputs, |out| {
-                d.isa.run(BackwardStep {
+                let result = d.isa.run(BackwardStep {
                     net: self,
                     out,
                     t,
@@ -167,14 +201,18 @@ impl FactoredNet<'_> {
                     dx_next: dx_next.as_deref(),
                     needs_dx,
                     d: &d,
-                })
+                });
+                out.note(result);
             });
+            first_failure(&mut outputs)?;
             // The sum over outputs, of the state slots' columns only: nothing reads the
             // action's (they stay 0).
             let action = &self.features.slot_start[d.action_slot..d.action_slot + 2];
             let state_columns = [0..action[0], action[1]..d.k];
-            dx_next = needs_dx.then(|| {
-                let mut dx = vec![0.0f32; d.n * d.k];
+            // The previous step's buffer is freed before the next one is allocated.
+            dx_next = None;
+            if needs_dx {
+                let mut dx = filled("input gradients", &[d.n, d.k], 0.0f32)?;
                 team.for_each_chunk_mut(&mut dx, d.k, |n, row| {
                     for out in &outputs {
                         let share = &out.dx[n * d.k..(n + 1) * d.k];
@@ -185,8 +223,8 @@ impl FactoredNet<'_> {
                         }
                     }
                 });
-                dx
-            });
+                dx_next = Some(dx);
+            }
         }
         let nll: Vec<f64> = (0..d.h * d.v)
             .map(|i| outputs.iter().map(|out| out.nll[i]).sum())

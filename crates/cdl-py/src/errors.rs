@@ -23,7 +23,10 @@ impl From<cdl_graph::GraphError> for CoreError {
 
 impl From<cdl_nn::NnError> for CoreError {
     fn from(err: cdl_nn::NnError) -> Self {
-        CoreError(PyValueError::new_err(err.to_string()))
+        match err {
+            cdl_nn::NnError::Memory { .. } => CoreError(PyMemoryError::new_err(err.to_string())),
+            _ => CoreError(PyValueError::new_err(err.to_string())),
+        }
     }
 }
 

@@ -11,7 +11,7 @@ use numpy::{
     PyReadonlyArray2, PyReadonlyArray3, PyReadonlyArray4, PyReadonlyArrayDyn, PyReadwriteArrayDyn,
     PyUntypedArrayMethods,
 };
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyMemoryError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::buffers::{contiguous, contiguous_mut};
@@ -220,6 +220,26 @@ fn indices(name: &str, values: &PyReadonlyArray1<'_, i64>) -> PyResult<Vec<usize
                 .map_err(|_| PyValueError::new_err(format!("{name} must be non-negative, got {v}")))
         })
         .collect()
+}
+
+/// Zeros in the shape of `params[index]`, allocated fallibly: the layout's sizes come from the
+/// caller, so one too large for memory is a MemoryError, not an abort.
+fn zeros(index: usize, shape: &[usize]) -> PyResult<Vec<f32>> {
+    let error = || {
+        PyMemoryError::new_err(format!(
+            "not enough memory for the network's params[{index}] of shape {shape:?} (the layout \
+             is too large)"
+        ))
+    };
+    let len = shape
+        .iter()
+        .try_fold(1usize, |acc, &x| acc.checked_mul(x))
+        .filter(|&len| len <= isize::MAX as usize / std::mem::size_of::<f32>())
+        .ok_or_else(error)?;
+    let mut values = Vec::new();
+    values.try_reserve_exact(len).map_err(|_| error())?;
+    values.resize(len, 0.0);
+    Ok(values)
 }
 
 /// CDL's network (`cdl_nn::FactoredNet`) over one fixed layout, built once: the slots' input
@@ -434,8 +454,9 @@ impl FactoredNetwork {
         let zeros: Vec<Vec<f32>> = network
             .shapes()
             .iter()
-            .map(|shape| vec![0.0; shape.iter().product()])
-            .collect();
+            .enumerate()
+            .map(|(i, shape)| zeros(i, shape))
+            .collect::<PyResult<_>>()?;
         let params: Vec<&[f32]> = zeros.iter().map(Vec::as_slice).collect();
         let unit: Vec<Variable> = network
             .classes
