@@ -110,3 +110,18 @@ def test_the_task_grid_learns_reports_and_skips_finished_runs(tmp_path: Path) ->
     other = TaskBudget("test", rounds=2, num_envs=2, reward_updates=2, eval_episodes=2)
     with pytest.raises(ValueError, match=r"tasks\.json records a task grid with other settings"):
         reproduce_tasks(tmp_path, "quick", other, **kwargs)  # type: ignore[arg-type]
+
+
+def test_references_count_once_per_seed_and_rising_curves_are_flagged() -> None:
+    from cdl.tasks.grid import _one_per_seed, _still_rising
+
+    runs = [{"config": {"seed": s}, "method": m} for m in ("cdl", "mlp") for s in (1, 0)]
+    assert [(r["config"]["seed"], r["method"]) for r in _one_per_seed(runs)] == [
+        (0, "cdl"),
+        (1, "cdl"),
+    ]
+    flat = [{"env_steps": 1, "episode_reward": 100.0}, {"env_steps": 2, "episode_reward": 104.0}]
+    rising = [{"env_steps": 1, "episode_reward": 100.0}, {"env_steps": 2, "episode_reward": 106.0}]
+    assert not _still_rising([flat])
+    assert _still_rising([flat, rising])
+    assert not _still_rising([[{"env_steps": 1, "episode_reward": 5.0}]])

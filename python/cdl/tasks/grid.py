@@ -408,6 +408,24 @@ def _evaluation(results: list[dict], cond: str, who: str) -> list[float]:
     return [r["evaluation"][cond][who]["mean"] for r in results if who in r["evaluation"][cond]]
 
 
+def _one_per_seed(results: list[dict]) -> list[dict]:
+    """One run per seed: the ceiling's and random actions' episodes are the same for every
+    method of a seed (same mechanism, same episode seeds), so they count once."""
+    seen: dict[int, dict] = {}
+    for r in results:
+        seen.setdefault(int(r["config"]["seed"]), r)
+    return [seen[k] for k in sorted(seen)]
+
+
+def _still_rising(curves: list[list[dict[str, float]]], tolerance: float = 0.05) -> bool:
+    """Whether any curve's last point lies more than ``tolerance`` above the point before."""
+    for curve in curves:
+        points = [p["episode_reward"] for p in curve if "episode_reward" in p]
+        if len(points) >= 2 and points[-1] > points[-2] + tolerance * abs(points[-2]):
+            return True
+    return False
+
+
 def build_task_report(
     root: Path,
     family: str,
@@ -458,7 +476,7 @@ def build_task_report(
         if not done:
             lines += ["No finished task run.", ""]
             continue
-        any_runs = [r for rs in done.values() for r in rs]
+        any_runs = _one_per_seed([r for rs in done.values() for r in rs])
         ceiling_id = _evaluation(any_runs, "id", "ceiling")
         random_id = _evaluation(any_runs, "id", "random")
         head = "| method | seeds | state variables | ID reward | share of the ceiling (ID) |"
@@ -501,6 +519,14 @@ def build_task_report(
             rand += f" {_ms(_evaluation(any_runs, 'ood', 'random'))} | |"
         lines += [refs + " | |", rand + " | |", ""]
         lines += _hypotheses(summary, has_ood)
+        if _still_rising([r["curve"] for rs in done.values() for r in rs]):
+            lines += [
+                "The learning curves still rise at their last point (by more than 5%): the "
+                "budget ends before the rewards converge, so the final rewards and the steps to "
+                "90% of them describe this budget, not the converged agents. The steps are read "
+                "at the curve's points, one per episode round.",
+                "",
+            ]
         curves = {
             METHOD_LABELS.get(m, m): [
                 (
