@@ -226,7 +226,11 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         from cdl.tasks.grid import main as tasks_main
 
         return tasks_main(args)
-    given = [f for f in ("families", "task_rounds", "eval_episodes") if getattr(args, f, None)]
+    given = [
+        f
+        for f in ("families", "task_rounds", "eval_episodes")
+        if getattr(args, f, None) is not None
+    ]
     if given:
         flag = "--" + given[0].replace("_", "-")
         raise ValueError(f"{flag} applies to `cdl reproduce tasks` only")
