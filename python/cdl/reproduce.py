@@ -346,51 +346,9 @@ def _run_all(
     num_cpus: int | None,
 ) -> list[str]:
     """Run ``jobs``; a failing run is reported and the others go on. Returns the failures."""
-    failures: list[str] = []
+    from cdl.tasks.grid import run_parallel
 
-    def report(n: int, job: Job, info: dict[str, Any] | None, error: Exception | None) -> None:
-        if error is None:
-            assert info is not None
-            print(f"[{n}/{len(jobs)}] {job.label} done in {info['wall_time_s']:.0f} s")
-        else:
-            failures.append(f"{job.label}: {type(error).__name__}: {error}")
-            print(f"[{n}/{len(jobs)}] {job.label} FAILED: {failures[-1]}")
-
-    if not jobs:
-        return failures
-    if serial:
-        for n, job in enumerate(jobs, 1):
-            try:
-                report(n, job, run_job(job), None)
-            except Exception as exc:
-                report(n, job, None, exc)
-        return failures
-    require_ray()
-    import ray
-
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(
-            num_cpus=num_cpus or os.cpu_count() or 1,
-            include_dashboard=False,
-            log_to_driver=False,
-        )
-    try:
-        remote = ray.remote(**RAY_JOB_OPTIONS)(run_job)
-        pending = {remote.remote(job): job for job in jobs}
-        count = 0
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            job = pending.pop(done[0])
-            count += 1
-            try:
-                report(count, job, ray.get(done[0]), None)
-            except Exception as exc:
-                report(count, job, None, exc)
-    finally:
-        ray.shutdown()
-    return failures
+    return run_parallel(run_job, jobs, serial=serial, address=address, num_cpus=num_cpus)
 
 
 def reproduce(
