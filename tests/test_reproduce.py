@@ -204,7 +204,7 @@ def test_tiny_grid_on_a_local_ray_instance(tmp_path, capsys) -> None:
 def test_grid_jobs_run_with_one_rust_thread() -> None:
     """Each grid job gets one CPU from Ray, and one thread for the Rust engines."""
     ray = pytest.importorskip("ray")
-    from cdl.reproduce import RAY_JOB_OPTIONS
+    from cdl._jobs import RAY_JOB_OPTIONS
 
     def threads() -> str | None:
         import os

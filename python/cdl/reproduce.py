@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from cdl._io import atomic_json, atomic_write
+from cdl._jobs import require_ray, run_parallel
 
 __all__ = [
     "BUDGETS",
@@ -282,16 +283,6 @@ def collect_data(job: Job) -> None:
     )
 
 
-RAY_JOB_OPTIONS: dict[str, Any] = {
-    "num_cpus": 1,
-    "max_retries": 0,
-    # One CPU per job, so one Rust thread too: rayon's pool and the fused passes' spinning
-    # team would otherwise take every core in each worker process and contend.
-    "runtime_env": {"env_vars": {"RAYON_NUM_THREADS": "1"}},
-}
-"""``ray.remote`` options of a grid job."""
-
-
 def run_job(job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one run; returns a short summary. Safe to call again."""
     import torch
@@ -323,21 +314,6 @@ def _env_truth(config: Any) -> np.ndarray | None:
     return env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
 
 
-RAY_MISSING = (
-    "cdl reproduce runs its grid on Ray: install the ray extra (pip install "
-    "'causal-dynamics-learning[ray]', or '.[ray]' from the source tree), or pass --serial"
-)
-
-
-def require_ray() -> None:
-    """``RuntimeError`` (:data:`RAY_MISSING`) unless Ray can be imported; checked before the
-    grid collects anything."""
-    import importlib.util
-
-    if importlib.util.find_spec("ray") is None:
-        raise RuntimeError(RAY_MISSING)
-
-
 def _run_all(
     jobs: list[Job],
     *,
@@ -346,8 +322,6 @@ def _run_all(
     num_cpus: int | None,
 ) -> list[str]:
     """Run ``jobs``; a failing run is reported and the others go on. Returns the failures."""
-    from cdl.tasks.grid import run_parallel
-
     return run_parallel(run_job, jobs, serial=serial, address=address, num_cpus=num_cpus)
 
 

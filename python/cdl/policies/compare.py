@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from cdl._io import atomic_json, atomic_write
+from cdl._jobs import run_parallel
 
 __all__ = ["POLICY_BUDGETS", "PolicyBudget", "compare_policies", "main"]
 
@@ -118,43 +119,25 @@ def run_pair(root: str, policy: str, seed: int, budget: dict[str, Any]) -> dict[
     return json.loads((train_dir / "result.json").read_text())["metrics"]
 
 
-def _run_jobs(
-    jobs: list[tuple[str, int]],
-    root: Path,
-    budget: PolicyBudget,
-    serial: bool,
-    num_cpus: int | None,
-) -> list[str]:
-    failures: list[str] = []
-    args = [(str(root), p, s, dataclasses.asdict(budget)) for p, s in jobs]
-    if serial:
-        for n, a in enumerate(args, 1):
-            try:
-                run_pair(*a)
-                print(f"[{n}/{len(args)}] {a[1]}/seed{a[2]} done", flush=True)
-            except Exception as exc:
-                failures.append(f"{a[1]}/seed{a[2]}: {type(exc).__name__}: {exc}")
-        return failures
-    from cdl.reproduce import RAY_JOB_OPTIONS, require_ray
+@dataclasses.dataclass(frozen=True)
+class PairJob:
+    """One (policy, seed) run of the comparison, as the grid's job runner takes it."""
 
-    require_ray()
-    import ray
+    root: str
+    policy: str
+    seed: int
+    budget: dict[str, Any]
 
-    ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
-    try:
-        remote = ray.remote(**RAY_JOB_OPTIONS)(run_pair)
-        pending = {remote.remote(*a): a for a in args}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            a = pending.pop(done[0])
-            try:
-                ray.get(done[0])
-                print(f"{a[1]}/seed{a[2]} done", flush=True)
-            except Exception as exc:
-                failures.append(f"{a[1]}/seed{a[2]}: {type(exc).__name__}: {exc}")
-    finally:
-        ray.shutdown()
-    return failures
+    @property
+    def label(self) -> str:
+        return f"{self.policy}/seed{self.seed}"
+
+
+def run_pair_job(job: PairJob) -> dict[str, Any]:
+    """:func:`run_pair` for one job; returns its metrics and wall time."""
+    start = time.perf_counter()
+    metrics = run_pair(job.root, job.policy, job.seed, job.budget)
+    return {"metrics": metrics, "wall_time_s": time.perf_counter() - start}
 
 
 def compare_policies(
@@ -177,7 +160,9 @@ def compare_policies(
     jobs = [(p, s) for s in range(budget.seeds) for p in policies]
     todo = [(p, s) for p, s in jobs if not (_dirs(root, p, s)[1] / "result.json").exists()]
     print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already finished", flush=True)
-    failures = _run_jobs(todo, root, budget, serial, num_cpus)
+    args = dataclasses.asdict(budget)
+    pair_jobs = [PairJob(str(root), p, s, args) for p, s in todo]
+    failures = run_parallel(run_pair_job, pair_jobs, serial=serial, num_cpus=num_cpus)
     path = build_report(root, budget, policies)
     if failures:
         raise RuntimeError(f"{len(failures)} run(s) failed:\n" + "\n".join(failures))

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from cdl._io import atomic_json, atomic_write
+from cdl._jobs import run_parallel
 
 __all__ = [
     "TASK_BUDGETS",
@@ -207,64 +208,6 @@ def run_task_job(job: TaskJob) -> dict[str, Any]:
     return {"label": job.label, "wall_time_s": time.perf_counter() - start, "result": result}
 
 
-def run_parallel(
-    function: Any,
-    jobs: Sequence[Any],
-    *,
-    serial: bool,
-    address: str | None = None,
-    num_cpus: int | None = None,
-) -> list[str]:
-    """Call ``function(job)`` for every job (each job has a ``label``): in this process with
-    ``serial``, else as Ray tasks of one CPU each. A failing job is reported and the others go
-    on; returns the failures."""
-    failures: list[str] = []
-
-    def report(n: int, job: Any, info: dict[str, Any] | None, error: Exception | None) -> None:
-        if error is None:
-            assert info is not None
-            print(f"[{n}/{len(jobs)}] {job.label} done in {info['wall_time_s']:.0f} s", flush=True)
-        else:
-            failures.append(f"{job.label}: {type(error).__name__}: {error}")
-            print(f"[{n}/{len(jobs)}] {job.label} FAILED: {failures[-1]}", flush=True)
-
-    if not jobs:
-        return failures
-    if serial:
-        for n, job in enumerate(jobs, 1):
-            try:
-                report(n, job, function(job), None)
-            except Exception as exc:
-                report(n, job, None, exc)
-        return failures
-    from cdl.reproduce import RAY_JOB_OPTIONS, require_ray
-
-    require_ray()
-    import ray
-
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(
-            num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
-        )
-    try:
-        remote = ray.remote(**RAY_JOB_OPTIONS)(function)
-        pending = {remote.remote(job): job for job in jobs}
-        count = 0
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            job = pending.pop(done[0])
-            count += 1
-            try:
-                report(count, job, ray.get(done[0]), None)
-            except Exception as exc:
-                report(count, job, None, exc)
-    finally:
-        ray.shutdown()
-    return failures
-
-
 def reproduce_tasks(
     out: str | os.PathLike[str],
     budget: str = "standard",
@@ -292,8 +235,9 @@ def reproduce_tasks(
     the dynamics budget's numbers as ``cdl reproduce``'s flags do; ``env_kwargs`` are keyword
     arguments of every family's env (e.g. ``{"episode_length": 10}``), for its data and its
     tasks alike."""
+    from cdl._jobs import require_ray
     from cdl.envs import get_family
-    from cdl.reproduce import METHODS_ORDER, Budget, require_ray
+    from cdl.reproduce import METHODS_ORDER, Budget
     from cdl.reproduce import reproduce as reproduce_dynamics
 
     tb = task_budget if task_budget is not None else dataclasses.replace(TASK_BUDGETS[budget])
