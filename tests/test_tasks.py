@@ -41,7 +41,8 @@ def test_a_learned_agent_beats_random_actions_on_match(collider3: Path, tmp_path
     agent, rand, ceiling = (np.asarray(ev[k]["episodes"]) for k in ("agent", "random", "ceiling"))
     # Paired over the same 32 start states and goals: the mean difference exceeds its 99.9%
     # confidence bound (normal approximation).
-    for better, worse in ((agent, rand), (ceiling, agent)):
+    reference = np.asarray(ev["true_reward"]["episodes"])  # the model, the true reward
+    for better, worse in ((agent, rand), (ceiling, agent), (reference, rand)):
         diff = better - worse
         assert diff.mean() > 3.29 * diff.std(ddof=1) / np.sqrt(len(diff)), (better, worse)
     assert {"id", "ood"} <= set(summary["evaluation"])
@@ -245,3 +246,62 @@ def test_a_task_run_directory_holds_one_run(collider3: Path, tmp_path: Path) -> 
         main(["task", "--resume", str(out), "--overwrite"])
     with pytest.raises(SystemExit, match=r"--resume .*nothing: .* is not a task run"):
         main(["task", "--resume", str(tmp_path / "nothing")])
+
+
+@pytest.mark.parametrize("reward_input", ["next", "current"])
+def test_the_predictor_learns_from_the_state_it_reads(
+    collider3: Path, tmp_path: Path, reward_input: str
+) -> None:
+    # Match's reward counts the colors of the state a step leads to: stored with that state
+    # (reward_input="next") each row's reward is its own count of matches; stored with the
+    # state the step starts from, the acted-on object's new color is missing from some rows.
+    out = tmp_path / reward_input
+    config = TaskConfig(
+        model=str(collider3), env_steps=16, num_envs=4, eval_episodes=1, out=str(out),
+        progress=False, reward_input=reward_input,  # type: ignore[arg-type]
+    )  # fmt: skip
+    learn_task(config)
+    (checkpoint,) = (out / "checkpoints").iterdir()
+    state = torch.load(checkpoint / "state.pt", weights_only=True)
+    store = state["store"]
+    counts = (store["obs"].long() == store["goal"].long()).sum(dim=1).float()
+    exact = torch.isclose(counts, store["reward"])
+    assert len(exact) == 4 * 16  # two episode rounds of 8 steps, each reset at its start
+    assert bool(exact.all()) == (reward_input == "next")
+    agent = json.loads((out / "agent.json").read_text())
+    assert agent["reward_input"] == reward_input
+    # A run directory written before the field existed read the current state.
+    from cdl.tasks.run_dir import read_config
+
+    stored = json.loads((out / "task_config.json").read_text())
+    del stored["reward_input"]
+    (out / "task_config.json").write_text(json.dumps(stored))
+    assert read_config(out).reward_input == "current"
+
+
+def test_each_true_reward_is_the_env_reward_of_the_state_a_step_leads_to() -> None:
+    from cdl.envs import families
+
+    checked = 0
+    for family in families().values():
+        for task in family.tasks.values():
+            if task.true_reward is None:
+                continue
+            env = family.make(8, 0)
+            reads, reward = task.true_reward(env)
+            scale = task.reward_scale(env)
+            env.reset(seed=3)
+            rng = np.random.default_rng(0)
+            for _ in range(30):
+                goal = env.goal.copy()
+                a = env.variables.action
+                if a.is_discrete:
+                    act = rng.integers(0, a.n, 8)
+                else:
+                    act = rng.uniform(a.low, a.high, (8, a.n))
+                obs, r, *_ = env.step(act)
+                x = torch.as_tensor(np.asarray(obs)[:, list(reads)])
+                got = reward(x, torch.as_tensor(goal)).numpy()
+                np.testing.assert_allclose(got, r * scale, atol=1e-5)
+            checked += 1
+    assert checked >= 2  # chemical Match and physical goal reaching

@@ -71,6 +71,10 @@ class PredictionProtocol:
         }
 
 
+TrueReward = tuple[tuple[int, ...], Callable[[Any, Any], Any]]
+"""``(reads, reward)`` of :attr:`TaskSpec.true_reward`."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
     """A downstream task of an environment family (paper Sec. 4.4, App. D.4): its reward is the
@@ -96,6 +100,12 @@ class TaskSpec:
     """The reward predictor's training steps in the paper by variant (Table 10: chemical
     collider 300K, chain and full 1M; physical 2M), the ``paper`` budget of
     ``cdl reproduce tasks``; empty where the paper gives none."""
+    true_reward: Callable[[Any], TrueReward] | None = None
+    """``true_reward(env) -> (reads, reward)``: the task's reward in torch from the state a
+    step leads to, ``reward(x, goal) -> [N]`` with ``x [N, len(reads)]`` the state variables
+    ``reads`` and ``goal [N, g]``, on the task's scale. The evaluation plans with the learned
+    model and this reward beside the agent (what a perfect reward predictor would reach with
+    the model); ``None`` where the family gives none."""
 
 
 def in_distribution_protocol(spec: VariableSpec) -> PredictionProtocol:

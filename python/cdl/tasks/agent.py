@@ -76,10 +76,14 @@ class TaskAgent:
         planner: CEMConfig,
         *,
         seed: int = 0,
+        reward_input: str = "next",
     ) -> None:
+        if reward_input not in ("next", "current"):
+            raise ValueError(f"reward_input must be 'next' or 'current', got {reward_input!r}")
         self.dynamics, self.predictor = dynamics, predictor
         self.kept = np.asarray(kept, dtype=np.int64)
         self.planner = planner
+        self.reward_input = reward_input
         self.seed = seed
         self._cem: CEM | None = None
 
@@ -91,7 +95,8 @@ class TaskAgent:
         self._cem = None
 
     def _reward(self, obs: Tensor, action: Tensor, next_obs: Tensor, goal: Tensor) -> Tensor:
-        return self.predictor(obs, action, goal)
+        state = next_obs if self.reward_input == "next" else obs
+        return self.predictor(state, action, goal)
 
     def act(self, obs: npt.ArrayLike, goal: npt.ArrayLike, *, explore: bool = True) -> Any:
         """The actions of ``B`` environments in states ``obs [B, d]`` with goals ``goal``."""
@@ -122,6 +127,7 @@ class TaskAgent:
                 "kept": self.kept.tolist(),
                 "planner": dataclasses.asdict(self.planner),
                 "goal_classes": list(self.predictor.goal_classes),
+                "reward_input": self.reward_input,
                 "seed": self.seed,
             },
         )
@@ -183,6 +189,31 @@ def _kept(config: TaskConfig, model: Any, env: Any, d: int) -> npt.NDArray[np.in
             f"{model.name!r} has none: use abstraction='full'"
         )
     return cgraph.abstraction(g).kept.astype(np.int64)
+
+
+class _TrueRewardAgent(TaskAgent):
+    """The agent's planner and model with the task's true reward instead of the predictor."""
+
+    def __init__(self, agent: TaskAgent, columns: Tensor, reward: Any) -> None:
+        super().__init__(
+            agent.dynamics, agent.predictor, agent.kept, agent.planner, seed=agent.seed
+        )
+        self.columns, self.true_reward = columns, reward
+
+    def _reward(self, obs: Tensor, action: Tensor, next_obs: Tensor, goal: Tensor) -> Tensor:
+        return self.true_reward(next_obs[:, self.columns], goal)
+
+
+def _true_reward_agent(task: Any, env: Any, agent: TaskAgent) -> TaskAgent | None:
+    """The reference of the evaluation (:attr:`cdl.envs.TaskSpec.true_reward`), or ``None``
+    when the task has no true reward or the agent's abstraction drops a variable it reads."""
+    if task.true_reward is None:
+        return None
+    reads, reward = task.true_reward(env)
+    where = {int(k): i for i, k in enumerate(agent.kept)}
+    if any(int(r) not in where for r in reads):
+        return None
+    return _TrueRewardAgent(agent, torch.tensor([where[int(r)] for r in reads]), reward)
 
 
 def _run_episodes(
@@ -305,7 +336,9 @@ def _learn(
     predictor = RewardPredictor(kept_spec, task.goal_classes(env), task.reward_hidden)
     optimizer = torch.optim.Adam(predictor.parameters(), lr=config.lr)
     planner = CEMConfig(**dict(family.planner))
-    agent = TaskAgent(dynamics, predictor, kept, planner, seed=config.seed)
+    agent = TaskAgent(
+        dynamics, predictor, kept, planner, seed=config.seed, reward_input=config.reward_input
+    )
 
     rng = np.random.default_rng(config.seed)
     store = _Store(config.env_steps * config.num_envs)
@@ -356,8 +389,9 @@ def _learn(
         actions = agent.act(obs, goal)
         next_obs, reward, terminated, truncated, _ = env.step(actions)
         keep = ~fresh
+        read = next_obs if config.reward_input == "next" else obs  # what the predictor reads
         store.add(
-            obs=torch.from_numpy(np.asarray(obs)[keep][:, kept]),
+            obs=torch.from_numpy(np.asarray(read)[keep][:, kept]),
             action=torch.as_tensor(np.asarray(actions)[keep]),
             goal=torch.as_tensor(np.asarray(goal)[keep]),
             reward=torch.as_tensor(reward[keep] * scale, dtype=torch.float32),
@@ -443,13 +477,28 @@ def _learn(
             return random_rng.integers(0, a.n, len(o))
         return random_rng.uniform(a.low, a.high, (len(o), a.n)).astype(np.float32)
 
-    agent.reseed(config.seed)  # the evaluation's planner streams, however learning ended
+    reference = _true_reward_agent(task, env, agent)
+    summary["true_reward"] = (
+        "the learned model with the task's true reward"
+        if reference is not None
+        else "not evaluated: the task has no true reward in torch, or the abstraction drops a "
+        "variable it reads"
+    )
     evaluation: dict[str, Any] = {}
     for cond, options in (("id", {}), ("ood", dict(task.ood_reset))):
+        # The same planner streams in both conditions, however learning ended: ID and OOD
+        # differ only in their start states, so their difference is not the planner's noise.
+        agent.reseed(config.seed)
         row: dict[str, Any] = {}
         row["agent"] = _run_episodes(
             make_env, n, b, options, seed, lambda e, o, g: agent.act(o, g, explore=False), scale
         )
+        if reference is not None:
+            reference.reseed(config.seed)
+            row["true_reward"] = _run_episodes(
+                make_env, n, b, options, seed, lambda e, o, g: reference.act(o, g, explore=False),
+                scale,
+            )  # fmt: skip
         if family.simulator is not None:
             row["ceiling"] = _run_episodes(make_env, n, b, options, seed, ceiling, scale)
         row["random"] = _run_episodes(make_env, n, b, options, seed, random_actions, scale)

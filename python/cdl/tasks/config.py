@@ -24,6 +24,10 @@ class TaskConfig:
     abstraction: Literal["learned", "full", "true"] = "learned"
     """The state the agent plans and learns in: the model's causal abstraction, every
     variable, or the ground truth's abstraction."""
+    reward_input: Literal["next", "current"] = "next"
+    """The state the reward predictor reads: ``next``, the state a step leads to (observed in
+    learning, the model's prediction in planning; the release's default), or ``current``, the
+    state the step starts from (then the predictor itself must learn what the action does)."""
     num_envs: int = 16
     """Environments stepped (and planned for) together."""
     env_steps: int = 200
@@ -69,6 +73,8 @@ class TaskConfig:
             raise ValueError(
                 f"abstraction must be 'learned', 'full' or 'true', got {self.abstraction!r}"
             )
+        if self.reward_input not in ("next", "current"):
+            raise ValueError(f"reward_input must be 'next' or 'current', got {self.reward_input!r}")
         if not (np.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
         if not (np.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes > 0):

@@ -401,7 +401,8 @@ def build_task_report(
         "",
         f"`cdl reproduce tasks --budget {budget.name}`: {task.description}. Each trained "
         f"model of the dynamics grid ([report.md](report.md)) is frozen; a reward predictor "
-        f"learns online over {rounds} of {budget.num_envs} envs ({budget.reward_updates} "
+        "of the state each step leads to (observed in learning, the model's prediction in "
+        f"planning) learns online over {rounds} of {budget.num_envs} envs ({budget.reward_updates} "
         f"updates per step, batch {budget.batch_size}, Adam {budget.lr:g}) while the CEM of "
         f"Table 10 plans with both; then {budget.eval_episodes} ID episodes"
         + (" and as many OOD ones" if has_ood else "")
@@ -462,6 +463,7 @@ def build_task_report(
             refs += f" {_ms(_evaluation(any_runs, 'ood', 'ceiling'))} | |"
             rand += f" {_ms(_evaluation(any_runs, 'ood', 'random'))} | |"
         lines += [refs + " | |", rand + " | |", ""]
+        lines += _true_reward_table(done, has_ood)
         lines += _hypotheses(summary, has_ood)
         if _still_rising([r["curve"] for rs in done.values() for r in rs]):
             lines += [
@@ -516,6 +518,36 @@ def build_task_report(
     path = root / "tasks.md"
     atomic_write(path, "\n".join(lines) + "\n")
     return path
+
+
+def _true_reward_table(done: dict[str, list[dict]], has_ood: bool) -> list[str]:
+    """Each agent beside the same model and planner with the task's true reward: the part of
+    the gap to the ceiling that the reward predictor leaves, and the part the model does."""
+    from cdl.reproduce import METHOD_LABELS
+
+    rows = {m: rs for m, rs in done.items() if _evaluation(rs, "id", "true_reward")}
+    if not rows:
+        return []
+    conds = ("id", "ood") if has_ood else ("id",)
+    head = "| method |" + "".join(
+        f" {c.upper()}: agent | {c.upper()}: its model with the true reward |" for c in conds
+    )
+    lines = [
+        "The same frozen model and CEM with the task's true reward in place of the learned "
+        "predictor (on the same episodes): what a perfect reward predictor would reach with "
+        "each model. The gap between the two columns is the reward predictor's; the gap "
+        "between the second and the ceiling is the dynamics model's.",
+        "",
+        head,
+        "| --- |" + " ---: | ---: |" * len(conds),
+    ]
+    for m, rs in rows.items():
+        cells = "".join(
+            f" {_ms(_evaluation(rs, c, 'agent'))} | {_ms(_evaluation(rs, c, 'true_reward'))} |"
+            for c in conds
+        )
+        lines.append(f"| {METHOD_LABELS.get(m, m)} |{cells}")
+    return [*lines, ""]
 
 
 def _hypotheses(summary: dict[str, dict[str, float]], has_ood: bool) -> list[str]:

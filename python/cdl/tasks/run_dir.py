@@ -114,11 +114,15 @@ def identity(
 
 def read_config(run_dir: Path) -> TaskConfig:
     """The :class:`~cdl.tasks.TaskConfig` stored in ``run_dir``; ``ValueError`` naming the
-    file when it is missing or not a valid config."""
+    file when it is missing or not a valid config. A config without ``reward_input`` is of a
+    run that predates the field, whose predictor read the current state."""
     path = run_dir / CONFIG
     if not path.exists():
         raise ValueError(f"{run_dir} is not a task run: {path} does not exist")
     data = read_json(path, "a task config")
+    if isinstance(data, dict) and "model" in data:
+        # Written before the field existed, when the predictor read only the current state.
+        data.setdefault("reward_input", "current")
     try:
         return TaskConfig.from_dict(data)
     except (TypeError, ValueError) as exc:

@@ -90,6 +90,16 @@ PAPER_RESULTS: dict[tuple[str | None, str], PaperMetrics] = {
     ),
 }
 
+
+def _match_reward(env: Any) -> tuple[tuple[int, ...], Any]:
+    """Match in torch: the count of colors (variables ``3 i``) equal to their goal."""
+
+    def reward(colors: Any, goal: Any) -> Any:
+        return (colors.long() == goal.long()).sum(dim=1).float()
+
+    return tuple(range(0, 3 * env.num_objects, 3)), reward
+
+
 MATCH = TaskSpec(
     name="match",
     description="Match (App. D.4): r_t = the number of objects whose color equals its goal color",
@@ -99,6 +109,7 @@ MATCH = TaskSpec(
     # OOD episodes: positions from N(0, 1000^2), the far end of the prediction evaluation.
     ood_reset={"ood_position_std": 1000.0},
     paper_updates={"collider": 300_000, "chain": 1_000_000, "full": 1_000_000},
+    true_reward=_match_reward,
 )
 
 FAMILY = EnvFamily(

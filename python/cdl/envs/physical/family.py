@@ -48,6 +48,16 @@ def _protocol(spec: VariableSpec) -> PredictionProtocol:
     return PredictionProtocol(tuple(range(len(spec))), "accuracy")
 
 
+def _goal_reward(env: Any) -> tuple[tuple[int, ...], Any]:
+    """Goal reaching in torch from the controllable objects' cells (variables ``0 .. 2N``)."""
+    n, top = env.num_objects, float(env.width + env.height - 2)
+
+    def reward(cells: Any, goal: Any) -> Any:
+        return top - (cells.float() - goal.float()).abs().sum(dim=1) / n
+
+    return tuple(range(2 * n)), reward
+
+
 GOAL = TaskSpec(
     name="goal",
     description="Goal reaching (the release's physical task): the env's dense reward, width + "
@@ -56,6 +66,7 @@ GOAL = TaskSpec(
     goal_classes=lambda env: (env.width, env.height) * env.num_objects,
     reward_hidden=(64, 64, 64),
     paper_updates={None: 2_000_000},
+    true_reward=_goal_reward,
 )
 
 FAMILY = EnvFamily(
