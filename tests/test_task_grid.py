@@ -92,14 +92,18 @@ def test_the_task_grid_learns_reports_and_skips_finished_runs(tmp_path: Path) ->
     for r in results.values():
         assert r["config"]["env_steps"] == 10  # one round of the env's 10-step episodes
         assert len(r["evaluation"]["id"]["agent"]["episodes"]) == 2
-        assert {"agent", "ceiling", "random"} <= set(r["evaluation"]["ood"])
+        assert {"agent", "true_reward", "ceiling", "random"} <= set(r["evaluation"]["ood"])
     # The dynamics grid's own report sits beside the task report.
     fam = tmp_path / "chemical"
     assert (fam / "report.md").exists() and (fam / "tasks.md").exists()
     text = report.read_text()
-    for needle in ("| CDL | 1 |", "| Monolithic | 1 |", "true-simulator planner", "Hypotheses"):
+    for needle in (
+        "| CDL | 1 |", "| Monolithic | 1 |", "true-simulator planner", "Hypotheses",
+        "its model with the true reward",
+    ):  # fmt: skip
         assert needle in text
-    for png in ("tasks-curves-collider.png", "tasks-rewards-collider.png"):
+    pngs = ("tasks-curves-collider.png", "tasks-rewards-collider.png")
+    for png in (*pngs, "tasks-true-reward-collider.png"):
         assert (fam / "figures" / png).stat().st_size > 1000
     before = {m: (tasks / m / "seed0" / "result.json").read_bytes() for m in ("cdl", "mlp")}
     # A second call finds every run finished and leaves the results as they are.

@@ -299,7 +299,9 @@ def reproduce_tasks(
             run_task_job, todo, serial=serial, address=address, num_cpus=num_cpus
         )
         elapsed = time.perf_counter() - started
-        path = build_task_report(fam_root, name, tb, dyn.seeds, methods, variants, elapsed)
+        path = build_task_report(
+            fam_root, name, tb, dyn.seeds, methods, variants, elapsed if todo else None
+        )
         if failures:
             raise RuntimeError(
                 f"{len(failures)} task run(s) failed (the report at {path} covers the others; "
@@ -513,8 +515,26 @@ def build_task_report(
         lines += [
             f"![learning curves](figures/tasks-curves-{v}.png)",
             f"![ID and OOD episode rewards](figures/tasks-rewards-{v}.png)",
-            "",
         ]
+        true_bars = {
+            METHOD_LABELS.get(m, m): {
+                c.upper(): _evaluation(rs, c, "true_reward")
+                for c in (("id", "ood") if has_ood else ("id",))
+            }
+            for m, rs in done.items()
+            if _evaluation(rs, "id", "true_reward")
+        }
+        if true_bars:
+            true_bars["ceiling"] = bars["ceiling"]
+            fig3 = prediction_bars(
+                true_bars,
+                ylabel="episode reward",
+                title=f"{fam.heading} {v}: each model with the true reward",
+                path=figures / f"tasks-true-reward-{v}.png",
+            )
+            plt.close(fig3)
+            lines.append(f"![each model with the true reward](figures/tasks-true-reward-{v}.png)")
+        lines.append("")
     path = root / "tasks.md"
     atomic_write(path, "\n".join(lines) + "\n")
     return path
