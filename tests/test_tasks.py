@@ -305,3 +305,21 @@ def test_each_true_reward_is_the_env_reward_of_the_state_a_step_leads_to() -> No
                 np.testing.assert_allclose(got, r * scale, atol=1e-5)
             checked += 1
     assert checked >= 2  # chemical Match and physical goal reaching
+
+
+def test_a_task_without_ood_start_states_is_evaluated_in_distribution_only(
+    tmp_path: Path,
+) -> None:
+    run = tmp_path / "phys"
+    config = TrainConfig(
+        **FAST_SETTINGS, env="physical", steps=20, num_transitions=2000,
+        env_kwargs={"episode_length": 5}, out=str(run), progress=False,
+    )  # fmt: skip
+    train(config)
+    task = TaskConfig(
+        model=str(run), task="goal", env_steps=5, num_envs=2, eval_episodes=2,
+        abstraction="full", progress=False,
+    )  # fmt: skip
+    summary = learn_task(task).summary
+    assert set(summary["evaluation"]) == {"id"}
+    assert {"agent", "true_reward", "ceiling", "random"} == set(summary["evaluation"]["id"])

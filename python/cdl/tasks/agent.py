@@ -19,8 +19,8 @@ is a complete state of the loop. With ``out`` it is checkpointed there, and
 ``learn_task(config, resume=True)`` (``cdl task --resume DIR``) continues exactly; the run
 directory's layout and checks are :mod:`cdl.tasks.run_dir`'s.
 
-The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and
-as many out-of-distribution ones (the task's ``ood_reset``: chemical positions from
+The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and,
+where the task has an ``ood_reset``, as many out-of-distribution ones (chemical: positions from
 ``N(0, 1000^2)``, as in the prediction evaluation), without exploration, beside the
 true-simulator planner (:class:`cdl.plan.SimulatorPlanner`, the ceiling) and uniformly random
 actions on the same episodes.
@@ -485,7 +485,10 @@ def _learn(
         "variable it reads"
     )
     evaluation: dict[str, Any] = {}
-    for cond, options in (("id", {}), ("ood", dict(task.ood_reset))):
+    conditions: list[tuple[str, dict[str, Any]]] = [("id", {})]
+    if task.ood_reset:  # a task without OOD start states is evaluated in distribution only
+        conditions.append(("ood", dict(task.ood_reset)))
+    for cond, options in conditions:
         # The same planner streams in both conditions, however learning ended: ID and OOD
         # differ only in their start states, so their difference is not the planner's noise.
         agent.reseed(config.seed)
@@ -530,7 +533,10 @@ def _figures(summary: dict[str, Any], out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "curve.png", dpi=120)
     bars = {
-        who: {cond.upper(): summary["evaluation"][cond][who]["episodes"] for cond in ("id", "ood")}
+        who: {
+            cond.upper(): summary["evaluation"][cond][who]["episodes"]
+            for cond in summary["evaluation"]
+        }
         for who in summary["evaluation"]["id"]
     }
     fig2 = plots.prediction_bars(

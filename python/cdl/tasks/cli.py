@@ -85,8 +85,7 @@ def main(args: argparse.Namespace) -> int:
     s = result.summary
     print(f"\n{s['method']} on {s['env']}, task {s['task']} ({s['task_description']})")
     print(f"abstraction: {len(s['kept'])} of {len(s['variables'])} variables")
-    for cond in ("id", "ood"):
-        row = s["evaluation"][cond]
+    for cond, row in s["evaluation"].items():
         text = ", ".join(f"{who} {v['mean']:.2f}" for who, v in row.items())
         print(f"{cond.upper()} episode reward: {text}")
     if config.out:
