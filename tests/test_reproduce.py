@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,10 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     for seed in (0, 1):
         for method in ("reg", "mlp"):
             _fake_run(tmp_path, "collider", method, seed, rng)
+    # Left by an earlier, larger invocation in the same folder: a third seed and another method.
+    # Neither is part of this grid, so neither may enter its means or its run count.
+    _fake_run(tmp_path, "collider", "mlp", 2, rng)
+    shutil.copytree(tmp_path / "runs/collider/mlp", tmp_path / "runs/collider/modular")
     budget = Budget(steps=20, num_transitions=100, seeds=2, num_starts=100, horizon=2)
     path = build_report(tmp_path, "chemical", budget, methods=("reg", "mlp"), graphs=("collider",))
     text = path.read_text()
@@ -75,6 +80,7 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     assert "| Monolithic | OOD sigma=1000 | 0.300 | 0.300 |" in text
     assert "| Reg | 120 |" in text and "| Monolithic | 50 |" in text
     assert "Evaluated runs: 4 of 4." in text
+    assert "| Modular |" not in text
     assert "the ground truth has every edge" not in text
     for name in (
         "graph-collider-reg.png",

@@ -374,19 +374,22 @@ def reproduce(
 
 
 # ------------------------------------------------------------------------------------ report
-def _load_results(root: Path, env: str, graphs: Sequence[str | None]) -> dict[tuple, list[dict]]:
-    """``{(graph, method): [result.json of each seed, by seed]}`` of the evaluated runs."""
+def _load_results(
+    root: Path, env: str, graphs: Sequence[str | None], methods: Sequence[str], seeds: int
+) -> dict[tuple, list[dict]]:
+    """``{(graph, method): [result.json of each seed, by seed]}`` of the evaluated runs.
+
+    Only the grid's own cells count: runs of other methods or of seeds beyond ``seeds`` that an
+    earlier, larger invocation left in the same folder are not part of this report."""
     out: dict[tuple, list[dict]] = {}
     for graph in graphs:
-        gdir = root / "runs" / _graph_dir(env, graph)
-        if not gdir.exists():
-            continue
-        for mdir in sorted(p for p in gdir.iterdir() if p.is_dir()):
-            seeds = sorted(mdir.glob("seed*/result.json"), key=lambda p: int(p.parent.name[4:]))
-            results = [json.loads(p.read_text()) for p in seeds]
+        for method in methods:
+            mdir = root / "runs" / _graph_dir(env, graph) / method
+            paths = [mdir / f"seed{seed}" / "result.json" for seed in range(seeds)]
+            results = [json.loads(p.read_text()) for p in paths if p.exists()]
             results = [r for r in results if r.get("evaluation")]
             if results:
-                out[(graph, mdir.name)] = results
+                out[(graph, method)] = results
     return out
 
 
@@ -761,7 +764,8 @@ def build_report(
     root = Path(root)
     family = _family(env)
     chosen = tuple(graphs) if graphs is not None else tuple(family.variants)
-    report = _Report(root, env, family, budget, methods, chosen, _load_results(root, env, chosen))
+    results = _load_results(root, env, chosen, methods, budget.seeds)
+    report = _Report(root, env, family, budget, methods, chosen, results)
     report.fig_dir.mkdir(parents=True, exist_ok=True)
     lines = [
         *report.budget_section(wall_time_s),
