@@ -171,7 +171,7 @@ def test_tiny_grid_runs_skips_finished_and_reports(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "2 runs in the grid, 0 already finished" in out
     text = path.read_text()
-    assert "Evaluated runs: 2 of 2." in text
+    assert "Evaluated runs: 2 of 2." in text and "Wall time of this invocation:" in text
     result = json.loads((tmp_path / "runs/chain/reg/seed0/result.json").read_text())
     assert result["steps"] == 30 and result["evaluation"]["prediction"]["horizon"] == 2
     assert "| budget | custom | paper |" in text
@@ -193,6 +193,7 @@ def test_tiny_grid_runs_skips_finished_and_reports(tmp_path, capsys) -> None:
     reproduce("chemical", tmp_path, budget, **kwargs)
     assert "2 runs in the grid, 2 already finished" in capsys.readouterr().out
     assert (tmp_path / "runs/chain/reg/seed0/result.json").stat().st_mtime_ns == before
+    assert "Wall time of this invocation:" not in path.read_text()  # nothing ran
     with pytest.raises(ValueError, match="grid with other settings"):
         reproduce("chemical", tmp_path, Budget(steps=31, num_transitions=600, seeds=1), **kwargs)
 

@@ -314,17 +314,6 @@ def _env_truth(config: Any) -> np.ndarray | None:
     return env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
 
 
-def _run_all(
-    jobs: list[Job],
-    *,
-    serial: bool,
-    address: str | None,
-    num_cpus: int | None,
-) -> list[str]:
-    """Run ``jobs``; a failing run is reported and the others go on. Returns the failures."""
-    return run_parallel(run_job, jobs, serial=serial, address=address, num_cpus=num_cpus)
-
-
 def reproduce(
     env: str,
     out: str | os.PathLike[str],
@@ -362,8 +351,9 @@ def reproduce(
         if job.data_dir not in seen:
             seen.add(job.data_dir)
             collect_data(job)
-    failures = _run_all(todo, serial=serial, address=address, num_cpus=num_cpus)
-    elapsed = time.perf_counter() - start
+    # A failing run is reported and the others go on.
+    failures = run_parallel(run_job, todo, serial=serial, address=address, num_cpus=num_cpus)
+    elapsed = time.perf_counter() - start if todo else None  # no wall-time line if nothing ran
     path = build_report(root, env, budget, wall_time_s=elapsed, methods=methods, graphs=graphs)
     if failures:
         raise RuntimeError(

@@ -497,43 +497,25 @@ def build_task_report(
             path=figures / f"tasks-curves-{v}.png",
         )
         plt.close(fig)
-        bars: dict[str, dict[str, list[float]]] = {}
-        for m, rs in done.items():
-            bars[METHOD_LABELS.get(m, m)] = {"ID": _evaluation(rs, "id", "agent")}
-            if has_ood:
-                bars[METHOD_LABELS.get(m, m)]["OOD"] = _evaluation(rs, "ood", "agent")
-        bars["ceiling"] = {"ID": ceiling_id}
-        if has_ood:
-            bars["ceiling"]["OOD"] = _evaluation(any_runs, "ood", "ceiling")
-        fig2 = prediction_bars(
-            bars,
-            ylabel="episode reward",
-            title=f"{fam.heading} {v}: {task.name}",
-            path=figures / f"tasks-rewards-{v}.png",
-        )
-        plt.close(fig2)
-        lines += [
-            f"![learning curves](figures/tasks-curves-{v}.png)",
-            f"![ID and OOD episode rewards](figures/tasks-rewards-{v}.png)",
-        ]
-        true_bars = {
-            METHOD_LABELS.get(m, m): {
-                c.upper(): _evaluation(rs, c, "true_reward")
-                for c in (("id", "ood") if has_ood else ("id",))
+        lines.append(f"![learning curves](figures/tasks-curves-{v}.png)")
+        conds = ("id", "ood") if has_ood else ("id",)
+        ceiling = {c.upper(): _evaluation(any_runs, c, "ceiling") for c in conds}
+        for key, name, what in (
+            ("agent", "tasks-rewards", "ID and OOD episode rewards"),
+            ("true_reward", "tasks-true-reward", "each model with the true reward"),
+        ):
+            bars = {
+                METHOD_LABELS.get(m, m): {c.upper(): _evaluation(rs, c, key) for c in conds}
+                for m, rs in done.items()
+                if _evaluation(rs, "id", key)
             }
-            for m, rs in done.items()
-            if _evaluation(rs, "id", "true_reward")
-        }
-        if true_bars:
-            true_bars["ceiling"] = bars["ceiling"]
-            fig3 = prediction_bars(
-                true_bars,
-                ylabel="episode reward",
-                title=f"{fam.heading} {v}: each model with the true reward",
-                path=figures / f"tasks-true-reward-{v}.png",
-            )
-            plt.close(fig3)
-            lines.append(f"![each model with the true reward](figures/tasks-true-reward-{v}.png)")
+            if not bars:
+                continue
+            bars["ceiling"] = ceiling
+            title = f"{fam.heading} {v}: " + (task.name if key == "agent" else what)
+            path = figures / f"{name}-{v}.png"
+            plt.close(prediction_bars(bars, ylabel="episode reward", title=title, path=path))
+            lines.append(f"![{what}](figures/{path.name})")
         lines.append("")
     path = root / "tasks.md"
     atomic_write(path, "\n".join(lines) + "\n")
