@@ -14,6 +14,7 @@ import torch
 
 from cdl.spec import ActionSpec, Variable, VariableSpec
 from cdl.tasks import RewardPredictor, TaskConfig, learn_task
+from cdl.tasks.run_dir import read_config
 from cdl.train import FAST_SETTINGS, TrainConfig, train
 
 
@@ -316,10 +317,13 @@ def test_a_task_without_ood_start_states_is_evaluated_in_distribution_only(
         env_kwargs={"episode_length": 5}, out=str(run), progress=False,
     )  # fmt: skip
     train(config)
+    # No task named: the family's first (physical: goal reaching), stored by name.
+    out = tmp_path / "task"
     task = TaskConfig(
-        model=str(run), task="goal", env_steps=5, num_envs=2, eval_episodes=2,
-        abstraction="full", progress=False,
+        model=str(run), env_steps=5, num_envs=2, eval_episodes=2, abstraction="full",
+        progress=False, out=str(out),
     )  # fmt: skip
     summary = learn_task(task).summary
+    assert summary["task"] == "goal" and read_config(out).task == "goal"
     assert set(summary["evaluation"]) == {"id"}
     assert {"agent", "true_reward", "ceiling", "random"} == set(summary["evaluation"]["id"])

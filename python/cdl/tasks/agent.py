@@ -296,6 +296,7 @@ def _learn(
     run = Path(config.model)
     train_config = TrainConfig.from_run(run)
     family = train_config.family()
+    config = config.with_task_of(family)
     if config.task not in family.tasks:
         raise ValueError(
             f"task must be one of {sorted(family.tasks)} for env {family.name!r}, got "

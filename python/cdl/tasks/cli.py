@@ -10,6 +10,7 @@ from pathlib import Path
 from cdl._config_fields import add_fields, flag_of, given_fields
 from cdl.tasks.agent import TaskConfig, learn_task
 from cdl.tasks.run_dir import CONFIG, RESUMABLE, config_difference, read_config
+from cdl.train import TrainConfig
 
 __all__ = ["add_arguments", "config_from_args", "main"]
 
@@ -59,6 +60,11 @@ def config_from_args(args: argparse.Namespace) -> tuple[TaskConfig, bool]:
     config = TaskConfig(**given)
     if config.out is not None and (Path(config.out) / CONFIG).exists() and not overwrite:
         out = Path(config.out)
+        if config.task is None:  # compare with the task this model's family defaults to
+            try:
+                config = config.with_task_of(TrainConfig.from_run(Path(config.model)).family())
+            except ValueError as exc:
+                raise SystemExit(f"cdl task: --model: {exc}") from exc
         try:
             diff = config_difference(read_config(out), config)
         except ValueError as exc:

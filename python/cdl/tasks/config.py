@@ -19,8 +19,10 @@ class TaskConfig:
 
     model: str = ""
     """The finished ``cdl train`` run directory whose model is used (frozen)."""
-    task: str = "match"
-    """A task of the run's environment family (chemical: match; physical: goal)."""
+    task: str | None = None
+    """A task of the run's environment family (chemical: match; physical: goal; table-top:
+    reach, lift, stack, push); ``None``: the family's first, the one its task grid runs. The
+    run directory stores the name."""
     abstraction: Literal["learned", "full", "true"] = "learned"
     """The state the agent plans and learns in: the model's causal abstraction, every
     variable, or the ground truth's abstraction."""
@@ -84,6 +86,15 @@ class TaskConfig:
         every = self.checkpoint_every
         if isinstance(every, bool) or not isinstance(every, int) or every < 0:
             raise ValueError(f"checkpoint_every must be an integer >= 0, got {every!r}")
+
+    def with_task_of(self, family: Any) -> TaskConfig:
+        """This config with ``task`` named: ``family``'s first task where it is ``None``
+        (``ValueError`` naming the model when the family has none)."""
+        if self.task is not None:
+            return self
+        if not family.tasks:
+            raise ValueError(f"model: env {family.name!r} of {self.model} has no tasks")
+        return dataclasses.replace(self, task=next(iter(family.tasks)))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
