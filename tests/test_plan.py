@@ -157,6 +157,59 @@ def test_plan_scores_candidates_with_a_model() -> None:
         plan(SetModel(), reward, obs[:3], goal, cem)
 
 
+def test_repeated_candidates_are_rolled_out_once_with_the_same_scores() -> None:
+    """Discrete candidates drawn twice for a problem are scored once; every candidate's score
+    equals the every-row scoring's, on a model whose output depends on state and action."""
+    from cdl.plan import score_with_model
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3 + 6, 3)
+
+    class Model:
+        def __init__(self) -> None:
+            self.rows: list[int] = []
+
+        def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            self.rows.append(len(obs))
+            states, state = [], obs
+            for t in range(actions.shape[1]):
+                one_hot = torch.nn.functional.one_hot(actions[:, t], 6).float()
+                state = torch.tanh(net(torch.cat([state, one_hot], 1)))
+                states.append(state)
+            return torch.stack(states, 1)
+
+    def reward(obs, action, next_obs, goal):
+        return -(next_obs - goal).abs().sum(dim=1) + 0.1 * action.float()
+
+    rng = np.random.default_rng(0)
+    b, j, h = 5, 40, 2
+    candidates = rng.integers(0, 3, (b, j, h))  # 9 distinct sequences: many repeats
+    candidates[0] = 4  # one problem draws a single sequence
+    obs, goal = torch.randn(b, 3), torch.randn(b, 3)
+    model = Model()
+    every = score_with_model(model, reward, obs, goal, candidates, unique=False)
+    once = score_with_model(model, reward, obs, goal, candidates)
+    distinct = sum(len(np.unique(candidates[i], axis=0)) for i in range(b))
+    assert model.rows == [b * j, distinct] and distinct < b * j / 3
+    np.testing.assert_allclose(once, every, rtol=1e-6, atol=1e-6)
+    assert once.shape == (b, j) and once.dtype == np.float32
+    assert len(np.unique(once[0])) == 1 and len(np.unique(once[1])) > 1
+    # Continuous candidates are scored row by row (no two are equal).
+    box = rng.uniform(-1, 1, (b, 4, 1, 6)).astype(np.float32)
+
+    class Linear:
+        def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            return (obs[:, None, :] + actions[:, :, :3]).cumsum(1)
+
+    got = score_with_model(Linear(), reward_box, obs, goal, box)
+    want = -(obs[:, None] + torch.from_numpy(box[:, :, 0, :3]) - goal[:, None]).abs().sum(-1)
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-6, atol=1e-6)
+
+
+def reward_box(obs, action, next_obs, goal):
+    return -(next_obs - goal).abs().sum(dim=1)
+
+
 def test_the_docs_planning_example_runs() -> None:
     """The Python block of docs/planning.md, as written."""
     from pathlib import Path

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from cdl.bench.timing import best_time
-from cdl.envs import ChemicalEnv, get_family
+from cdl.envs import ChemicalEnv, PhysicalEnv, get_family
 from cdl.models import CDL
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM, plan
 from cdl.spec import ActionSpec
@@ -114,23 +114,61 @@ def _model_rows() -> None:
     config = CEMConfig(**dict(family.planner))
     action = env.variables.action
 
-    def full_step() -> Any:
-        return plan(model, full_reward, obs, goal, CEM(action, 64, config, seed=0))
-
-    def abstract_step() -> Any:
-        return plan(abstract, abstract_reward, obs[:, kept], goal, CEM(action, 64, config, seed=0))
+    def step(m: Any, reward: Any, o: torch.Tensor, unique: bool) -> Any:
+        return plan(m, reward, o, goal, CEM(action, 64, config, seed=0), unique=unique)
 
     rows = [
-        ("full model (30 variables)", full_step),
-        (f"abstract model ({len(kept)} variables)", abstract_step),
+        ("full model (30 variables)", lambda: step(model, full_reward, obs, False)),
+        (
+            f"abstract model ({len(kept)} variables)",
+            lambda: step(abstract, abstract_reward, obs[:, kept], False),
+        ),
+        (
+            "abstract, repeats scored once",
+            lambda: step(abstract, abstract_reward, obs[:, kept], True),
+        ),
     ]
     print("\nplanning step with a CDL model, collider10, B = 64, Table 10 CEM (torch 1 thread)")
+    _time_rows(rows)
+    print(f"(target: abstract >= 0.8 x d / |phi| = {0.8 * 30 / len(kept):.1f}x the full model)")
+
+    # Physical goal reaching: L = 1 over 25 discrete actions (5 objects x 5 moves), so the
+    # J = 128 candidates of a problem hold at most 25 distinct ones.
+    physical = get_family("physical")
+    penv = PhysicalEnv(num_envs=64, seed=0)
+    penv.reset(seed=0)
+    pmodel = CDL(penv.variables, CDL.Config.for_env("physical"))
+    pmodel.cmi_ema.copy_(torch.from_numpy(penv.ground_truth_graph().astype(np.float32)))
+    pmodel.eval()
+    true_reward = physical.tasks["goal"].true_reward
+    assert true_reward is not None
+    reads, goal_reward = true_reward(penv)
+    pobs = torch.from_numpy(penv.observation())
+    pgoal = torch.from_numpy(penv.goal)
+    pconfig = CEMConfig(**dict(physical.planner))
+    paction = penv.variables.action
+
+    def preward(o: torch.Tensor, a: Any, n: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return goal_reward(n[:, list(reads)], g)
+
+    def pstep(unique: bool) -> Any:
+        return plan(pmodel, preward, pobs, pgoal, CEM(paction, 64, pconfig, seed=0), unique=unique)
+
+    print(
+        f"\nplanning step with a CDL model, physical ({paction.n} actions), B = 64, Table 10 "
+        "CEM (L = 1, J = 128, N = 10)"
+    )
+    every = ("every candidate row", lambda: pstep(False))
+    _time_rows([every, ("repeats scored once", lambda: pstep(True))])
+
+
+def _time_rows(rows: list[tuple[str, Any]]) -> None:
+    """Print each row's time per planning step, with its speed-up over the first row."""
     base = None
     for label, fn in rows:
         t = best_time(fn, repeats=3)
         base = base or t
-        print(f"{label:>28} {1e3 * t:>9.1f} ms/step {base / t:>6.2f}x  {1 / t:>6.1f} steps/s")
-    print(f"(target: abstract >= 0.8 x d / |phi| = {0.8 * 30 / len(kept):.1f}x the full model)")
+        print(f"{label:>30} {1e3 * t:>9.1f} ms/step {base / t:>6.2f}x  {1 / t:>6.1f} steps/s")
 
 
 def run(args: argparse.Namespace) -> None:

@@ -26,25 +26,49 @@ Reward = Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]
 
 
 def score_with_model(
-    model: Any, reward: Reward, obs: Tensor, goal: Tensor, candidates: npt.NDArray[Any]
+    model: Any,
+    reward: Reward,
+    obs: Tensor,
+    goal: Tensor,
+    candidates: npt.NDArray[Any],
+    *,
+    unique: bool = True,
 ) -> npt.NDArray[np.float32]:
     """Returns ``[B, J]`` of the candidates ``[B, J, L(, n)]`` from the states ``obs [B, d]``
     with goals ``goal [B, g]`` under ``model.rollout`` (a dynamics model, or an abstract one on
-    abstract states)."""
+    abstract states).
+
+    With ``unique`` (the default) and discrete actions, a sequence drawn more than once for a
+    problem is rolled out once: the CEM draws ``J`` sequences from a categorical belief, so
+    short horizons and concentrated beliefs repeat many (physical, ``L = 1``: at most 25
+    distinct of ``J = 128``). The model is deterministic, so the scores equal those of every
+    row rolled out (to float rounding of the differently sized batch)."""
     b, j, h = candidates.shape[:3]
-    actions = torch.from_numpy(candidates).reshape(b * j, h, *candidates.shape[3:])
-    start = obs.repeat_interleave(j, dim=0)
+    act_shape = candidates.shape[3:]
+    problem = np.repeat(np.arange(b), j)
+    flat = candidates.reshape(b * j, h, *act_shape)
+    inverse = None
+    if unique and candidates.dtype.kind in "iu" and not act_shape:
+        keys = np.concatenate([problem[:, None], flat.reshape(b * j, h)], axis=1)
+        rows, inverse = np.unique(keys, axis=0, return_inverse=True)
+        problem, flat = rows[:, 0], np.ascontiguousarray(rows[:, 1:], dtype=candidates.dtype)
+    index = torch.from_numpy(problem)
+    actions = torch.from_numpy(flat)
+    start = obs[index]
+    n = len(problem)
     with torch.no_grad():
-        states = model.rollout(start, actions)  # [B J, L, d]
+        states = model.rollout(start, actions)  # [rows, L, d]
         before = torch.cat([start[:, None], states[:, :-1]], dim=1)
-        goals = goal.repeat_interleave(j * h, dim=0)
-        flat = reward(
-            before.reshape(b * j * h, -1),
-            actions.reshape(b * j * h, *candidates.shape[3:]),
-            states.reshape(b * j * h, -1),
-            goals,
+        scores = reward(
+            before.reshape(n * h, -1),
+            actions.reshape(n * h, *act_shape),
+            states.reshape(n * h, -1),
+            goal[index].repeat_interleave(h, dim=0),
         )
-    return flat.reshape(b, j, h).sum(dim=2).to(torch.float32).numpy()
+    totals = scores.reshape(n, h).sum(dim=1).to(torch.float32).numpy()
+    if inverse is not None:
+        totals = totals[inverse.reshape(-1)]
+    return totals.reshape(b, j)
 
 
 def plan(
@@ -53,9 +77,12 @@ def plan(
     obs: Tensor,
     goal: Tensor,
     cem: CEM,
+    *,
+    unique: bool = True,
 ) -> npt.NDArray[Any]:
     """One planning step of ``cem`` (its ``B`` problems: ``obs [B, d]``, ``goal [B, g]``) with
-    the learned ``model`` and ``reward``: the action of every problem."""
+    the learned ``model`` and ``reward``: the action of every problem. ``unique``: roll out
+    each distinct candidate of a problem once (:func:`score_with_model`)."""
     if obs.ndim != 2 or obs.shape[0] != cem.num_problems:
         raise ValueError(
             f"obs must have shape [{cem.num_problems}, d] (one state per problem), "
@@ -63,7 +90,9 @@ def plan(
         )
     if goal.shape[0] != cem.num_problems:
         raise ValueError(f"goal must have {cem.num_problems} rows, got {tuple(goal.shape)}")
-    return cem.optimize(lambda cand: score_with_model(model, reward, obs, goal, cand))
+    return cem.optimize(
+        lambda cand: score_with_model(model, reward, obs, goal, cand, unique=unique)
+    )
 
 
 class SimulatorPlanner:
