@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -196,6 +197,13 @@ def test_tiny_grid_runs_skips_finished_and_reports(tmp_path, capsys) -> None:
     assert "Wall time of this invocation:" not in path.read_text()  # nothing ran
     with pytest.raises(ValueError, match="grid with other settings"):
         reproduce("chemical", tmp_path, Budget(steps=31, num_transitions=600, seeds=1), **kwargs)
+    # More seeds grow the grid: the finished seed's runs stay, the new seed's are added.
+    grown = dataclasses.replace(budget, seeds=2)
+    path = reproduce("chemical", tmp_path, grown, **kwargs)
+    assert "4 runs in the grid, 2 already finished" in capsys.readouterr().out
+    assert (tmp_path / "runs/chain/reg/seed0/result.json").stat().st_mtime_ns == before
+    assert "Evaluated runs: 4 of 4." in path.read_text()
+    assert json.loads((tmp_path / "grid.json").read_text())["budget"]["seeds"] == 2
 
 
 def test_tiny_grid_on_a_local_ray_instance(tmp_path, capsys) -> None:

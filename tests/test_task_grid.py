@@ -114,6 +114,15 @@ def test_the_task_grid_learns_reports_and_skips_finished_runs(tmp_path: Path) ->
     other = TaskBudget("test", rounds=2, num_envs=2, reward_updates=2, eval_episodes=2)
     with pytest.raises(ValueError, match=r"tasks\.json records a task grid with other settings"):
         reproduce_tasks(tmp_path, "quick", other, **kwargs)  # type: ignore[arg-type]
+    # Only the number of seeds may change between invocations (the grid grows by seeds).
+    from cdl.reproduce import settings_differ
+
+    record = json.loads((fam / "tasks.json").read_text())
+    more = json.loads(json.dumps(record))
+    more["dynamics_budget"]["seeds"] = 3
+    assert not settings_differ(record, more)
+    more["task_budget"]["rounds"] = 2
+    assert settings_differ(record, more)
 
 
 def test_references_count_once_per_seed_and_rising_curves_are_flagged() -> None:

@@ -159,7 +159,8 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
         "full} (or the physical env) x methods {cdl, reg, modular, gnn, mlp} x seeds, on a local "
         "Ray instance (one run per core) or a cluster (--address), and write DIR/report.md with "
         "the paper's Table 1 / App. Table 4 / Fig. 6 equivalents and figures. Finished runs are "
-        "skipped and checkpointed ones resumed, so rerunning the command continues.",
+        "skipped and checkpointed ones resumed, so rerunning the command continues; rerun "
+        "with more --seeds to add seeds to a grid (its other settings are fixed).",
     )
     p.add_argument(
         "env",

@@ -309,6 +309,19 @@ def run_job(job: Job) -> dict[str, Any]:
     }
 
 
+def settings_differ(stored: Any, given: Any) -> bool:
+    """Whether two grid records differ in more than their ``seeds``: a grid may grow (or
+    shrink) by seeds between invocations, since each run depends only on its own seed, and
+    its report covers the seeds of the latest."""
+
+    def strip(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: strip(v) for k, v in value.items() if k != "seeds"}
+        return value
+
+    return bool(strip(stored) != strip(given))
+
+
 def _env_truth(config: Any) -> np.ndarray | None:
     env = config.family().make(1, config.seed, **config.env_arguments())
     return env.ground_truth_graph() if hasattr(env, "ground_truth_graph") else None
@@ -333,13 +346,13 @@ def reproduce(
     grid = {"env": env, "budget": budget.to_dict()}
     if grid_path.exists():
         stored = json.loads(grid_path.read_text())
-        if stored != grid:
+        if settings_differ(stored, grid):
             raise ValueError(
                 f"{root} holds a grid with other settings ({stored}); use another --out "
                 "or the same budget flags to continue it"
             )
-    else:
-        atomic_json(grid_path, grid)
+    if not grid_path.exists() or json.loads(grid_path.read_text()) != grid:
+        atomic_json(grid_path, grid)  # new, or the same grid with another number of seeds
     jobs = grid_jobs(env, root, budget, methods, graphs)
     todo = [j for j in jobs if not _finished(j)]
     if todo and not serial:

@@ -237,7 +237,7 @@ def reproduce_tasks(
     tasks alike."""
     from cdl._jobs import require_ray
     from cdl.envs import get_family
-    from cdl.reproduce import METHODS_ORDER, Budget
+    from cdl.reproduce import METHODS_ORDER, Budget, settings_differ
     from cdl.reproduce import reproduce as reproduce_dynamics
 
     tb = task_budget if task_budget is not None else dataclasses.replace(TASK_BUDGETS[budget])
@@ -274,7 +274,7 @@ def reproduce_tasks(
         fam_root.mkdir(parents=True, exist_ok=True)
         record = {"task_budget": dataclasses.asdict(tb), "dynamics_budget": dyn.to_dict()}
         record_path = fam_root / "tasks.json"
-        if record_path.exists() and json.loads(record_path.read_text()) != record:
+        if record_path.exists() and settings_differ(json.loads(record_path.read_text()), record):
             raise ValueError(
                 f"{record_path} records a task grid with other settings: use another --out "
                 "or the same budget flags to continue it"
