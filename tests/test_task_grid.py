@@ -102,6 +102,11 @@ def test_the_task_grid_learns_reports_and_skips_finished_runs(tmp_path: Path) ->
         "its model with the true reward",
     ):  # fmt: skip
         assert needle in text
+    ev = results["cdl"]["evaluation"]["id"]
+    share = ev["random"]["mean"] / ev["ceiling"]["mean"]
+    assert (
+        f"| random actions | | | {ev['random']['mean']:.2f} ± 0.00 | {share:.2f} ± 0.00 |" in text
+    )
     pngs = ("tasks-curves-collider.png", "tasks-rewards-collider.png")
     for png in (*pngs, "tasks-true-reward-collider.png"):
         assert (fam / "figures" / png).stat().st_size > 1000

@@ -460,7 +460,8 @@ def build_task_report(
             row += f" {_ms(steps90, 0)} | {_ms([r['learn_time_s'] for r in rs], 0)} |"
             lines.append(row)
         refs = f"| true-simulator planner (ceiling) | | | {_ms(ceiling_id)} | 1 |"
-        rand = f"| random actions | | | {_ms(random_id)} | |"
+        random_share = [r / c for r, c in zip(random_id, ceiling_id, strict=False) if c]
+        rand = f"| random actions | | | {_ms(random_id)} | {_ms(random_share)} |"
         if has_ood:
             refs += f" {_ms(_evaluation(any_runs, 'ood', 'ceiling'))} | |"
             rand += f" {_ms(_evaluation(any_runs, 'ood', 'random'))} | |"
@@ -501,7 +502,11 @@ def build_task_report(
         conds = ("id", "ood") if has_ood else ("id",)
         ceiling = {c.upper(): _evaluation(any_runs, c, "ceiling") for c in conds}
         for key, name, what in (
-            ("agent", "tasks-rewards", "ID and OOD episode rewards"),
+            (
+                "agent",
+                "tasks-rewards",
+                "ID and OOD episode rewards" if has_ood else "ID episode rewards",
+            ),
             ("true_reward", "tasks-true-reward", "each model with the true reward"),
         ):
             bars = {
