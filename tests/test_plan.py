@@ -206,6 +206,73 @@ def test_repeated_candidates_are_rolled_out_once_with_the_same_scores() -> None:
     np.testing.assert_allclose(got, want.numpy(), rtol=1e-6, atol=1e-6)
 
 
+def test_stepwise_models_step_each_distinct_prefix_once() -> None:
+    """A model whose rollout is its predict step by step is stepped once per distinct prefix
+    (problem and first k actions); a CDL model and its abstraction score as every row does."""
+    from cdl.models import CDL
+    from cdl.plan import score_with_model
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3 + 6, 3)
+
+    class Stepwise:
+        stepwise_rollout = True
+
+        def __init__(self) -> None:
+            self.rows: list[int] = []
+
+        def predict(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            self.rows.append(len(obs))
+            one_hot = torch.nn.functional.one_hot(action, 6).float()
+            return torch.tanh(net(torch.cat([obs, one_hot], 1)))
+
+        def rollout(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            states, state = [], obs
+            for t in range(actions.shape[1]):
+                state = self.predict(state, actions[:, t])
+                states.append(state)
+            return torch.stack(states, 1)
+
+    def reward(obs, action, next_obs, goal):
+        return -(next_obs - goal).abs().sum(dim=1) + 0.1 * action.float() + obs[:, 0]
+
+    rng = np.random.default_rng(1)
+    b, j, h = 4, 50, 3
+    candidates = rng.integers(0, 4, (b, j, h))
+    candidates[:, :, 0] = rng.integers(0, 2, (b, j))  # two first actions per problem
+    obs, goal = torch.randn(b, 3), torch.randn(b, 3)
+    model = Stepwise()
+    every = score_with_model(model, reward, obs, goal, candidates, unique=False)
+    assert model.rows == [b * j] * h
+    model.rows.clear()
+    once = score_with_model(model, reward, obs, goal, candidates)
+    prefixes = [
+        sum(len(np.unique(candidates[i, :, : t + 1], axis=0)) for i in range(b)) for t in range(h)
+    ]
+    assert model.rows == prefixes and prefixes[0] == 2 * b
+    np.testing.assert_allclose(once, every, rtol=1e-5, atol=1e-5)
+
+    # A CDL model of chemical collider4 with the true graph, and its abstraction.
+    env = ChemicalEnv(num_envs=3, num_objects=4, graph="collider", seed=0)
+    env.reset(seed=0)
+    cdl = CDL(env.variables, CDL.Config.for_env("chemical", "collider"))
+    cdl.cmi_ema.copy_(torch.from_numpy(env.ground_truth_graph().astype(np.float32)))
+    cdl.eval()
+    abstract = cdl.abstract_model()
+    kept = torch.from_numpy(abstract.kept)
+    states = torch.from_numpy(env.observation())
+    goals = torch.from_numpy(env.goal)
+    cand = rng.integers(0, env.variables.action.n, (3, 64, 3))
+    cand[:, 32:] = cand[:, :32]  # repeats
+
+    def match(o, a, n, g):
+        return (n[:, : g.shape[1]] == g).sum(dim=1).float() + o[:, 0]
+
+    for m, x in ((cdl, states), (abstract, states[:, kept])):
+        want = score_with_model(m, match, x, goals, cand, unique=False)
+        np.testing.assert_allclose(score_with_model(m, match, x, goals, cand), want, atol=1e-5)
+
+
 def reward_box(obs, action, next_obs, goal):
     return -(next_obs - goal).abs().sum(dim=1)
 

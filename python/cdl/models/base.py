@@ -100,6 +100,10 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
     static_targets: Tensor
     threshold: float | None
     """Edge threshold on :meth:`graph_scores`; ``None`` for methods without a graph."""
+    stepwise_rollout: ClassVar[bool] = True
+    """:meth:`rollout` is :meth:`predict` applied step by step, so a planner may step
+    candidate sequences that share a prefix once (:func:`cdl.plan.score_with_model`). A
+    subclass whose rollout carries more than the predicted state sets it ``False``."""
 
     def __init__(self, spec: VariableSpec, config: ModelConfig) -> None:
         super().__init__()

@@ -560,6 +560,9 @@ class AbstractDynamics(torch.nn.Module):
     """
 
     _kept: Tensor
+    stepwise_rollout = True
+    """:meth:`rollout` is :meth:`predict` step by step (the kept set is closed under parents,
+    so a kept variable's prediction never reads the dropped ones)."""
 
     def __init__(self, model: CDL, kept: npt.ArrayLike) -> None:
         super().__init__()

@@ -41,8 +41,12 @@ def score_with_model(
     With ``unique`` (the default) and discrete actions, a sequence drawn more than once for a
     problem is rolled out once: the CEM draws ``J`` sequences from a categorical belief, so
     short horizons and concentrated beliefs repeat many (physical, ``L = 1``: at most 25
-    distinct of ``J = 128``). The model is deterministic, so the scores equal those of every
-    row rolled out (to float rounding of the differently sized batch)."""
+    distinct of ``J = 128``). A model whose ``rollout`` is its one-step ``predict`` applied
+    step by step (``model.stepwise_rollout``: every :class:`~cdl.models.DynamicsModel` and
+    abstract CDL) is stepped once per distinct prefix: sequences that share their first ``k``
+    actions share their first ``k`` predictions. The model is deterministic, so the scores
+    equal those of every row rolled out (to float rounding of the differently sized
+    batches)."""
     b, j, h = candidates.shape[:3]
     act_shape = candidates.shape[3:]
     problem = np.repeat(np.arange(b), j)
@@ -50,6 +54,8 @@ def score_with_model(
     inverse = None
     if unique and candidates.dtype.kind in "iu" and not act_shape:
         keys = np.concatenate([problem[:, None], flat.reshape(b * j, h)], axis=1)
+        if getattr(model, "stepwise_rollout", False):
+            return _score_by_prefix(model, reward, obs, goal, keys).reshape(b, j)
         rows, inverse = np.unique(keys, axis=0, return_inverse=True)
         problem, flat = rows[:, 0], np.ascontiguousarray(rows[:, 1:], dtype=candidates.dtype)
     index = torch.from_numpy(problem)
@@ -69,6 +75,30 @@ def score_with_model(
     if inverse is not None:
         totals = totals[inverse.reshape(-1)]
     return totals.reshape(b, j)
+
+
+def _score_by_prefix(
+    model: Any, reward: Reward, obs: Tensor, goal: Tensor, keys: npt.NDArray[Any]
+) -> npt.NDArray[np.float32]:
+    """Summed rewards ``[M]`` of the rows ``keys [M, 1 + L]`` (the problem, then the discrete
+    action sequence), stepping ``model.predict`` once per distinct prefix."""
+    total: Tensor | None = None
+    states, state_of_row = obs, keys[:, 0]  # before step 0: each problem's own state
+    with torch.no_grad():
+        for t in range(keys.shape[1] - 1):
+            prefixes, first, inverse = np.unique(
+                keys[:, : t + 2], axis=0, return_index=True, return_inverse=True
+            )
+            inverse = inverse.reshape(-1)
+            before = states[torch.from_numpy(state_of_row[first])]
+            action = torch.from_numpy(np.ascontiguousarray(prefixes[:, t + 1]))
+            after = model.predict(before, action)
+            step = reward(before, action, after, goal[torch.from_numpy(prefixes[:, 0])])
+            step = step[torch.from_numpy(inverse)]
+            total = step if total is None else total + step
+            states, state_of_row = after, inverse
+    assert total is not None
+    return total.to(torch.float32).numpy()
 
 
 def plan(
