@@ -124,7 +124,7 @@ def _model_rows() -> None:
             lambda: step(abstract, abstract_reward, obs[:, kept], False),
         ),
         (
-            "abstract, repeats scored once",
+            "abstract, each prefix once",
             lambda: step(abstract, abstract_reward, obs[:, kept], True),
         ),
     ]
@@ -159,7 +159,7 @@ def _model_rows() -> None:
         "CEM (L = 1, J = 128, N = 10)"
     )
     every = ("every candidate row", lambda: pstep(False))
-    _time_rows([every, ("repeats scored once", lambda: pstep(True))])
+    _time_rows([every, ("each distinct one once", lambda: pstep(True))])
 
 
 def _time_rows(rows: list[tuple[str, Any]]) -> None:

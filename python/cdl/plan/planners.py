@@ -83,17 +83,19 @@ def _score_by_prefix(
     """Summed rewards ``[M]`` of the rows ``keys [M, 1 + L]`` (the problem, then the discrete
     action sequence), stepping ``model.predict`` once per distinct prefix."""
     total: Tensor | None = None
-    states, state_of_row = obs, keys[:, 0]  # before step 0: each problem's own state
+    problem = keys[:, 0]
+    states, state_of_row = obs, problem  # before step 0: each problem's own state
+    n_actions = int(keys[:, 1:].max()) + 1
     with torch.no_grad():
         for t in range(keys.shape[1] - 1):
-            prefixes, first, inverse = np.unique(
-                keys[:, : t + 2], axis=0, return_index=True, return_inverse=True
-            )
+            # A prefix is (the prefix before it, this action): one int64 key below M x actions.
+            key = state_of_row * n_actions + keys[:, t + 1]
+            _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
             inverse = inverse.reshape(-1)
             before = states[torch.from_numpy(state_of_row[first])]
-            action = torch.from_numpy(np.ascontiguousarray(prefixes[:, t + 1]))
+            action = torch.from_numpy(np.ascontiguousarray(keys[first, t + 1]))
             after = model.predict(before, action)
-            step = reward(before, action, after, goal[torch.from_numpy(prefixes[:, 0])])
+            step = reward(before, action, after, goal[torch.from_numpy(problem[first])])
             step = step[torch.from_numpy(inverse)]
             total = step if total is None else total + step
             states, state_of_row = after, inverse
