@@ -71,7 +71,7 @@ def score_with_model(
             states.reshape(n * h, -1),
             goal[index].repeat_interleave(h, dim=0),
         )
-    totals = scores.reshape(n, h).sum(dim=1).to(torch.float32).numpy()
+    totals = scores.reshape(n, h).sum(dim=1).to(torch.float32).cpu().numpy()
     if inverse is not None:
         totals = totals[inverse.reshape(-1)]
     return totals.reshape(b, j)
@@ -100,7 +100,7 @@ def _score_by_prefix(
             total = step if total is None else total + step
             states, state_of_row = after, inverse
     assert total is not None
-    return total.to(torch.float32).numpy()
+    return total.to(torch.float32).cpu().numpy()
 
 
 def plan(
