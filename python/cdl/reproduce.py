@@ -344,14 +344,13 @@ def reproduce(
     root.mkdir(parents=True, exist_ok=True)
     grid_path = root / "grid.json"
     grid = {"env": env, "budget": budget.to_dict()}
-    if grid_path.exists():
-        stored = json.loads(grid_path.read_text())
-        if settings_differ(stored, grid):
-            raise ValueError(
-                f"{root} holds a grid with other settings ({stored}); use another --out "
-                "or the same budget flags to continue it"
-            )
-    if not grid_path.exists() or json.loads(grid_path.read_text()) != grid:
+    stored = json.loads(grid_path.read_text()) if grid_path.exists() else None
+    if stored is not None and settings_differ(stored, grid):
+        raise ValueError(
+            f"{root} holds a grid with other settings ({stored}); use another --out "
+            "or the same budget flags to continue it"
+        )
+    if stored != grid:
         atomic_json(grid_path, grid)  # new, or the same grid with another number of seeds
     jobs = grid_jobs(env, root, budget, methods, graphs)
     todo = [j for j in jobs if not _finished(j)]
