@@ -186,3 +186,55 @@ def test_large_graph_runs() -> None:
     g = rng.random((1000, 1001)) < 0.05
     p = graph.partition(g)
     assert len(p.controllable) + len(p.action_relevant) + len(p.action_irrelevant) == 1000
+
+
+@st.composite
+def scores_and_groups(draw: st.DrawFn) -> tuple[np.ndarray, list[list[int]]]:
+    d = draw(st.integers(1, 12))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    labels = rng.integers(0, draw(st.integers(1, d)), size=d)
+    groups = [np.flatnonzero(labels == k).tolist() for k in np.unique(labels)]
+    return rng.random((d, d + 1)), [groups[i] for i in rng.permutation(len(groups))]
+
+
+@settings(max_examples=100, deadline=None)
+@given(scores_and_groups(), st.floats(0.0, 1.0))
+def test_object_graph_matches_a_reference_and_commutes_with_thresholding(
+    case: tuple[np.ndarray, list[list[int]]], threshold: float
+) -> None:
+    scores, groups = case
+    d, k = scores.shape[0], len(groups)
+    edges = scores >= threshold
+    reference = np.zeros((k, k + 1), dtype=bool)
+    for row, effects in enumerate(groups):
+        for j in effects:
+            for col, causes in enumerate(groups):
+                reference[row, col] |= any(edges[j, i] for i in causes)
+            reference[row, k] |= bool(edges[j, d])
+    np.testing.assert_array_equal(graph.object_graph(edges, groups), reference)
+    np.testing.assert_array_equal(graph.object_graph(scores, groups) >= threshold, reference)
+
+
+def test_object_groups_of_the_manipulation_scene() -> None:
+    from cdl.envs.manipulation.layout import OBJECT_NAMES, object_slices, variables
+
+    groups = graph.object_groups(variables().names)
+    assert tuple(groups) == OBJECT_NAMES
+    assert groups == {n: list(range(s.start, s.stop)) for n, s in object_slices().items()}
+    assert graph.object_groups(["a", "b_x", "b_y", "c_d_e"]) == {
+        "a": [0],
+        "b": [1, 2],
+        "c_d": [3],
+    }
+
+
+def test_object_graph_rejects_bad_groups() -> None:
+    g = np.zeros((3, 4), dtype=bool)
+    with pytest.raises(ValueError, match=r"missing \[2\], repeated or out of range \[1\]"):
+        graph.object_graph(g, [[0, 1], [1]])
+    with pytest.raises(ValueError, match=r"out of range \[5\]"):
+        graph.object_graph(g, [[0, 1, 2, 5]])
+    with pytest.raises(ValueError, match="at least one variable"):
+        graph.object_graph(g, [[0, 1, 2], []])
+    with pytest.raises(ValueError, match="names\\[1\\]"):
+        graph.object_groups(["a", ""])

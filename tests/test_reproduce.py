@@ -83,6 +83,9 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     assert "Evaluated runs: 4 of 4." in text
     assert "| Modular |" not in text
     assert "the ground truth has every edge" not in text
+    # The partition: the false positive a -> c makes c controllable, in both seeds.
+    assert "| Chemical (collider) | Reg | C: 2 R: 0 I: 1 | 66.7 ± 0.0 % | c as C (2) |" in text
+    assert "objects.png" not in text  # one variable per object: no object-level figure
     for name in (
         "graph-collider-reg.png",
         "prediction-collider.png",
@@ -91,6 +94,21 @@ def test_report_on_a_fake_grid(tmp_path) -> None:
     ):
         assert (tmp_path / "figures" / name).stat().st_size > 1000
         assert f"figures/{name}" in text
+
+
+def test_report_draws_the_graph_between_objects(tmp_path) -> None:
+    """Variables named ``obj_x, obj_y, other`` form two objects: the report adds their graph."""
+    _fake_run(tmp_path, "collider", "reg", 0, np.random.default_rng(0))
+    path = tmp_path / "runs/collider/reg/seed0/result.json"
+    result = json.loads(path.read_text())
+    result["variables"] = ["obj_x", "obj_y", "other"]
+    path.write_text(json.dumps(result))
+    budget = Budget(steps=20, num_transitions=100, seeds=1, num_starts=100, horizon=2)
+    text = build_report(tmp_path, "chemical", budget, methods=("reg",), graphs=("collider",))
+    text = text.read_text()
+    assert "| Reg | C: 2 R: 0 I: 1 | 66.7 ± 0.0 % | other as C (1) |" in text
+    figure = tmp_path / "figures" / "graph-collider-reg-objects.png"
+    assert figure.stat().st_size > 1000 and f"figures/{figure.name}" in text
 
 
 def test_report_flags_a_dense_truth(tmp_path) -> None:

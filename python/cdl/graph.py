@@ -18,7 +18,8 @@ The abstraction keeps ``phi(s) = (s^C, s^R)``. The algorithms run in Rust (``cdl
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,8 @@ __all__ = [
     "as_graph",
     "format_graph",
     "influence",
+    "object_graph",
+    "object_groups",
     "paper_example",
     "partition",
 ]
@@ -163,6 +166,56 @@ def influence(
         MAX_INFLUENCE_ENTRIES // (d * (d + 1)),
     )
     return _core.graph_influence(g, int(steps))
+
+
+def object_groups(names: Sequence[str]) -> dict[str, list[int]]:
+    """The state variables grouped into objects by name: ``eef_x``, ``eef_y``, ``eef_z`` form
+    ``eef``. An object is the part of a name before its last ``_``; a name without one is an
+    object of its own. Groups keep the order in which their first variables appear."""
+    groups: dict[str, list[int]] = {}
+    for index, name in enumerate(names):
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"names[{index}] must be a non-empty string, got {name!r}")
+        groups.setdefault(name.rpartition("_")[0] or name, []).append(index)
+    return groups
+
+
+def object_graph(
+    graph: npt.ArrayLike, groups: Mapping[str, Sequence[int]] | Sequence[Sequence[int]]
+) -> npt.NDArray[np.float64] | npt.NDArray[np.bool_]:
+    """The graph between objects: shape ``(k, k + 1)`` for ``k`` groups of state variables,
+    the last column the action, like the variable-level convention.
+
+    An object ``B`` depends on ``A`` when any variable of ``B`` depends on any variable of ``A``:
+    a boolean graph takes ``any`` over the block, a score matrix the ``max`` (so thresholding the
+    object-level scores gives the object-level graph of the thresholded scores). ``groups``
+    (e.g. from :func:`object_groups`) must cover every state variable exactly once."""
+    array = np.asarray(graph)
+    if array.dtype == np.bool_:
+        g = as_graph(array)
+    else:
+        as_graph(array, threshold=0.0)  # the shape, dtype and NaN checks
+        g = array.astype(np.float64)
+    d = g.shape[0]
+    members = [list(v) for v in (groups.values() if isinstance(groups, Mapping) else groups)]
+    if any(not m for m in members):
+        raise ValueError("groups: every group needs at least one variable")
+    counts = Counter(int(i) for m in members for i in m)
+    missing = sorted(set(range(d)) - set(counts))
+    extra = sorted(i for i, n in counts.items() if n > 1 or not 0 <= i < d)
+    if missing or extra:
+        raise ValueError(
+            f"groups must hold each of the {d} state variables exactly once: "
+            f"missing {missing}, repeated or out of range {extra}"
+        )
+    k = len(members)
+    out = np.zeros((k, k + 1), dtype=g.dtype)
+    for row, effects in enumerate(members):
+        block = g[effects]
+        for col, causes in enumerate(members):
+            out[row, col] = block[:, causes].max()
+        out[row, k] = block[:, d].max()
+    return out
 
 
 def paper_example() -> tuple[npt.NDArray[np.bool_], tuple[str, ...]]:

@@ -31,6 +31,7 @@ k-step prediction (App. D.2.2), parameter counts, and links to the figures in ``
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import datetime
 import json
@@ -519,8 +520,57 @@ class _Report:
         if not methods:
             return []
         return (
-            self._accuracy_table(methods) + self._quality_table(methods) + self._heatmaps(methods)
+            self._accuracy_table(methods)
+            + self._quality_table(methods)
+            + self._partition_table(methods)
+            + self._heatmaps(methods)
         )
+
+    def _partition_table(self, methods: list[str]) -> list[str]:
+        """The state partition (Sec. 3.2) read from each learned graph at the method's own
+        threshold, against the partition of the ground truth."""
+        from cdl.graph import partition
+
+        lines = [
+            "",
+            "## State partition read from the learned graphs",
+            "",
+            "Controllable / action-relevant / action-irrelevant variables of the graph at the "
+            "method's own threshold, against those of the ground truth: the share of variables "
+            "with the true label (mean ± std over seeds) and the variables any seed labels "
+            "otherwise (how many seeds do, and the label they get).",
+            "",
+            "| environment | method | true partition | labelled as in the truth | misplaced |",
+            "|---|---|---|---|---|",
+        ]
+        short = {"controllable": "C", "action_relevant": "R", "action_irrelevant": "I"}
+        rows = 0
+        for g in self.graphs:
+            for m in methods:
+                runs = self.results.get((g, m), [])
+                if not runs or runs[0].get("ground_truth") is None:
+                    continue
+                names = runs[0]["variables"]
+                truth = partition(np.asarray(runs[0]["ground_truth"], dtype=bool)).labels
+                shares: list[float] = []
+                wrong: collections.Counter[tuple[int, str]] = collections.Counter()
+                for r in runs:
+                    labels = partition(np.asarray(r["scores"]), float(r["threshold"])).labels
+                    pairs = list(enumerate(zip(truth, labels, strict=True)))
+                    shares.append(float(np.mean([a == b for _, (a, b) in pairs])))
+                    wrong.update((i, b) for i, (a, b) in pairs if a != b)
+                true_text = " ".join(
+                    f"{short[kind]}: {sum(t == kind for t in truth)}" for kind in short
+                )
+                misplaced = ", ".join(
+                    f"{names[i]} as {short[b]} ({n})" for (i, b), n in sorted(wrong.items())
+                )
+                lines.append(
+                    f"| {self.title(g)} | {self.label(m)} | {true_text} | "
+                    f"{_ms(shares, 100, 1)} % | {misplaced or '-'} |"
+                )
+                rows += 1
+        return lines if rows else []
 
     def _accuracy_table(self, methods: list[str]) -> list[str]:
         lines = [
@@ -608,7 +658,30 @@ class _Report:
                     path=self.fig_dir / name,
                 )
                 lines.append(self.figure(fig, name, f"{m} {_graph_dir(self.env, g)}"))
+                lines += self._object_heatmap(g, m, runs)
         return lines
+
+    def _object_heatmap(self, g: str | None, m: str, runs: list[dict]) -> list[str]:
+        """The same graphs between objects (Fig. 5 right) when the variables' names group
+        them into objects (``eef_x, eef_y, eef_z``: ``eef``; :func:`cdl.graph.object_groups`)."""
+        from cdl import plots
+        from cdl.graph import object_graph, object_groups
+
+        groups = object_groups(runs[0]["variables"])
+        if not 1 < len(groups) < len(runs[0]["variables"]):
+            return []
+        name = f"graph-{_graph_dir(self.env, g)}-{m}-objects.png"
+        fig = plots.graph_heatmap(
+            [object_graph(np.asarray(r["scores"], dtype=np.float64), groups) for r in runs],
+            object_graph(np.asarray(runs[0]["ground_truth"], dtype=bool), groups),
+            threshold=[_display_threshold(r) for r in runs],
+            names=list(groups),
+            titles=[f"seed {r['seed']}" for r in runs],
+            title=f"{self.label(m)} on {self.title(g)}, between objects (the largest score "
+            "of a block)",
+            path=self.fig_dir / name,
+        )
+        return ["", self.figure(fig, name, f"{m} {_graph_dir(self.env, g)} objects")]
 
     def prediction_section(self) -> list[str]:
         """Fig. 6 (1-step ID vs OOD), App. D.2.2 (k-step) and the learning curves."""
