@@ -268,6 +268,31 @@ def test_keep_freed_memory_serves_large_tensors_from_the_kept_heap() -> None:
     assert libc.mallinfo2().fordblks >= size
 
 
+def test_a_run_on_given_data_builds_one_env(tmp_path: Path, monkeypatch) -> None:
+    """Training on ``data=`` needs the env only for its variables, truth and parameters: one env,
+    not ``collect_envs`` (64 robosuite scenes hold about 9 GB), with the same run identity."""
+    from cdl.envs.registry import EnvFamily
+
+    built: list[int] = []
+    build = EnvFamily.build
+
+    def recording(self: EnvFamily, num_envs: int, *args: object, **kwargs: object) -> object:
+        built.append(num_envs)
+        return build(self, num_envs, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(EnvFamily, "build", recording)
+    train(small_config(tmp_path / "collected", 2, collect_envs=16))
+    assert built and set(built) == {16}
+    built.clear()
+    data = str(tmp_path / "collected" / "data")
+    train(small_config(tmp_path / "given", 2, collect_envs=16, data=data))
+    assert built and set(built) == {1}
+    runs = [json.loads((tmp_path / r / "run.json").read_text()) for r in ("collected", "given")]
+    assert runs[0]["env_params"] == runs[1]["env_params"]
+    truths = [json.loads((tmp_path / r / "result.json").read_text()) for r in ("collected", "given")]
+    assert truths[0]["ground_truth"] == truths[1]["ground_truth"] is not None
+
+
 def test_fused_and_autograd_training_agree(tmp_path: Path) -> None:
     """The fused update trains the same model as autograd, up to accumulated rounding."""
     fused = train(small_config(tmp_path / "fused", 20)).model

@@ -45,6 +45,7 @@ __all__ = [
     "build_env",
     "check_resume",
     "config_difference",
+    "env_count",
     "identity",
     "load_or_collect",
     "prepare",
@@ -176,10 +177,19 @@ def _stored_params(run_dir: Path) -> dict[str, npt.NDArray[Any]] | None:
         ) from exc
 
 
+def env_count(config: TrainConfig) -> int:
+    """How many envs a run builds: ``collect_envs`` where it may collect, one where it trains on
+    given data (``config.data``) and so needs the env only for its variables, ground truth and
+    parameters, which do not depend on the number of envs. (64 robosuite scenes hold about
+    9 GB.)"""
+    return 1 if config.data else config.collect_envs
+
+
 def build_env(config: TrainConfig, run_dir: Path | None) -> Any:
-    """The env of the run; rebuilt from ``env_params.npz`` when the run directory has one."""
+    """The env of the run (:func:`env_count` of them); rebuilt from ``env_params.npz`` when the
+    run directory has one."""
     params = _stored_params(run_dir) if run_dir is not None else None
-    return config.family().build(config.collect_envs, config.seed, config.env_arguments(), params)
+    return config.family().build(env_count(config), config.seed, config.env_arguments(), params)
 
 
 def _export(env: Any) -> dict[str, npt.NDArray[Any]] | None:
@@ -210,7 +220,7 @@ def _resume_env(config: TrainConfig, run_dir: Path) -> tuple[Any, Identity]:
     if params is None or recorded is None:
         # Never written (a crash right after train_config.json) or deleted: rebuilt from the
         # config, which determines the env.
-        env = config.family().build(config.collect_envs, config.seed, config.env_arguments())
+        env = config.family().build(env_count(config), config.seed, config.env_arguments())
         ident = identity(config, _export(env))
         if recorded is not None and recorded != ident:
             raise ValueError(
@@ -225,7 +235,7 @@ def _resume_env(config: TrainConfig, run_dir: Path) -> tuple[Any, Identity]:
             f"{run_dir / 'env_params.npz'} has changed: its digest is {ident['env_params']}, "
             f"{run_dir / 'run.json'} records {recorded['env_params']}"
         )
-    env = config.family().build(config.collect_envs, config.seed, config.env_arguments(), params)
+    env = config.family().build(env_count(config), config.seed, config.env_arguments(), params)
     return env, ident
 
 
@@ -266,7 +276,7 @@ def prepare(
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_json(config_path, config.to_dict())
-    env = config.family().build(config.collect_envs, config.seed, config.env_arguments())
+    env = config.family().build(env_count(config), config.seed, config.env_arguments())
     _remove(run_dir / "run.json")
     ident = _write_identity(run_dir, env, config)
     data = run_dir / "data"
