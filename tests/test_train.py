@@ -287,10 +287,11 @@ def test_a_run_on_given_data_builds_one_env(tmp_path: Path, monkeypatch) -> None
     data = str(tmp_path / "collected" / "data")
     train(small_config(tmp_path / "given", 2, collect_envs=16, data=data))
     assert built and set(built) == {1}
-    runs = [json.loads((tmp_path / r / "run.json").read_text()) for r in ("collected", "given")]
+    dirs = (tmp_path / "collected", tmp_path / "given")
+    runs = [json.loads((d / "run.json").read_text()) for d in dirs]
     assert runs[0]["env_params"] == runs[1]["env_params"]
-    truths = [json.loads((tmp_path / r / "result.json").read_text()) for r in ("collected", "given")]
-    assert truths[0]["ground_truth"] == truths[1]["ground_truth"] is not None
+    results = [json.loads((d / "result.json").read_text()) for d in dirs]
+    assert results[0]["ground_truth"] == results[1]["ground_truth"] is not None
 
 
 def test_fused_and_autograd_training_agree(tmp_path: Path) -> None:

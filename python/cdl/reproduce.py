@@ -480,7 +480,8 @@ class _Report:
             "|---|---|---|",
             f"| budget | {budget.name} | paper |",
             f"| training updates | {budget.steps:,} | {family.paper_steps:,} |",
-            f"| transitions | {budget.num_transitions:,} | {family.default_transitions:,} |",
+            f"| transitions | {budget.num_transitions:,} | "
+            f"{family.paper_transitions or family.default_transitions:,} |",
             f"| seeds | {budget.seeds} | 3 |",
             f"| prediction start states | {budget.num_starts:,} (or all held-out) | 5,000 |",
         ]
