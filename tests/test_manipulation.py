@@ -351,6 +351,52 @@ def test_env_with_task_returns_rewards_of_its_goal() -> None:
     env.close()
 
 
+def test_ood_reset_puts_the_markers_out_of_range_and_they_stay_there() -> None:
+    """``reset(options={"ood_marker_std": 1})``: the same episode as a plain reset with the
+    seed, except the markers' ``x, y``; a coordinate outside its range walks unclipped."""
+    env = ManipulationEnv(2, horizon=20, task="lift", seed=4)
+    base, _ = env.reset(seed=7)
+    goal = env.goal
+    ood, _ = env.reset(seed=7, options={"ood_marker_std": 1.0})
+    np.testing.assert_array_equal(ood[:, :14], base[:, :14])
+    np.testing.assert_array_equal(env.goal, goal)
+    start = ood[:, 14:23].reshape(2, 3, 3)
+    np.testing.assert_array_equal(start[..., 2], base[:, 14:23].reshape(2, 3, 3)[..., 2])
+    assert not np.array_equal(start[..., :2], base[:, 14:23].reshape(2, 3, 3)[..., :2])
+    for _ in range(5):
+        obs, *_ = env.step(np.zeros((2, 4), np.float32))
+    end = obs[:, 14:23].reshape(2, 3, 3)[..., :2]
+    outside = (start[..., :2] < MARKER_LOW) | (start[..., :2] > MARKER_HIGH)
+    assert outside.any()
+    # Five steps of N(0, 1e-4) per axis: within 0.1 of the start, never clipped back.
+    np.testing.assert_allclose(end[outside], start[..., :2][outside], atol=0.1)
+    assert ((end < MARKER_LOW) | (end > MARKER_HIGH))[outside].all()
+    with pytest.raises(ValueError, match="ood_marker_std must be a positive number"):
+        env.reset(options={"ood_marker_std": 0.0})
+    with pytest.raises(ValueError, match="reset_mask"):
+        env.reset(options={"ood_marker_std": 1.0, "reset_mask": np.ones(2, dtype=bool)})
+    env.close()
+
+
+@pytest.mark.parametrize(("task", "steps"), [("reach", 40), ("lift", 80), ("stack", 120)])
+def test_scripted_policy_does_each_task_on_the_robosuite_scene(task: str, steps: int) -> None:
+    """The scripted reference of the task evaluation on the robosuite scene (2 episodes per
+    task; the table-top test counts successes over 64): Reach ends within 3 cm (L1) of the
+    goal, Lift holds mov near the goal, Stack leaves mov resting on unm."""
+    env = ManipulationEnv(2, horizon=steps + 1, task=task, seed=11)
+    obs, _ = env.reset(seed=3)
+    policy = tasks.ScriptedTaskPolicy(task, 2)
+    for _ in range(steps):
+        obs, reward, *_ = env.step(policy.act(obs, env.goal))
+    if task == "reach":
+        assert (reward > 1 - np.tanh(0.3)).all(), reward
+    elif task == "lift":
+        assert tasks.mov_grasped(obs).all() and (reward > 0.7).all(), reward
+    else:
+        assert (reward == 2.0).all() and tasks.mov_on_unm(obs).all(), reward
+    env.close()
+
+
 def test_scene_snapshot_restores_in_place_and_refuses_what_it_cannot_copy(
     scene: TableTopScene,
 ) -> None:

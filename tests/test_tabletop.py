@@ -188,6 +188,52 @@ def test_ood_reset_draws_the_markers_far_and_keeps_the_rest() -> None:
     assert 0.89 < xy.var() < 1.12, f"variance {xy.var():.3f} of {n} draws"
     with pytest.raises(ValueError, match="ood_marker_std"):
         env.reset(options={"ood_marker_std": -1.0})
+    with pytest.raises(ValueError, match="reset_mask"):
+        env.reset(options={"ood_marker_std": 1.0, "reset_mask": np.ones(300, dtype=bool)})
+    # The markers stay where they were put: a coordinate outside its range walks unclipped
+    # (an ID marker stays clipped to its range).
+    start = ood[:, 14:23].reshape(-1, 3, 3)[..., :2]
+    for t in range(20):
+        obs, *_ = env.step(_actions(t, 300))
+    end = obs[:, 14:23].reshape(-1, 3, 3)[..., :2]
+    outside = np.abs(start) > np.array([0.35, 0.5]) + 0.2
+    assert outside.sum() > 100
+    assert (np.abs(end[outside]) > np.array([0.35, 0.5])[np.nonzero(outside)[2]]).all()
+    np.testing.assert_allclose(end[outside], start[outside], atol=0.2)
+    inside, _ = env.reset(seed=9)
+    for t in range(20):
+        inside, *_ = env.step(_actions(t, 300))
+    xy = inside[:, 14:23].reshape(-1, 3, 3)[..., :2]
+    assert (np.abs(xy) <= np.array([0.35, 0.5]) + 1e-6).all()
+
+
+@pytest.mark.parametrize("task", tasks.TASKS)
+def test_scripted_policy_solves_each_task_in_most_episodes(task: str) -> None:
+    """The scripted reference of the task evaluation (built from the collection skills):
+    over 64 episodes the final step's reward shows the task done (Reach and Push within 2 cm
+    in L1, Lift holding mov, Stack with mov resting on unm) in at least 80% of episodes, the
+    lower end of the 99.9% Clopper-Pearson interval."""
+    from scipy import stats
+
+    env = TableTopEnv(64, seed=0, task=task)
+    obs, _ = env.reset(seed=5)
+    policy = tasks.ScriptedTaskPolicy(task, 64)
+    for _ in range(env.episode_length - 1):
+        obs, reward, *_ = env.step(policy.act(obs, env.goal))
+    done = {
+        "reach": reward > 1 - np.tanh(0.2),
+        "push": reward > 1 - np.tanh(0.2),
+        "lift": tasks.mov_grasped(obs) & (reward > 0.7),
+        "stack": reward == 2.0,
+    }[task]
+    low = stats.binomtest(int(done.sum()), 64).proportion_ci(0.999, "exact").low
+    assert low > 0.8, (task, int(done.sum()))
+    with pytest.raises(ValueError, match="state and goal"):
+        policy.act(obs[:2], env.goal[:2])
+    with pytest.raises(ValueError, match="task"):
+        tasks.ScriptedTaskPolicy("pour", 2)
+    with pytest.raises(ValueError, match="num_envs"):
+        tasks.ScriptedTaskPolicy(task, 0)
 
 
 def test_tasks_are_registered_with_continuous_goals() -> None:
@@ -224,8 +270,9 @@ def test_reproduce_grid_on_the_tabletop(tmp_path: Path) -> None:
 def test_cdl_task_reach_runs_end_to_end_and_the_ceiling_beats_random(tmp_path: Path) -> None:
     """`cdl task` on the table-top: a tiny CDL run (10-step episodes, so task episodes are 10
     steps too), Reach with the Gaussian CEM of Table 10. The true-simulator planner (rapier
-    copies) beats random actions over the same 16 start states and goals by more than its
-    99.9% confidence bound; the learned agent's rewards and figures are written."""
+    copies) and the scripted policy beat random actions over the same 16 start states and goals
+    by more than their 99.9% confidence bound; the learned agent's rewards and figures are
+    written."""
     from cdl.tasks import TaskConfig, learn_task
     from cdl.train import FAST_SETTINGS, TrainConfig, train
 
@@ -248,8 +295,11 @@ def test_cdl_task_reach_runs_end_to_end_and_the_ceiling_beats_random(tmp_path: P
         assert len(ceiling) == len(rand) == 16
         # Reach pays at most 1 per step: a 10-step episode at most 10.
         assert ((ceiling >= 0) & (ceiling <= 10)).all() and ((rand >= 0) & (rand <= 10)).all()
-        diff = ceiling - rand
-        assert diff.mean() > 3.29 * diff.std(ddof=1) / np.sqrt(len(diff)), (cond, ceiling, rand)
+        for reference in ("ceiling", "scripted"):
+            ref = np.asarray(ev[reference]["episodes"])
+            assert len(ref) == 16 and ((ref >= 0) & (ref <= 10)).all()
+            diff = ref - rand
+            assert diff.mean() > 3.29 * diff.std(ddof=1) / np.sqrt(len(diff)), (cond, ref, rand)
     for name in ("curve.png", "rewards.png", "agent.safetensors", "result.json"):
         assert (tmp_path / "task" / name).stat().st_size > 100
     env = TableTopEnv(2, seed=0, task="reach")

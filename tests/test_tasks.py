@@ -74,6 +74,27 @@ def test_task_errors_and_the_cli(collider3: Path, tmp_path: Path, capsys) -> Non
         main(["task", "--model", str(tmp_path / "nothing"), "--no-progress"])
 
 
+def test_a_refused_abstraction_leaves_no_run_behind(tmp_path: Path) -> None:
+    """A dense model has no graph to abstract with: the refusal names the fix and writes
+    nothing, so the corrected command runs in the same directory without --overwrite."""
+    from cdl.cli import main
+
+    run = tmp_path / "mlp"
+    train(TrainConfig(
+        **{**FAST_SETTINGS, "model": {}}, method="mlp", num_objects=3, steps=5,
+        num_transitions=500,
+        env_kwargs={"episode_length": 4}, out=str(run), progress=False,
+    ))  # fmt: skip
+    out = tmp_path / "task"
+    argv = ["task", "--model", str(run), "--env-steps", "4", "--num-envs", "2"]
+    argv += ["--eval-episodes", "2", "--out", str(out), "--no-progress"]
+    with pytest.raises(SystemExit, match=r"needs a causal graph.*use abstraction='full'"):
+        main(argv)
+    assert not (out / "task_config.json").exists()
+    assert main([*argv, "--abstraction", "full"]) == 0
+    assert (out / "result.json").exists()
+
+
 def test_reward_predictor_encodes_and_learns_a_known_reward() -> None:
     """R(s, a, g) = 1[a == g]: learned to an L1 loss below 0.05 from 2,000 samples."""
     spec = VariableSpec([Variable("c", "categorical", 3), Variable("x", "continuous")],
@@ -288,7 +309,7 @@ def test_each_true_reward_is_the_env_reward_of_the_state_a_step_leads_to() -> No
         for task in family.tasks.values():
             if task.true_reward is None:
                 continue
-            env = family.make(8, 0)
+            env = family.make(4, 0, **task.env_kwargs)
             reads, reward = task.true_reward(env)
             scale = task.reward_scale(env)
             env.reset(seed=3)
@@ -297,15 +318,16 @@ def test_each_true_reward_is_the_env_reward_of_the_state_a_step_leads_to() -> No
                 goal = env.goal.copy()
                 a = env.variables.action
                 if a.is_discrete:
-                    act = rng.integers(0, a.n, 8)
+                    act = rng.integers(0, a.n, 4)
                 else:
-                    act = rng.uniform(a.low, a.high, (8, a.n))
+                    act = rng.uniform(a.low, a.high, (4, a.n)).astype(np.float32)
                 obs, r, *_ = env.step(act)
                 x = torch.as_tensor(np.asarray(obs)[:, list(reads)])
                 got = reward(x, torch.as_tensor(goal)).numpy()
                 np.testing.assert_allclose(got, r * scale, atol=1e-5)
             checked += 1
-    assert checked >= 2  # chemical Match and physical goal reaching
+    # chemical Match, physical goal reaching, the four manipulation tasks on both scenes
+    assert checked >= 10
 
 
 def test_a_task_without_ood_start_states_is_evaluated_in_distribution_only(

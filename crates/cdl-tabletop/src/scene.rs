@@ -226,7 +226,8 @@ impl Scene {
     /// One action step from `state` (23 values, written in place with the successor state).
     ///
     /// The mechanism, in order:
-    /// 1. `rand` and the markers take their random-walk steps, clipped to their ranges.
+    /// 1. `rand` and the markers take their random-walk steps, clipped to their ranges (a
+    ///    coordinate already outside its range walks unclipped).
     /// 2. The fingers move towards the commanded opening (`action[3]`: -1 open, +1 closed) by at
     ///    most [`FINGER_SPEED`]. Closing fingers stop at `unm` or `rand` between them; they push
     ///    `mov` between them towards the middle, and a gripper closed on it *holds* it.
@@ -248,12 +249,17 @@ impl Scene {
         let rand_old = read3(state, RAND);
         let q = 0.5 * (state[GRIPPER_L] - state[GRIPPER_R]);
 
-        // 1. Random walks.
+        // 1. Random walks. A coordinate outside its range (an out-of-distribution start
+        // state) walks unclipped, so that it stays out of distribution.
+        let axis = |x: f32, d: f32, lo: f32, hi: f32| {
+            if (lo..=hi).contains(&x) {
+                (x + d).clamp(lo, hi)
+            } else {
+                x + d
+            }
+        };
         let walk = |p: Vector2<f32>, d: [f32; 2], lo: Vector2<f32>, hi: Vector2<f32>| {
-            Vector2::new(
-                (p.x + d[0]).clamp(lo.x, hi.x),
-                (p.y + d[1]).clamp(lo.y, hi.y),
-            )
+            Vector2::new(axis(p.x, d[0], lo.x, hi.x), axis(p.y, d[1], lo.y, hi.y))
         };
         let r = walk(rand_old.xy(), noise.rand, OBJECT_LOW, OBJECT_HIGH);
         let rand_new = Vector3::new(r.x, r.y, rand_old.z);

@@ -161,6 +161,22 @@ fn markers_move_nothing_and_walk_inside_their_range() {
     assert_eq!(&s[RAND..RAND + 2], &[OBJECT_HIGH.x, OBJECT_HIGH.y]);
 }
 
+#[test]
+fn a_marker_outside_its_range_walks_unclipped() {
+    // An out-of-distribution start (x far outside, y inside): x takes the plain step and stays
+    // outside, y is clipped as before.
+    let mut s = state([0.0, 0.0, 0.03], [0.05, 0.0], [0.25, 0.35], [-0.25, 0.35]);
+    s[MARKERS[1]] = 2.5;
+    s[MARKERS[1] + 1] = 0.45;
+    let noise = Noise {
+        rand: [0.0, 0.0],
+        markers: [[0.0, 0.0], [-0.25, 0.25], [0.0, 0.0]],
+    };
+    Scene::new().step(&mut s, &[0.0; 4], &noise);
+    assert_eq!(s[MARKERS[1]], 2.25);
+    assert_eq!(s[MARKERS[1] + 1], MARKER_HIGH.y);
+}
+
 fn rollout(threads: usize, envs: usize, seed: u64) -> Vec<f32> {
     let mut env = TableTopEnv::new(envs, 40, 0.1, seed, Some(threads)).expect("valid");
     let mut obs = vec![0.0; envs * NUM_VARIABLES];

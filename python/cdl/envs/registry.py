@@ -106,6 +106,12 @@ class TaskSpec:
     ``reads`` and ``goal [N, g]``, on the task's scale. The evaluation plans with the learned
     model and this reward beside the agent (what a perfect reward predictor would reach with
     the model); ``None`` where the family gives none."""
+    scripted: Callable[[Any], Callable[[Any, Any], Any]] | None = None
+    """``scripted(env) -> act(obs, goal)``: a scripted reference policy for one batch of
+    ``env``'s episodes (a fresh one per batch), evaluated beside the agent where no
+    true-simulator planner can be afforded (manipulation:
+    :class:`cdl.envs.manipulation.tasks.ScriptedTaskPolicy`); ``None`` where the family gives
+    none."""
 
 
 def in_distribution_protocol(spec: VariableSpec) -> PredictionProtocol:

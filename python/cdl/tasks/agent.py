@@ -21,9 +21,11 @@ directory's layout and checks are :mod:`cdl.tasks.run_dir`'s.
 
 The agent is then evaluated on ``eval_episodes`` episodes from in-distribution start states and,
 where the task has an ``ood_reset``, as many out-of-distribution ones (chemical: positions from
-``N(0, 1000^2)``, as in the prediction evaluation), without exploration, beside the
-true-simulator planner (:class:`cdl.plan.SimulatorPlanner`, the ceiling) and uniformly random
-actions on the same episodes.
+``N(0, 1000^2)``, as in the prediction evaluation; manipulation: markers from ``N(0, 1)``),
+without exploration, beside the learned model planned with the task's true reward (where the
+task gives one), the true-simulator planner (:class:`cdl.plan.SimulatorPlanner`, the ceiling,
+where the family can copy its simulator), the task's scripted policy (where it has one:
+manipulation) and uniformly random actions on the same episodes.
 """
 
 from __future__ import annotations
@@ -318,16 +320,16 @@ def _learn(
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    env = make_env()
+    spec: VariableSpec = env.variables
+    d = len(spec)
+    kept = _kept(config, model, env, d)  # before the run directory: a refusal writes nothing
     ident: task_dir.TaskIdentity | None = None
     if run_dir is not None:
         model_checkpoint = checkpoint_dir(run)
         assert model_checkpoint is not None  # load_run found it
         ident = task_dir.identity(config, model_checkpoint, params)
         task_dir.prepare(config, run_dir, ident, resume, overwrite)
-    env = make_env()
-    spec: VariableSpec = env.variables
-    d = len(spec)
-    kept = _kept(config, model, env, d)
     kept_spec = VariableSpec([spec.state[i] for i in kept], spec.action)
     dynamics: Any = model if len(kept) == d else _Restricted(model, kept, d)
     abstract_model = getattr(model, "abstract_model", None)
@@ -470,6 +472,18 @@ def _learn(
             )
         return ceiling_planner[key].act(o, g)
 
+    scripted_policy: dict[int, tuple[Any, Any]] = {}
+
+    def scripted(env_: Any, o: Any, g: Any) -> Any:
+        # A fresh script per batch of episodes (a new env); the env is held so that its id is
+        # not reused by the next batch's.
+        key = id(env_)
+        if key not in scripted_policy:
+            scripted_policy.clear()
+            assert task.scripted is not None
+            scripted_policy[key] = (env_, task.scripted(env_))
+        return scripted_policy[key][1](o, g)
+
     random_rng = np.random.default_rng(config.seed + 2)
 
     def random_actions(env_: Any, o: Any, g: Any) -> Any:
@@ -505,6 +519,8 @@ def _learn(
             )  # fmt: skip
         if family.simulator is not None:
             row["ceiling"] = _run_episodes(make_env, n, b, options, seed, ceiling, scale)
+        if task.scripted is not None:
+            row["scripted"] = _run_episodes(make_env, n, b, options, seed, scripted, scale)
         row["random"] = _run_episodes(make_env, n, b, options, seed, random_actions, scale)
         evaluation[cond] = {k: {"mean": float(np.mean(v)), "episodes": v} for k, v in row.items()}
     summary["evaluation"] = evaluation

@@ -203,6 +203,31 @@ class ManipulationEnv(RustVectorEnv):
         return self._scene_core.goal.copy()
 
     @property
+    def episode_length(self) -> int:
+        """Steps per episode (``horizon``)."""
+        return self.horizon
+
+    def reset(
+        self, *, seed: int | Any = None, options: dict[str, Any] | None = None
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        """See :meth:`cdl.envs._vector.RustVectorEnv.reset`.
+
+        ``options["ood_marker_std"] = sigma`` starts out-of-distribution episodes, for every env
+        (no ``reset_mask`` with it): after the reset, env ``i`` draws its markers' ``x, y`` from
+        ``N(0, sigma^2)`` with its episode stream (the OOD states of the prediction protocol and
+        of the tasks). A marker outside its range walks unclipped, so it stays outside."""
+        options = dict(options or {})
+        sigma = tasks.pop_ood_marker_std(options)
+        obs, info = super().reset(seed=seed, options=options)
+        if sigma is None:
+            return obs, info
+        core = self._scene_core
+        for i, scene in enumerate(core.scenes):
+            scene.place_markers(core.streams[i].normal(0.0, sigma, size=(3, 2)))
+            self._obs[i] = scene.state(core._state)
+        return (self._obs.copy() if self.copy else self._obs), info
+
+    @property
     def scenes(self) -> list[TableTopScene]:
         """The robosuite scenes (for rendering or inspection; do not step them directly)."""
         return self._scene_core.scenes

@@ -7,10 +7,10 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol
+from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol, TaskSpec, TrueReward
 from cdl.spec import VariableSpec
 
-__all__ = ["FAMILY"]
+__all__ = ["FAMILY", "TASKS"]
 
 _ARCHITECTURE: dict[str, Any] = {
     "feature_dim": 128,
@@ -76,6 +76,52 @@ def _protocol(spec: VariableSpec) -> PredictionProtocol:
     return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0)
 
 
+def _true_reward(name: str) -> Any:
+    def make(env: Any) -> TrueReward:
+        from cdl.envs.manipulation.tasks import READS, torch_reward
+
+        return READS[name], lambda x, goal: torch_reward(name, x, goal.to(x.dtype))
+
+    return make
+
+
+def _scripted(name: str) -> Any:
+    def make(env: Any) -> Any:
+        from cdl.envs.manipulation.tasks import ScriptedTaskPolicy
+
+        return ScriptedTaskPolicy(name, env.num_envs).act
+
+    return make
+
+
+def _task(name: str, description: str, hidden: tuple[int, ...]) -> TaskSpec:
+    return TaskSpec(
+        name=name,
+        description=description,
+        reward_scale=lambda env: 1.0,
+        goal_classes=lambda env: (0, 0, 0),
+        reward_hidden=hidden,
+        # OOD episodes: the markers from N(0, 1), as in the prediction protocol.
+        ood_reset={"ood_marker_std": 1.0},
+        env_kwargs={"task": name},
+        true_reward=_true_reward(name),
+        scripted=_scripted(name),
+    )
+
+
+TASKS = {
+    "reach": _task("reach", "Reach (App. D.4): 1 - tanh(10 * L1(eef, goal))", (128, 64)),
+    "lift": _task("lift", "Lift (App. D.4): grasp mov and carry it to the goal", (64, 64, 64)),
+    "stack": _task("stack", "Stack (App. D.4): put mov on top of unm", (64, 64, 64)),
+    "push": _task(
+        "push", "Push: 1 - tanh(10 * L1(mov, goal)), the goal on the table", (64, 64, 64)
+    ),
+}
+"""The manipulation tasks of :mod:`cdl.envs.manipulation.tasks` (the table-top scene has the
+same): reward predictors of Table 10 (Reach [128, 64], Lift and Stack [64, 64, 64]), the true
+reward in torch and the scripted skill policy as references."""
+
+
 FAMILY = EnvFamily(
     name="manipulation",
     make=_make,
@@ -98,4 +144,5 @@ FAMILY = EnvFamily(
     paper_results=PAPER_RESULTS,
     # Table 10: L = 1, J = 128, K = 32, N = 10; exploration noise 0.03.
     planner={"horizon": 1, "candidates": 128, "elites": 32, "iterations": 10, "noise_std": 0.03},
+    tasks=TASKS,
 )

@@ -543,14 +543,26 @@ class TableTopScene(_RobosuiteManipulationEnv):
             if gaps.min() >= self.min_separation:
                 return np.concatenate([xy, np.full((3, 1), CUBE_HALF_SIZE)], axis=1)
 
+    def place_markers(self, xy: npt.ArrayLike) -> None:
+        """Put the markers' ``x, y`` (table frame, ``[3, 2]``) anywhere, also outside their
+        range: the out-of-distribution start states of the tasks. A coordinate outside its
+        range walks unclipped (see :meth:`step_atomic`), so it stays out of distribution."""
+        points = np.asarray(xy, dtype=np.float64)
+        markers = self._mocap[2:]
+        if points.shape != (len(markers), 2) or not np.isfinite(points).all():
+            raise ValueError(f"xy must be {len(markers)} x 2 finite numbers, got {xy!r}")
+        self.sim.data.mocap_pos[markers, :2] = TABLE_TOP[:2] + points
+
     def _random_walks(self) -> None:
         pos = self.sim.data.mocap_pos
         rand = self._mocap[1]
         step = self.rng.normal(0.0, np.sqrt(RAND_STEP_VARIANCE), 2)
-        pos[rand, :2] = np.clip(pos[rand, :2] + step, OBJECT_LOW, OBJECT_HIGH)
+        pos[rand, :2] = _walk(pos[rand, :2] - TABLE_TOP[:2], step, OBJECT_LOW, OBJECT_HIGH)
+        pos[rand, :2] += TABLE_TOP[:2]
         markers = self._mocap[2:]
         steps = self.rng.normal(0.0, np.sqrt(MARKER_STEP_VARIANCE), (len(markers), 2))
-        pos[markers, :2] = np.clip(pos[markers, :2] + steps, MARKER_LOW, MARKER_HIGH)
+        pos[markers, :2] = _walk(pos[markers, :2] - TABLE_TOP[:2], steps, MARKER_LOW, MARKER_HIGH)
+        pos[markers, :2] += TABLE_TOP[:2]
 
     def _inverse_kinematics(self, target: npt.NDArray[np.floating], iterations: int = 100) -> None:
         model, data = self.sim.model._model, self.sim.data._data
@@ -576,3 +588,15 @@ class TableTopScene(_RobosuiteManipulationEnv):
             jac = np.concatenate([jacp[:, cols], jacr[:, cols]])
             delta = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
             data.qpos[self._arm_qpos] += delta
+
+
+def _walk(
+    p: npt.NDArray[np.float64],
+    step: npt.NDArray[np.float64],
+    low: npt.NDArray[np.float64],
+    high: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """A random-walk step clipped to ``[low, high]``; a coordinate already outside the range
+    (an out-of-distribution start state) walks unclipped."""
+    inside = (p >= low) & (p <= high)
+    return np.where(inside, np.clip(p + step, low, high), p + step)

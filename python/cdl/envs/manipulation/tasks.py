@@ -24,20 +24,39 @@ uniform in the object range on the table; Stack on top of ``unm``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
+import torch
+from torch import Tensor
 
 from cdl.envs.manipulation.layout import CUBE_HALF_SIZE, EEF_HIGH, OBJECT_HIGH, OBJECT_LOW
-from cdl.envs.manipulation.skills import POINT_HIGH, POINT_LOW
+from cdl.envs.manipulation.skills import (
+    CLOSED,
+    HOVER,
+    OPEN,
+    POINT_HIGH,
+    POINT_LOW,
+    Grasp,
+    Lift,
+    Open,
+    Reach,
+    Skill,
+)
 
 __all__ = [
+    "READS",
     "TASKS",
+    "ScriptedTaskPolicy",
     "check_env_arguments",
     "gripper_open",
     "mov_grasped",
     "mov_on_unm",
+    "pop_ood_marker_std",
     "reward",
     "sample_goal",
+    "torch_reward",
 ]
 
 TASKS = ("reach", "lift", "stack", "push")
@@ -48,6 +67,14 @@ LIFT_MIN_HEIGHT = 0.1
 STACK_TOLERANCE = 0.01
 
 EEF, MOV, UNM = slice(0, 3), slice(5, 8), slice(8, 11)
+READS: dict[str, tuple[int, ...]] = {
+    "reach": (0, 1, 2),
+    "push": tuple(range(8)),
+    "lift": tuple(range(8)),
+    "stack": tuple(range(11)),
+}
+"""The state variables each task's reward reads: a prefix of the state (eef; eef, gripper and
+mov; eef, gripper, mov and unm)."""
 
 
 def check_env_arguments(num_envs: object, horizon: object, task: object, seed: object) -> None:
@@ -67,6 +94,24 @@ def check_env_arguments(num_envs: object, horizon: object, task: object, seed: o
         raise ValueError(f"seed must be None or an int >= 0, got {seed!r}")
 
 
+def pop_ood_marker_std(options: dict[str, Any]) -> float | None:
+    """Pop and check ``options["ood_marker_std"]`` of both table-top scenes' ``reset``: the
+    standard deviation of the markers' out-of-distribution ``x, y`` (``None`` when absent)."""
+    sigma = options.pop("ood_marker_std", None)
+    if sigma is None:
+        return None
+    if (
+        isinstance(sigma, bool)
+        or not isinstance(sigma, (int, float, np.integer, np.floating))
+        or not np.isfinite(sigma)
+        or sigma <= 0
+    ):
+        raise ValueError(f"ood_marker_std must be a positive number, got {sigma!r}")
+    if "reset_mask" in options:
+        raise ValueError("ood_marker_std resets every env: give no reset_mask with it")
+    return float(sigma)
+
+
 def _batch(state: npt.ArrayLike) -> npt.NDArray[np.float64]:
     s = np.asarray(state, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 23:
@@ -74,30 +119,39 @@ def _batch(state: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return s
 
 
-def _l1(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return np.abs(a - b).sum(axis=-1)
+def _open(x: Tensor) -> Tensor:
+    return (x[:, 3] - x[:, 4]) > OPEN_OPENING
+
+
+def _grasped(x: Tensor) -> Tensor:
+    near = torch.linalg.vector_norm(x[:, EEF] - x[:, MOV], dim=1) < GRASP_DISTANCE
+    return near & ((x[:, 3] - x[:, 4]) < GRASP_OPENING)
+
+
+def _on_unm(x: Tensor) -> Tensor:
+    offset = x[:, MOV] - x[:, UNM]
+    level = (offset[:, 2] - 2 * CUBE_HALF_SIZE).abs() < STACK_TOLERANCE
+    return level & (offset[:, :2].abs().amax(dim=1) < CUBE_HALF_SIZE)
+
+
+def _numpy(predicate: Any, state: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    return predicate(torch.from_numpy(_batch(state))).numpy()
 
 
 def gripper_open(state: npt.ArrayLike) -> npt.NDArray[np.bool_]:
     """``[B]`` whether the fingers are open."""
-    s = _batch(state)
-    return (s[:, 3] - s[:, 4]) > OPEN_OPENING
+    return _numpy(_open, state)
 
 
 def mov_grasped(state: npt.ArrayLike) -> npt.NDArray[np.bool_]:
     """``[B]`` whether ``mov`` sits between closed fingers."""
-    s = _batch(state)
-    near = np.linalg.norm(s[:, EEF] - s[:, MOV], axis=1) < GRASP_DISTANCE
-    return near & ((s[:, 3] - s[:, 4]) < GRASP_OPENING)
+    return _numpy(_grasped, state)
 
 
 def mov_on_unm(state: npt.ArrayLike) -> npt.NDArray[np.bool_]:
     """``[B]`` whether ``mov`` rests on top of ``unm``: centres within a cube's half size
     horizontally and ``mov`` one cube height above ``unm`` within ``STACK_TOLERANCE``."""
-    s = _batch(state)
-    offset = s[:, MOV] - s[:, UNM]
-    level = np.abs(offset[:, 2] - 2 * CUBE_HALF_SIZE) < STACK_TOLERANCE
-    return level & (np.abs(offset[:, :2]).max(axis=1) < CUBE_HALF_SIZE)
+    return _numpy(_on_unm, state)
 
 
 def sample_goal(
@@ -120,22 +174,102 @@ def sample_goal(
     raise ValueError(f"task must be one of {TASKS}, got {task!r}")
 
 
+def torch_reward(task: str, x: Tensor, goal: Tensor) -> Tensor:
+    """``[N]`` reward of App. D.4 for ``task`` in torch: ``x [N, k]`` holds the first
+    ``k = len(READS[task])`` state variables (any float dtype), ``goal [N, 3]``.
+
+    The one definition of the rewards: :func:`reward` evaluates it in float64 on numpy states,
+    the task agent's true-reward reference (:attr:`cdl.envs.TaskSpec.true_reward`) on the
+    states a model predicts."""
+    if task not in READS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    if task == "reach":
+        return 1.0 - torch.tanh(10.0 * (x[:, EEF] - goal).abs().sum(dim=-1))
+    if task == "push":
+        return 1.0 - torch.tanh(10.0 * (x[:, MOV] - goal).abs().sum(dim=-1))
+    l1_mov = (x[:, EEF] - x[:, MOV]).abs().sum(dim=-1)
+    approach = 0.1 * (1.0 - l1_mov / 1.2) * _open(x).to(x.dtype)
+    grasped = _grasped(x)
+    to_goal = 1.0 - (x[:, MOV] - goal).abs().sum(dim=-1) / 1.2
+    if task == "lift":
+        return torch.where(grasped, 0.3 + 0.5 * to_goal, approach)
+    stacked = ~grasped & _on_unm(x)
+    two = torch.full_like(to_goal, 2.0)
+    return torch.where(grasped, 0.35 + to_goal, torch.where(stacked, two, approach))
+
+
 def reward(task: str, state: npt.ArrayLike, goal: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """``[B]`` reward of App. D.4 for ``task`` in states ``[B, 23]`` with goals ``[B, 3]``."""
     s = _batch(state)
     g = np.asarray(goal, dtype=np.float64)
     if g.shape != (s.shape[0], 3):
         raise ValueError(f"goal must have shape [{s.shape[0]}, 3], got {g.shape}")
-    if task == "reach":
-        return 1.0 - np.tanh(10.0 * _l1(s[:, EEF], g))
-    if task == "push":
-        return 1.0 - np.tanh(10.0 * _l1(s[:, MOV], g))
-    if task not in TASKS:
+    if task not in READS:
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
-    approach = 0.1 * (1.0 - _l1(s[:, EEF], s[:, MOV]) / 1.2) * gripper_open(s)
-    grasped = mov_grasped(s)
-    to_goal = 1.0 - _l1(s[:, MOV], g) / 1.2
-    if task == "lift":
-        return np.where(grasped, 0.3 + 0.5 * to_goal, approach)
-    stacked = ~grasped & mov_on_unm(s)
-    return np.where(grasped, 0.35 + to_goal, np.where(stacked, 2.0, approach))
+    x = torch.from_numpy(np.ascontiguousarray(s[:, : len(READS[task])]))
+    return torch_reward(task, x, torch.from_numpy(g)).numpy()
+
+
+class ScriptedTaskPolicy:
+    """A scripted reference for a task, built from the collection skills
+    (:mod:`cdl.envs.manipulation.skills`): what a hand-written controller that knows the task
+    reaches, beside which a learned agent's episode reward can be read.
+
+    * Reach: ``Reach(goal)`` with the gripper open, then hold still;
+    * Lift: ``Grasp(mov)``, then ``Lift(goal)``, then hold with the gripper closed;
+    * Stack: ``Grasp(mov)``, ``Lift`` to ``HOVER`` above the goal, ``Lift(goal)`` (down onto
+      ``unm``), ``Open``, then hold still;
+    * Push: ``Grasp(mov)``, ``Lift`` to ``HOVER`` above the goal, ``Lift(goal)``, ``Open``.
+
+    One script per env of a batch; :meth:`reset` starts new episodes (the evaluation builds a
+    fresh policy per batch of episodes). Each script is planned on the goal of its episode's
+    first step.
+    """
+
+    def __init__(self, task: str, num_envs: int) -> None:
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        if (
+            isinstance(num_envs, bool)
+            or not isinstance(num_envs, (int, np.integer))
+            or num_envs < 1
+        ):
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        self.task = task
+        self.num_envs = int(num_envs)
+        self._plans: list[list[Skill]] | None = None
+        self._hold = np.full(self.num_envs, OPEN)
+
+    def reset(self) -> None:
+        """Forget the scripts: the next :meth:`act` plans new episodes."""
+        self._plans = None
+
+    def _plan(self, goal: npt.NDArray[np.float64]) -> list[Skill]:
+        goal = np.clip(goal, POINT_LOW, POINT_HIGH)
+        if self.task == "reach":
+            return [Reach(target=goal, gripper=OPEN)]
+        if self.task == "lift":
+            return [Grasp(obj=0), Lift(goal)]
+        above = np.append(goal[:2], min(goal[2] + HOVER, POINT_HIGH[2]))
+        return [Grasp(obj=0), Lift(above), Lift(goal), Open()]
+
+    def act(self, state: npt.ArrayLike, goal: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """``[B, 4]`` actions for states ``[B, 23]`` and goals ``[B, 3]``."""
+        s = _batch(state)
+        g = np.asarray(goal, dtype=np.float64)
+        if s.shape[0] != self.num_envs or g.shape != (self.num_envs, 3):
+            raise ValueError(
+                f"state and goal must have shapes [{self.num_envs}, 23] and "
+                f"[{self.num_envs}, 3], got {s.shape} and {g.shape}"
+            )
+        if self._plans is None:
+            self._plans = [self._plan(g[i]) for i in range(self.num_envs)]
+            self._hold[:] = OPEN
+        out = np.zeros((self.num_envs, 4), dtype=np.float32)
+        for i, plan in enumerate(self._plans):
+            action = None
+            while plan and (action := plan[0].act(s[i])) is None:
+                done = plan.pop(0)
+                self._hold[i] = OPEN if isinstance(done, (Open, Reach)) else CLOSED
+            out[i] = action if action is not None else (0.0, 0.0, 0.0, self._hold[i])
+        return out

@@ -232,12 +232,7 @@ class TableTopEnv(RustVectorEnv):
         ``x, y`` are drawn from ``N(0, sigma^2)`` (the OOD states of the prediction protocol and
         of the tasks), for every env (no ``reset_mask`` with it)."""
         options = dict(options or {})
-        sigma = options.pop("ood_marker_std", None)
-        if sigma is not None:
-            if not isinstance(sigma, (int, float)) or not np.isfinite(sigma) or sigma <= 0:
-                raise ValueError(f"ood_marker_std must be a positive number, got {sigma!r}")
-            if "reset_mask" in options:
-                raise ValueError("ood_marker_std resets every env: give no reset_mask with it")
+        sigma = tasks.pop_ood_marker_std(options)
         obs, info = super().reset(seed=seed, options=options)
         seeds = self._seeds(seed)
         if seeds is not None:
@@ -246,7 +241,7 @@ class TableTopEnv(RustVectorEnv):
             ]
         if sigma is not None:
             state = np.array(self._table.rust.observe())
-            draws = self._table._goal_rng.normal(0.0, float(sigma), size=(self.num_envs, 3, 2))
+            draws = self._table._goal_rng.normal(0.0, sigma, size=(self.num_envs, 3, 2))
             state[:, 14:23].reshape(self.num_envs, 3, 3)[..., :2] = draws
             self.set_state(state)
             obs = state.copy() if self.copy else self._obs
