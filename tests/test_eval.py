@@ -352,6 +352,82 @@ def test_ood_hurts_only_the_spuriously_dependent_model() -> None:
     assert evaluate_prediction(_toy_model(True), seg, protocol) == spurious
 
 
+def test_a_further_ood_setting_scores_its_own_start_states() -> None:
+    """An OODSetting is scored on the starts it selects, ID and OOD on the same ones: the
+    causal model is unaffected, the spurious one fails where the draw is far."""
+    from cdl.envs.registry import OODSetting
+    from cdl.eval.prediction import (
+        PredictionProtocol,
+        evaluate_prediction,
+        kstep_scores,
+        sample_segments,
+    )
+
+    seg = sample_segments(*_toy_data(num_episodes=100), num_starts=500, horizon=3)
+    seen: list[int] = []
+
+    def select(obs: np.ndarray, horizon: int) -> np.ndarray:
+        seen.append(horizon)
+        return obs[:, 0] == 0  # starts of color 0 only
+
+    setting = OODSetting(
+        name="far", description="x from +-1000", perturbed=(1,), scored=(0,), select=select,
+        draw=lambda obs, horizon, rng: np.full((len(obs), 1), 1000.0, dtype=np.float32),
+    )  # fmt: skip
+    protocol = PredictionProtocol((0,), "accuracy", (1,), (1.0,), 1.0, (setting,))
+    keep = seg.obs[:, 0] == 0
+    assert 0 < keep.sum() < 500
+    causal = evaluate_prediction(_toy_model(False), seg, protocol)["settings"]["far"]
+    spurious = evaluate_prediction(_toy_model(True), seg, protocol)["settings"]["far"]
+    assert seen == [3, 3] and causal["num_starts"] == int(keep.sum())
+    assert causal["scored"] == [0]
+    assert causal["id"] == causal["ood"] and causal["ood"]["accuracy"] == [1.0, 1.0, 1.0]
+    expected = kstep_scores(
+        _toy_model(True), seg.obs[keep], seg.actions[keep], seg.targets[keep], (0,)
+    )
+    assert spurious["id"] == expected
+    assert spurious["ood"]["accuracy"][0] == 0.0 and spurious["ood"]["accuracy"][1:] == [1.0, 1.0]
+    assert "settings" in protocol.to_dict()
+    none = OODSetting(
+        name="none", description="", perturbed=(1,), scored=(0,),
+        select=lambda obs, horizon: np.zeros(len(obs), dtype=bool),
+        draw=lambda obs, horizon, rng: np.zeros((len(obs), 1), dtype=np.float32),
+    )  # fmt: skip
+    empty = PredictionProtocol((0,), "accuracy", (1,), (1.0,), 1.0, (none,))
+    assert evaluate_prediction(_toy_model(True), seg, empty)["settings"]["none"] == {
+        "num_starts": 0,
+        "scored": [0],
+    }
+
+
+def test_manipulation_rand_setting_keeps_rand_out_of_reach() -> None:
+    """The manipulation protocol's second setting: the starts it keeps and every draw put
+    ``rand`` outside its range (the draws) and at least ``out_of_reach(horizon)`` from the
+    end-effector and ``mov`` (both), and ``rand``'s x, y are not scored."""
+    from cdl.envs.manipulation.family import out_of_reach
+    from cdl.envs.manipulation.layout import OBJECT_HIGH, variables
+    from cdl.eval.prediction import protocol_for
+
+    (setting,) = protocol_for("manipulation", variables()).settings
+    assert setting.perturbed == (11, 12) and not {11, 12} & set(setting.scored)
+    assert len(setting.scored) == 21
+    rng = np.random.default_rng(0)
+    obs = np.zeros((4000, 23), dtype=np.float32)
+    obs[:, [0, 1, 5, 6, 11, 12]] = rng.uniform(-0.4, 0.4, size=(4000, 6))
+    keep = setting.select(obs, 5)
+    radius = out_of_reach(5)
+    assert radius == pytest.approx(0.15 + np.sqrt(2) * 0.05 * 5)
+    far = lambda p, q: np.linalg.norm(p - q, axis=1) >= radius  # noqa: E731
+    rand = obs[:, 11:13]
+    np.testing.assert_array_equal(keep, far(rand, obs[:, 0:2]) & far(rand, obs[:, 5:7]))
+    assert 0 < keep.sum() < 4000
+    draw = setting.draw(obs, 5, np.random.default_rng(1))
+    assert draw.shape == (4000, 2) and (np.abs(draw) > OBJECT_HIGH).any(axis=1).all()
+    for at in (0, 5):
+        assert far(draw, obs[:, at : at + 2]).all()
+    np.testing.assert_array_equal(draw, setting.draw(obs, 5, np.random.default_rng(1)))
+
+
 def test_protocols_follow_the_paper() -> None:
     from cdl.eval.prediction import protocol_for
     from cdl.spec import ActionSpec, Variable, VariableSpec

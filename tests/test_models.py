@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -405,12 +406,50 @@ def test_fit_normalization_validates_shapes_and_is_saved(tmp_path) -> None:
     loaded = DynamicsModel.load(tmp_path / "m")
     torch.testing.assert_close(loaded.encoder.input_scale, model.encoder.input_scale)
     torch.testing.assert_close(loaded.heads.target_loc, model.heads.target_loc)
-    # A constant continuous column gets scale 1 (no division by zero).
+    # A constant continuous input gets scale 1 (no division by zero), a constant target 0.
     const = obs.numpy().copy()
     const[:, 1] = 4.0
     model.fit_normalization(const, const)
     assert float(model.encoder.input_scale[1]) == 1.0
     assert float(model.encoder.input_loc[1]) == pytest.approx(4.0)
+    x1 = list(model.heads.outputs).index(1)
+    assert float(model.heads.target_scale[x1, 0]) == 0.0
+
+
+@pytest.mark.parametrize("method", ["cdl", "reg", "modular", "gnn", "mlp", "nps"])
+@pytest.mark.parametrize(
+    ("residual", "std_relative"), [(True, False), (False, False), (True, True)]
+)
+def test_a_constant_target_is_predicted_exactly_untrained(
+    method: str, residual: bool, std_relative: bool
+) -> None:
+    """A continuous variable that never changes in the data (residual heads: ``x1(t+1) ==
+    x1(t)`` with ``x1`` varying across transitions, like a fixed cube's position; plain heads:
+    one value everywhere) is predicted exactly by an untrained model of every kind, whatever
+    its weights output: its target unit is 0. Before, the unit was 1, so the prediction was
+    off by the network's raw output in the variable's own units."""
+    torch.manual_seed(0)
+    spec = mixed_spec("continuous")
+    gen = torch.Generator().manual_seed(5)
+    obs, act = random_batch(spec, 256, gen)
+    nxt, _ = random_batch(spec, 256, gen)
+    if residual:
+        obs[:, 4] = torch.rand(256, generator=gen) - 0.5
+        nxt[:, 4] = obs[:, 4]
+    else:
+        obs[:, 4] = nxt[:, 4] = 0.25
+    cls = METHODS[method]
+    fields = {f.name for f in dataclasses.fields(cls.Config)}
+    config = {"residual": residual, "std_relative": std_relative}
+    if not set(config) <= fields:
+        pytest.skip(f"{method} has no residual / std_relative heads")
+    model = cls(spec, cls.Config(**config))
+    model.fit_normalization(obs.numpy(), nxt.numpy())
+    with torch.no_grad():
+        pred = model.predict(obs, act)
+        lp = model.log_prob(obs, act, nxt)
+    torch.testing.assert_close(pred[:, 4], nxt[:, 4])
+    assert torch.isfinite(lp).all()
 
 
 @pytest.mark.parametrize("action", ["discrete", "continuous"])

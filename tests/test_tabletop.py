@@ -265,6 +265,9 @@ def test_reproduce_grid_on_the_tabletop(tmp_path: Path) -> None:
     # Scored against the structural graph, with OOD states from the manipulation protocol.
     np.testing.assert_array_equal(np.array(result["ground_truth"]), ground_truth_graph())
     assert "ood" in json.dumps(result["evaluation"]["prediction"]).lower()
+    # The second OOD setting (rand out of reach) has its own start states and line.
+    rand = result["evaluation"]["prediction"]["settings"]["rand"]
+    assert 0 <= rand["num_starts"] <= 50 and "Further OOD setting `rand`" in text
 
 
 def test_cdl_task_reach_runs_end_to_end_and_the_ceiling_beats_random(tmp_path: Path) -> None:

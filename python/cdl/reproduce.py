@@ -691,7 +691,50 @@ class _Report:
             runs_g = {m: self.results[(g, m)] for m in self.order if (g, m) in self.results}
             if runs_g:
                 lines += self._one_step(g, runs_g) + self._table3(g, runs_g)
-                lines += self._k_step(g, runs_g) + self._curves(g)
+                lines += self._settings(runs_g) + self._k_step(g, runs_g) + self._curves(g)
+        return lines
+
+    def _settings(self, runs_g: dict[str, list[dict]]) -> list[str]:
+        """The protocol's further OOD settings (manipulation: ``rand`` out of reach), ID and
+        OOD on the start states each selects."""
+        first = next(iter(runs_g.values()))[0]["evaluation"]["prediction"]
+        if not first.get("settings"):
+            return []
+        described = {x["name"]: x["description"] for x in first["protocol"].get("settings", [])}
+        horizon = len(first["id"][first["metric"]])
+        unit = self.family.prediction_unit or first["metric"]
+        lines = []
+        for name in first["settings"]:
+            rows = []
+            for m, runs in runs_g.items():
+                done = [
+                    r["evaluation"]["prediction"]["settings"][name]
+                    for r in runs
+                    if "id" in r["evaluation"]["prediction"].get("settings", {}).get(name, {})
+                ]
+                if not done:
+                    continue
+                metric = first["metric"]
+                cells = [
+                    _ms([x[cond][metric][k] for x in done])
+                    for k in (0, horizon - 1)
+                    for cond in ("id", "ood")
+                ]
+                starts = "/".join(str(x["num_starts"]) for x in done)
+                rows.append(f"| {self.label(m)} | {starts} | " + " | ".join(cells) + " |")
+            head = f"Further OOD setting `{name}`: {described.get(name, name)}."
+            if not rows:
+                lines += [f"{head} No held-out start state qualifies.", ""]
+                continue
+            lines += [
+                f"{head} {unit} at k = 1 and k = {horizon}, mean ± std over seeds, ID and OOD "
+                "on the same start states (starts: per seed):",
+                "",
+                f"| method | starts | ID k=1 | OOD k=1 | ID k={horizon} | OOD k={horizon} |",
+                "|---|---|---|---|---|---|",
+                *rows,
+                "",
+            ]
         return lines
 
     def _table3(self, g: str | None, runs_g: dict[str, list[dict]]) -> list[str]:

@@ -37,6 +37,7 @@ from cdl.envs.chemical import ChemicalEnv
 from cdl.envs.physical import PhysicalEnv
 from cdl.envs.registry import (
     EnvFamily,
+    OODSetting,
     PredictionProtocol,
     TaskSpec,
     families,
@@ -84,6 +85,7 @@ __all__ = [
     "ChemicalEnv",
     "EnvFamily",
     "ManipulationEnv",
+    "OODSetting",
     "PhysicalEnv",
     "PredictionProtocol",
     "RustVectorEnv",

@@ -32,6 +32,7 @@ from cdl.spec import VariableSpec
 
 __all__ = [
     "EnvFamily",
+    "OODSetting",
     "PredictionProtocol",
     "TaskSpec",
     "families",
@@ -43,6 +44,35 @@ __all__ = [
 Metric = Literal["accuracy", "log_likelihood"]
 PaperMetrics = Mapping[str, tuple[float, float | None]]
 """``{metric: (mean, std)}`` of one method on one variant, as the paper reports them."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OODSetting:
+    """A further out-of-distribution condition of a :class:`PredictionProtocol`: the start
+    states ``select`` keeps, with the ``perturbed`` columns replaced by ``draw``'s values,
+    scored on the ``scored`` columns against the recorded successors.
+
+    ``select`` must keep only start states whose recorded successors of the scored variables
+    do not depend on the perturbed ones, whatever ``draw`` puts there (manipulation: ``rand``
+    out of reach of the end-effector and ``mov`` for the whole horizon, so that no contact
+    with it happens in the recorded episode nor in the perturbed one)."""
+
+    name: str
+    description: str
+    perturbed: tuple[int, ...]
+    scored: tuple[int, ...]
+    select: Callable[[Any, int], Any]
+    """``select(obs [N, d], horizon) -> bool [N]``: the start states the setting uses."""
+    draw: Callable[[Any, int, Any], Any]
+    """``draw(obs [n, d], horizon, rng) -> [n, len(perturbed)]``: the perturbed values."""
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "name": self.name,
+            "description": self.description,
+            "perturbed": list(self.perturbed),
+            "scored": list(self.scored),
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,15 +90,20 @@ class PredictionProtocol:
     """OOD noise scales; empty for an in-distribution-only protocol."""
     figure_sigma: float | None = None
     """The sigma of the paper's 1-step ID vs OOD figure."""
+    settings: tuple[OODSetting, ...] = ()
+    """Further OOD conditions, each on its own start states and scored variables."""
 
     def to_dict(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "scored": list(self.scored),
             "metric": self.metric,
             "perturbed": list(self.perturbed),
             "sigmas": list(self.sigmas),
             "figure_sigma": self.figure_sigma,
         }
+        if self.settings:
+            out["settings"] = [setting.to_dict() for setting in self.settings]
+        return out
 
 
 TrueReward = tuple[tuple[int, ...], Callable[[Any, Any], Any]]

@@ -20,7 +20,13 @@ ignores the spurious inputs keeps its ID performance (App. D.2.2). The protocol 
   the 1-step figure uses sigma = 1000;
 * physical: in-distribution only, every variable scored by accuracy;
 * manipulation: markers (variables named ``mkr*``) perturbed with sigma = 1, the other variables
-  scored by log-likelihood.
+  scored by log-likelihood; a second setting (``"settings"`` of the result) moves ``rand`` out of
+  its range and out of reach, on the start states where it stays out of reach (see
+  :mod:`cdl.envs.manipulation.family`).
+
+A protocol's further settings (:class:`~cdl.envs.registry.OODSetting`) are scored on the start
+states each selects, ID and OOD on the same states: ``"settings": {name: {"num_starts",
+"scored", "id", "ood"}}``.
 
 The start states and the OOD noise come from one seeded generator and do not depend on the model,
 so every method is scored on the same states, and evaluating twice gives the same numbers.
@@ -36,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from cdl.envs.registry import PredictionProtocol
+from cdl.envs.registry import OODSetting, PredictionProtocol
 from cdl.models.base import DynamicsModel
 from cdl.spec import VariableSpec
 
@@ -195,4 +201,28 @@ def evaluate_prediction(
             model, start, segments.actions, segments.targets, protocol.scored
         )
     out["ood"] = ood
+    if protocol.settings:
+        out["settings"] = {
+            setting.name: _setting_scores(model, segments, setting, seed, j)
+            for j, setting in enumerate(protocol.settings)
+        }
+    return out
+
+
+def _setting_scores(
+    model: DynamicsModel, segments: Segments, setting: OODSetting, seed: int, index: int
+) -> dict[str, object]:
+    """ID and OOD k-step scores of one :class:`~cdl.envs.registry.OODSetting` on the start
+    states it selects (the same states in both conditions)."""
+    horizon = int(segments.targets.shape[1])
+    keep = np.asarray(setting.select(segments.obs, horizon), dtype=bool)
+    out: dict[str, object] = {"num_starts": int(keep.sum()), "scored": list(setting.scored)}
+    if not keep.any():
+        return out
+    obs, actions, targets = segments.obs[keep], segments.actions[keep], segments.targets[keep]
+    start = obs.copy()
+    rng = np.random.default_rng([seed, 1_000 + index])
+    start[:, list(setting.perturbed)] = setting.draw(obs, horizon, rng)
+    out["id"] = kstep_scores(model, obs, actions, targets, setting.scored)
+    out["ood"] = kstep_scores(model, start, actions, targets, setting.scored)
     return out

@@ -195,8 +195,9 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
         ``mean + std * output`` with the mean and std of ``next_obs`` (of ``next_obs - obs``
         for residual heads), so that the network works in units of each variable's spread:
         a variable with std 0.01 is predicted as precisely, relative to its spread, as one
-        with std 1. The statistics are buffers (saved with the weights). A constant variable
-        gets scale 1. Categorical variables are untouched, and so is a model without an
+        with std 1. The statistics are buffers (saved with the weights). A constant input gets
+        scale 1; a constant target gets scale 0, so it is predicted as its constant (a residual
+        head: as unchanged). Categorical variables are untouched, and so is a model without an
         ``encoder`` and ``heads``. It also records :attr:`static_targets`, for every model.
         :func:`cdl.train.train` calls this once, before the first update.
         """
@@ -208,19 +209,22 @@ class DynamicsModel(torch.nn.Module, abc.ABC):
             return
         continuous = np.array([not v.is_categorical for v in self.spec.state])
 
-        def loc_scale(values: npt.NDArray[np.float64]) -> tuple[Tensor, Tensor]:
+        def loc_scale(values: npt.NDArray[np.float64], constant: float) -> tuple[Tensor, Tensor]:
             loc = np.where(continuous, values.mean(axis=0), 0.0)
             std = values.std(axis=0)
             small = std <= 1e-8 * np.maximum(1.0, np.abs(loc))
-            scale = np.where(continuous & ~small, std, 1.0)
+            scale = np.where(continuous & ~small, std, np.where(continuous, constant, 1.0))
             return (
                 torch.as_tensor(loc, dtype=torch.float32),
                 torch.as_tensor(scale, dtype=torch.float32),
             )
 
-        encoder.set_normalization(*loc_scale(x))
+        encoder.set_normalization(*loc_scale(x, 1.0))
         targets = y - x if heads.residual else y
-        loc, scale = loc_scale(targets)
+        # A target that never varies in the data is predicted as its constant: unit 0. With
+        # unit 1 the mean would be off by the network's output in the variable's own units (a
+        # residual head of a fixed cube's position, a few centimetres off, scored -870 nats).
+        loc, scale = loc_scale(targets, 0.0)
         out = list(heads.outputs)
         heads.set_normalization(loc[out], scale[out])
 

@@ -567,7 +567,9 @@ class VariableHeads(nn.Module):
             mean = mean + current
         log_std = self.log_std_min + self.log_std_span * torch.sigmoid(out[:, 1])
         if self.std_relative:
-            log_std = log_std + torch.log(self.target_scale)
+            # A constant target (unit 0) keeps the absolute range.
+            unit = torch.where(self.target_scale > 0, self.target_scale, 1.0)
+            log_std = log_std + torch.log(unit)
         return mean, log_std
 
     def logits(self, out: Tensor) -> Tensor:

@@ -7,7 +7,16 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from cdl.envs.registry import EnvFamily, PaperMetrics, PredictionProtocol, TaskSpec, TrueReward
+import numpy as np
+
+from cdl.envs.registry import (
+    EnvFamily,
+    OODSetting,
+    PaperMetrics,
+    PredictionProtocol,
+    TaskSpec,
+    TrueReward,
+)
 from cdl.spec import VariableSpec
 
 __all__ = ["FAMILY", "TASKS"]
@@ -63,9 +72,52 @@ PAPER_RESULTS: dict[tuple[str | None, str], PaperMetrics] = {
 }
 
 
+CONTACT_REACH = 0.15
+"""Metres around the end-effector (fingers included) and ``mov`` within which ``rand`` could be
+touched: a generous bound of the gripper's and a cube's extent."""
+
+
+def out_of_reach(horizon: int) -> float:
+    """The horizontal distance from the end-effector and ``mov`` beyond which ``rand`` cannot
+    be touched within ``horizon`` steps: ``CONTACT_REACH`` plus the most the end-effector moves
+    (``sqrt(2) * MAX_DISPLACEMENT`` per step; ``mov`` moves only with it)."""
+    from cdl.envs.manipulation.layout import MAX_DISPLACEMENT
+
+    return CONTACT_REACH + float(np.sqrt(2.0)) * MAX_DISPLACEMENT * horizon
+
+
+def _far(points: Any, obs: Any, radius: float) -> Any:
+    eef, mov = obs[:, 0:2], obs[:, 5:7]
+    d_eef = np.linalg.norm(points - eef, axis=1)
+    return (d_eef >= radius) & (np.linalg.norm(points - mov, axis=1) >= radius)
+
+
+def _rand_select(obs: Any, horizon: int) -> Any:
+    """Start states whose recorded ``rand`` is out of reach for the whole horizon."""
+    return _far(np.asarray(obs)[:, 11:13], np.asarray(obs), out_of_reach(horizon))
+
+
+def _rand_draw(obs: Any, horizon: int, rng: np.random.Generator) -> Any:
+    """``rand``'s ``x, y`` from ``N(0, 1)``, redrawn until outside its range and out of reach."""
+    from cdl.envs.manipulation.layout import OBJECT_HIGH
+
+    obs = np.asarray(obs)
+    radius = out_of_reach(horizon)
+    out = np.zeros((len(obs), 2))
+    todo = np.ones(len(obs), dtype=bool)
+    while todo.any():
+        draw = rng.normal(0.0, 1.0, size=(int(todo.sum()), 2))
+        outside = (np.abs(draw) > OBJECT_HIGH).any(axis=1)
+        ok = outside & _far(draw, obs[todo], radius)
+        index = np.flatnonzero(todo)[ok]
+        out[index] = draw[ok]
+        todo[index] = False
+    return out.astype(np.float32)
+
+
 def _protocol(spec: VariableSpec) -> PredictionProtocol:
     """Markers (variables named ``mkr*``) perturbed with sigma = 1, the other variables scored
-    by log-likelihood."""
+    by log-likelihood; a second setting moves ``rand`` out of its range and out of reach."""
     d = len(spec)
     perturbed = tuple(i for i in range(d) if spec[i].name.startswith("mkr"))
     if not perturbed:
@@ -73,7 +125,20 @@ def _protocol(spec: VariableSpec) -> PredictionProtocol:
             f"manipulation spec has no marker variables (names starting with 'mkr'): {spec.names}"
         )
     scored = tuple(i for i in range(d) if i not in perturbed)
-    return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0)
+    settings: tuple[OODSetting, ...] = ()
+    if spec.names[11:13] == ("rand_x", "rand_y"):
+        rand = OODSetting(
+            name="rand",
+            description="rand's x, y from N(0, 1), outside its range and out of reach of the "
+            "end-effector and mov, on the start states where the recorded rand is out of reach "
+            "too (the scored successors do not depend on where it is)",
+            perturbed=(11, 12),
+            scored=tuple(i for i in range(d) if i not in (11, 12)),
+            select=_rand_select,
+            draw=_rand_draw,
+        )
+        settings = (rand,)
+    return PredictionProtocol(scored, "log_likelihood", perturbed, (1.0,), 1.0, settings)
 
 
 def _true_reward(name: str) -> Any:

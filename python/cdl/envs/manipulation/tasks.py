@@ -11,7 +11,8 @@ All functions are vectorised over a batch of 23-variable states ``[B, 23]`` (tab
   with the goal on the table, like Reach's shaping for ``mov`` instead of the end-effector.
 * **Stack**: ``0.35 + 1.0 * (1 - L1(mov, g) / 1.2)`` while ``mov`` is grasped, ``2.0`` when
   ``mov`` rests (not grasped) on top of ``unm``, otherwise the Lift shaping term. The goal is the
-  resting position on top of ``unm``.
+  resting position on top of ``unm``; since ``unm`` never moves, "on top" is read from the goal
+  (the reward reads ``eef``, the fingers and ``mov`` only).
 
 Predicates (functions of the state only): ``mov`` is *grasped* when the end-effector is within
 ``GRASP_DISTANCE`` of its centre and the fingers are closed past ``GRASP_OPENING``; the gripper
@@ -71,10 +72,10 @@ READS: dict[str, tuple[int, ...]] = {
     "reach": (0, 1, 2),
     "push": tuple(range(8)),
     "lift": tuple(range(8)),
-    "stack": tuple(range(11)),
+    "stack": tuple(range(8)),
 }
-"""The state variables each task's reward reads: a prefix of the state (eef; eef, gripper and
-mov; eef, gripper, mov and unm)."""
+"""The state variables each task's reward reads: a prefix of the state (eef; or eef, gripper
+and mov)."""
 
 
 def check_env_arguments(num_envs: object, horizon: object, task: object, seed: object) -> None:
@@ -131,6 +132,15 @@ def _grasped(x: Tensor) -> Tensor:
 def _on_unm(x: Tensor) -> Tensor:
     offset = x[:, MOV] - x[:, UNM]
     level = (offset[:, 2] - 2 * CUBE_HALF_SIZE).abs() < STACK_TOLERANCE
+    return level & (offset[:, :2].abs().amax(dim=1) < CUBE_HALF_SIZE)
+
+
+def _at_goal(x: Tensor, goal: Tensor) -> Tensor:
+    """``mov`` within ``STACK_TOLERANCE`` of the goal's height and a cube's half size of it
+    horizontally: Stack's goal is the resting place on top of ``unm``, which never moves, so
+    this is :func:`mov_on_unm` read from the goal (and the reward reads no ``unm`` variable)."""
+    offset = x[:, MOV] - goal
+    level = offset[:, 2].abs() < STACK_TOLERANCE
     return level & (offset[:, :2].abs().amax(dim=1) < CUBE_HALF_SIZE)
 
 
@@ -193,7 +203,7 @@ def torch_reward(task: str, x: Tensor, goal: Tensor) -> Tensor:
     to_goal = 1.0 - (x[:, MOV] - goal).abs().sum(dim=-1) / 1.2
     if task == "lift":
         return torch.where(grasped, 0.3 + 0.5 * to_goal, approach)
-    stacked = ~grasped & _on_unm(x)
+    stacked = ~grasped & _at_goal(x, goal)
     two = torch.full_like(to_goal, 2.0)
     return torch.where(grasped, 0.35 + to_goal, torch.where(stacked, two, approach))
 
