@@ -118,6 +118,30 @@ def test_reward_predictor_encodes_and_learns_a_known_reward() -> None:
         model(obs[:4], action[:4], goal[:4, :0])
 
 
+def test_reward_predictor_activations_follow_table_10() -> None:
+    """Reach's predictor is [128, 64] with ReLU then Tanh (Table 10), the others ReLU only; its
+    Tanh layer bounds what feeds the output, so the output is bounded by the output layer's
+    weights however large the input."""
+    from cdl.envs.manipulation.family import TASKS
+
+    spec = VariableSpec([Variable("x", "continuous")], ActionSpec("continuous", 2))
+    reach = TASKS["reach"]
+    model = RewardPredictor(spec, (0, 0, 0), reach.reward_hidden, reach.reward_activations)
+    kinds = [type(m).__name__ for m in model.net]
+    assert kinds == ["Linear", "ReLU", "Linear", "Tanh", "Linear"]
+    lift = TASKS["lift"]
+    plain = RewardPredictor(spec, (0, 0, 0), lift.reward_hidden, lift.reward_activations)
+    assert [type(m).__name__ for m in plain.net][1::2] == ["ReLU"] * 3
+    out = model.net[-1]
+    bound = float(out.weight.detach().abs().sum() + out.bias.detach().abs().sum())
+    huge = torch.full((5, 1), 1e6)
+    assert model(huge, torch.ones(5, 2), torch.full((5, 3), -1e6)).abs().max() <= bound + 1e-4
+    with pytest.raises(ValueError, match=r"activations must name one of \['relu', 'tanh'\]"):
+        RewardPredictor(spec, (0,), (8, 8), ("relu", "sigmoid"))
+    with pytest.raises(ValueError, match=r"per hidden layer \(2\)"):
+        RewardPredictor(spec, (0,), (8, 8), ("relu",))
+
+
 # ------------------------------------------------------------------ checkpoints and exact resume
 class Stop(Exception):
     pass

@@ -125,6 +125,9 @@ class TaskSpec:
     reward predictor; 0 for a continuous entry, given as its value)."""
     reward_hidden: tuple[int, ...] = (64, 64)
     """The reward predictor's hidden widths (Table 10)."""
+    reward_activations: tuple[str, ...] | None = None
+    """The activation after each hidden layer (``"relu"`` or ``"tanh"``; Table 10: ReLU each,
+    Reach ReLU then Tanh); ``None``: ReLU each."""
     ood_reset: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """``reset(options=...)`` of out-of-distribution episodes (chemical: positions from the far
     distribution of the prediction evaluation)."""

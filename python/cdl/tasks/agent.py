@@ -129,6 +129,7 @@ class TaskAgent:
                 "kept": self.kept.tolist(),
                 "planner": dataclasses.asdict(self.planner),
                 "goal_classes": list(self.predictor.goal_classes),
+                "activations": list(self.predictor.activations),
                 "reward_input": self.reward_input,
                 "seed": self.seed,
             },
@@ -336,7 +337,9 @@ def _learn(
     if config.abstraction == "learned" and abstract_model is not None and len(kept) < d:
         dynamics = abstract_model()  # CDL: evaluates only the kept variables' predictors
     scale = task.reward_scale(env)
-    predictor = RewardPredictor(kept_spec, task.goal_classes(env), task.reward_hidden)
+    predictor = RewardPredictor(
+        kept_spec, task.goal_classes(env), task.reward_hidden, task.reward_activations
+    )
     optimizer = torch.optim.Adam(predictor.parameters(), lr=config.lr)
     planner = CEMConfig(**dict(family.planner))
     agent = TaskAgent(

@@ -15,17 +15,32 @@ from cdl.spec import VariableSpec
 
 __all__ = ["RewardPredictor"]
 
+_ACTIVATIONS: dict[str, type[torch.nn.Module]] = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+
 
 class RewardPredictor(torch.nn.Module):
     """``R(phi(s), a, g)`` over the variables of ``spec`` (the kept ones of an abstraction) and
-    a goal whose entry ``i`` has ``goal_classes[i]`` classes (0: a continuous entry); ReLU
-    between the ``hidden`` layers (Table 10)."""
+    a goal whose entry ``i`` has ``goal_classes[i]`` classes (0: a continuous entry): the
+    ``hidden`` layers, each followed by its entry of ``activations`` (``"relu"`` or
+    ``"tanh"``; ReLU each when ``None``), then a linear output (Table 10: Reach
+    ``[128, 64]`` with ReLU, Tanh)."""
 
     def __init__(
-        self, spec: VariableSpec, goal_classes: Sequence[int], hidden: Sequence[int] = (64, 64)
+        self,
+        spec: VariableSpec,
+        goal_classes: Sequence[int],
+        hidden: Sequence[int] = (64, 64),
+        activations: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
         check_widths("hidden", hidden, allow_empty=False)
+        acts = tuple(activations) if activations is not None else ("relu",) * len(hidden)
+        if len(acts) != len(hidden) or any(a not in _ACTIVATIONS for a in acts):
+            raise ValueError(
+                f"activations must name one of {sorted(_ACTIVATIONS)} per hidden layer "
+                f"({len(hidden)}), got {acts}"
+            )
+        self.activations = acts
         if any(int(c) < 0 for c in goal_classes):
             raise ValueError(
                 f"goal_classes must be >= 0 each (0: continuous), got {tuple(goal_classes)}"
@@ -39,8 +54,8 @@ class RewardPredictor(torch.nn.Module):
             + sum(c or 1 for c in self.goal_classes)
         )
         layers: list[torch.nn.Module] = []
-        for w_in, w_out in zip((width, *hidden), hidden, strict=False):
-            layers += [torch.nn.Linear(w_in, w_out), torch.nn.ReLU()]
+        for w_in, w_out, act in zip((width, *hidden), hidden, acts, strict=False):
+            layers += [torch.nn.Linear(w_in, w_out), _ACTIVATIONS[act]()]
         layers.append(torch.nn.Linear(hidden[-1], 1))
         self.net = torch.nn.Sequential(*layers)
 

@@ -159,13 +159,19 @@ def _scripted(name: str) -> Any:
     return make
 
 
-def _task(name: str, description: str, hidden: tuple[int, ...]) -> TaskSpec:
+def _task(
+    name: str,
+    description: str,
+    hidden: tuple[int, ...],
+    activations: tuple[str, ...] | None = None,
+) -> TaskSpec:
     return TaskSpec(
         name=name,
         description=description,
         reward_scale=lambda env: 1.0,
         goal_classes=lambda env: (0, 0, 0),
         reward_hidden=hidden,
+        reward_activations=activations,
         # OOD episodes: the markers from N(0, 1), as in the prediction protocol.
         ood_reset={"ood_marker_std": 1.0},
         env_kwargs={"task": name},
@@ -175,7 +181,9 @@ def _task(name: str, description: str, hidden: tuple[int, ...]) -> TaskSpec:
 
 
 TASKS = {
-    "reach": _task("reach", "Reach (App. D.4): 1 - tanh(10 * L1(eef, goal))", (128, 64)),
+    "reach": _task(
+        "reach", "Reach (App. D.4): 1 - tanh(10 * L1(eef, goal))", (128, 64), ("relu", "tanh")
+    ),
     "lift": _task("lift", "Lift (App. D.4): grasp mov and carry it to the goal", (64, 64, 64)),
     "stack": _task("stack", "Stack (App. D.4): put mov on top of unm", (64, 64, 64)),
     "push": _task(
@@ -183,8 +191,9 @@ TASKS = {
     ),
 }
 """The manipulation tasks of :mod:`cdl.envs.manipulation.tasks` (the table-top scene has the
-same): reward predictors of Table 10 (Reach [128, 64], Lift and Stack [64, 64, 64]), the true
-reward in torch and the scripted skill policy as references."""
+same): reward predictors of Table 10 (Reach [128, 64] with ReLU, Tanh; Lift and Stack
+[64, 64, 64] with ReLU), the true reward in torch and the scripted skill policy as
+references."""
 
 
 FAMILY = EnvFamily(
