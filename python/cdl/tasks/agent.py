@@ -219,6 +219,22 @@ def _true_reward_agent(task: Any, env: Any, agent: TaskAgent) -> TaskAgent | Non
     return _TrueRewardAgent(agent, torch.tensor([where[int(r)] for r in reads]), reward)
 
 
+class _PerBatch:
+    """A reference policy built afresh for each batch of evaluation episodes, which
+    :func:`_run_episodes` runs on a new env: ``make(env) -> act(obs, goal)``. The batch's env
+    is held, so that the next batch's cannot be mistaken for it."""
+
+    def __init__(self, make: Callable[[Any], Callable[[Any, Any], Any]]) -> None:
+        self.make = make
+        self._env: Any = None
+        self._act: Callable[[Any, Any], Any] | None = None
+
+    def __call__(self, env: Any, obs: Any, goal: Any) -> Any:
+        if self._act is None or env is not self._env:
+            self._env, self._act = env, self.make(env)
+        return self._act(obs, goal)
+
+
 def _run_episodes(
     make_env: Any,
     episodes: int,
@@ -464,28 +480,12 @@ def _learn(
     }
     n, b = config.eval_episodes, config.num_envs
     seed = config.seed + 1_000_003
-    ceiling_planner: dict[int, SimulatorPlanner] = {}
-
-    def ceiling(env_: Any, o: Any, g: Any) -> Any:
-        key = id(env_)
-        if key not in ceiling_planner:
-            ceiling_planner.clear()
-            ceiling_planner[key] = SimulatorPlanner(
-                env_, family, _without_exploration(planner), seed=config.seed
-            )
-        return ceiling_planner[key].act(o, g)
-
-    scripted_policy: dict[int, tuple[Any, Any]] = {}
-
-    def scripted(env_: Any, o: Any, g: Any) -> Any:
-        # A fresh script per batch of episodes (a new env); the env is held so that its id is
-        # not reused by the next batch's.
-        key = id(env_)
-        if key not in scripted_policy:
-            scripted_policy.clear()
-            assert task.scripted is not None
-            scripted_policy[key] = (env_, task.scripted(env_))
-        return scripted_policy[key][1](o, g)
+    ceiling = _PerBatch(
+        lambda env_: (
+            SimulatorPlanner(env_, family, _without_exploration(planner), seed=config.seed).act
+        )
+    )
+    scripted = _PerBatch(task.scripted) if task.scripted is not None else None
 
     random_rng = np.random.default_rng(config.seed + 2)
 
@@ -522,7 +522,7 @@ def _learn(
             )  # fmt: skip
         if family.simulator is not None:
             row["ceiling"] = _run_episodes(make_env, n, b, options, seed, ceiling, scale)
-        if task.scripted is not None:
+        if scripted is not None:
             row["scripted"] = _run_episodes(make_env, n, b, options, seed, scripted, scale)
         row["random"] = _run_episodes(make_env, n, b, options, seed, random_actions, scale)
         evaluation[cond] = {k: {"mean": float(np.mean(v)), "episodes": v} for k, v in row.items()}
