@@ -554,15 +554,15 @@ class TableTopScene(_RobosuiteManipulationEnv):
         self.sim.data.mocap_pos[markers, :2] = TABLE_TOP[:2] + points
 
     def _random_walks(self) -> None:
+        # The mocap positions are in the world frame: the walks' ranges are shifted there.
         pos = self.sim.data.mocap_pos
+        table = TABLE_TOP[:2]
         rand = self._mocap[1]
         step = self.rng.normal(0.0, np.sqrt(RAND_STEP_VARIANCE), 2)
-        pos[rand, :2] = _walk(pos[rand, :2] - TABLE_TOP[:2], step, OBJECT_LOW, OBJECT_HIGH)
-        pos[rand, :2] += TABLE_TOP[:2]
+        pos[rand, :2] = _walk(pos[rand, :2], step, table + OBJECT_LOW, table + OBJECT_HIGH)
         markers = self._mocap[2:]
         steps = self.rng.normal(0.0, np.sqrt(MARKER_STEP_VARIANCE), (len(markers), 2))
-        pos[markers, :2] = _walk(pos[markers, :2] - TABLE_TOP[:2], steps, MARKER_LOW, MARKER_HIGH)
-        pos[markers, :2] += TABLE_TOP[:2]
+        pos[markers, :2] = _walk(pos[markers, :2], steps, table + MARKER_LOW, table + MARKER_HIGH)
 
     def _inverse_kinematics(self, target: npt.NDArray[np.floating], iterations: int = 100) -> None:
         model, data = self.sim.model._model, self.sim.data._data
