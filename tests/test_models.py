@@ -440,9 +440,11 @@ def test_a_constant_target_is_predicted_exactly_untrained(
         obs[:, 4] = nxt[:, 4] = 0.25
     cls = METHODS[method]
     fields = {f.name for f in dataclasses.fields(cls.Config)}
-    config = {"residual": residual, "std_relative": std_relative}
-    if not set(config) <= fields:
-        pytest.skip(f"{method} has no residual / std_relative heads")
+    config = {"residual": residual}
+    if std_relative:
+        if "std_relative" not in fields:
+            pytest.skip(f"{method} has no std_relative heads")
+        config["std_relative"] = True
     model = cls(spec, cls.Config(**config))
     model.fit_normalization(obs.numpy(), nxt.numpy())
     with torch.no_grad():
