@@ -46,7 +46,7 @@ from cdl._io import DirLock, atomic_json
 from cdl._progress import progress
 from cdl.envs.registry import load_params
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
-from cdl.spec import VariableSpec
+from cdl.spec import ActionSpec, VariableSpec
 from cdl.tasks.config import TaskConfig
 from cdl.tasks.reward import RewardPredictor
 
@@ -217,6 +217,14 @@ def _true_reward_agent(task: Any, env: Any, agent: TaskAgent) -> TaskAgent | Non
     if any(int(r) not in where for r in reads):
         return None
     return _TrueRewardAgent(agent, torch.tensor([where[int(r)] for r in reads]), reward)
+
+
+def _uniform_actions(action: ActionSpec, n: int, rng: np.random.Generator) -> Any:
+    """``n`` actions drawn uniformly: discrete ``[n]`` integers in ``[0, action.n)``, continuous
+    ``[n, action.n]`` float32 values within the bounds."""
+    if action.is_discrete:
+        return rng.integers(0, action.n, n)
+    return rng.uniform(action.low, action.high, (n, action.n)).astype(np.float32)
 
 
 class _PerBatch:
@@ -408,7 +416,10 @@ def _learn(
             fresh[:] = False
             episode[:] = 0.0
         goal = env.goal
-        actions = agent.act(obs, goal)
+        if step < config.random_steps:
+            actions = _uniform_actions(spec.action, config.num_envs, rng)
+        else:
+            actions = agent.act(obs, goal)
         next_obs, reward, terminated, truncated, _ = env.step(actions)
         keep = ~fresh
         read = next_obs if config.reward_input == "next" else obs  # what the predictor reads
@@ -490,10 +501,7 @@ def _learn(
     random_rng = np.random.default_rng(config.seed + 2)
 
     def random_actions(env_: Any, o: Any, g: Any) -> Any:
-        a = spec.action
-        if a.is_discrete:
-            return random_rng.integers(0, a.n, len(o))
-        return random_rng.uniform(a.low, a.high, (len(o), a.n)).astype(np.float32)
+        return _uniform_actions(spec.action, len(o), random_rng)
 
     reference = _true_reward_agent(task, env, agent)
     summary["true_reward"] = (

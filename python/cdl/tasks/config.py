@@ -34,6 +34,10 @@ class TaskConfig:
     """Environments stepped (and planned for) together."""
     env_steps: int = 200
     """Batched environment steps of learning (each steps every env once)."""
+    random_steps: int = 0
+    """The first of the ``env_steps`` act uniformly at random instead of planning, so that the
+    reward predictor first learns from transitions that do not depend on it (the release's
+    ``init_steps``: 10,000 single-env steps for every task)."""
     reward_updates: int = 1
     """Reward-predictor updates per batched environment step."""
     batch_size: int = 32
@@ -71,6 +75,11 @@ class TaskConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        r = self.random_steps
+        if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= self.env_steps:
+            raise ValueError(
+                f"random_steps must be an integer in [0, env_steps = {self.env_steps}], got {r!r}"
+            )
         if self.abstraction not in ("learned", "full", "true"):
             raise ValueError(
                 f"abstraction must be 'learned', 'full' or 'true', got {self.abstraction!r}"

@@ -95,6 +95,8 @@ def _plain(config: TaskConfig) -> dict[str, Any]:
 def run_id(config: TaskConfig) -> str:
     """A digest of ``config``'s fields but :data:`RESUMABLE`."""
     fields = {k: v for k, v in _plain(config).items() if k not in RESUMABLE}
+    if fields.get("random_steps") == 0:
+        del fields["random_steps"]  # added later: at its default, earlier runs keep their ids
     text = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
