@@ -5,7 +5,8 @@
 with the run's mechanism, and repeats: plan every env's action with the CEM over the model's
 (abstract) rollouts scored by the current :class:`~cdl.tasks.RewardPredictor`, step, store
 ``(phi(s_t), a_t, g, r_t)`` and take ``reward_updates`` Adam steps of the L1 loss on batches of
-``batch_size`` stored transitions. ``abstraction`` chooses the state the agent plans and learns
+``batch_size`` stored transitions; the first ``random_steps`` steps act uniformly at random
+instead of planning (the release's ``init_steps``). ``abstraction`` chooses the state the agent plans and learns
 in: ``"learned"`` (the model's causal graph, Definitions 1-3: CDL, Reg), ``"full"`` (every
 variable: the dense models) or ``"true"`` (the environment's ground-truth graph, a reference).
 With CDL's own abstraction the agent plans with :meth:`cdl.models.CDL.abstract_model`, which
