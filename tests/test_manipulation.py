@@ -538,6 +538,14 @@ def test_collect_writes_the_dataset_format_and_resumes(tmp_path) -> None:
         dict(np.load(out / "chunk-000001.npz"))["obs"], data["obs"][20:40]
     )
     assert len(first) > 0
+    # A larger collection of the same seed extends the dataset: its first transitions are the
+    # smaller one's (the short last chunk is collected again, whole).
+    grown = collect(out, 70, workers=1, episodes_per_chunk=1, horizon=20, progress=False)
+    assert (grown.chunks, grown.collected_chunks, grown.collected_rows) == (4, 2, 30)
+    longer = _read(out)
+    for key in data:
+        np.testing.assert_array_equal(longer[key][:50], data[key])
+    assert longer["episode"].tolist()[40:] == [2] * 20 + [3] * 10
     with pytest.raises(ValueError, match="other settings"):
         collect(out, 50, workers=1, episodes_per_chunk=1, horizon=20, seed=1, progress=False)
     with pytest.raises(ValueError, match="workers"):
