@@ -6,13 +6,13 @@ with the run's mechanism, and repeats: plan every env's action with the CEM over
 (abstract) rollouts scored by the current :class:`~cdl.tasks.RewardPredictor`, step, store
 ``(phi(s_t), a_t, g, r_t)`` and take ``reward_updates`` Adam steps of the L1 loss on batches of
 ``batch_size`` stored transitions; the first ``random_steps`` steps act uniformly at random
-instead of planning (the release's ``init_steps``). ``abstraction`` chooses the state the agent plans and learns
-in: ``"learned"`` (the model's causal graph, Definitions 1-3: CDL, Reg), ``"full"`` (every
-variable: the dense models) or ``"true"`` (the environment's ground-truth graph, a reference).
-With CDL's own abstraction the agent plans with :meth:`cdl.models.CDL.abstract_model`, which
-evaluates only the kept variables' predictors; otherwise the variables outside the abstraction
-are given to the model as zeros (a causal model never reads them when predicting the kept
-ones).
+instead of planning (the release's ``init_steps``). ``abstraction`` chooses the state the agent
+plans and learns in: ``"learned"`` (the model's causal graph, Definitions 1-3: CDL, Reg),
+``"full"`` (every variable: the dense models) or ``"true"`` (the environment's ground-truth
+graph, a reference). With CDL's own abstraction the agent plans with
+:meth:`cdl.models.CDL.abstract_model`, which evaluates only the kept variables' predictors;
+otherwise the variables outside the abstraction are given to the model as zeros (a causal model
+never reads them when predicting the kept ones).
 
 Learning runs in episode rounds: every ``episode_length`` steps all envs start new episodes
 from seeds of the round and the planner gets fresh streams seeded from it, so the end of a round
