@@ -1,6 +1,6 @@
 """datasize.png: graph accuracy and F1 (training threshold and best-F1) against the number of
 transitions, CDL and Reg, from the result.json files beside this script (60,000: the seed-0 runs
-of ../manipulation-60k/models).
+of ../manipulation-60k/models; a cross: CDL's second seed at 540,000).
 
     python docs/results/manipulation-datasize/plot.py
 """
@@ -18,7 +18,11 @@ PAPER = {"accuracy": 0.902, "f1": 0.754}
 
 
 def runs(method: str) -> list[tuple[int, dict]]:
-    found = [(int(p.parent.parent.name), p) for p in HERE.glob(f"*/{method}/result.json")]
+    found = [
+        (int(p.parent.parent.name), p)
+        for p in HERE.glob(f"*/{method}/result.json")
+        if p.parent.parent.name.isdigit()
+    ]
     found.append((60_000, HERE.parent / "manipulation-60k" / "models" / method / "result.json"))
     return [(n, json.loads(p.read_text())["metrics"]) for n, p in sorted(found)]
 
@@ -34,6 +38,10 @@ def main() -> None:
             label = method.upper() if method == "cdl" else "Reg"
             ax.plot(n, [r[1][key] for r in rows], "o-", color=color, label=f"{label}, 0.002")
             ax.plot(n, [r[1][best] for r in rows], "s--", color=color, label=f"{label}, best-F1")
+        seed1 = HERE / "540000-seed1" / "cdl" / "result.json"
+        if seed1.exists():
+            m = json.loads(seed1.read_text())["metrics"]
+            ax.plot([540_000], [m[best]], "x", color="tab:blue", ms=9, label="CDL seed 1, best-F1")
         ax.axhline(PAPER[key], color="gray", ls=":", label="paper CDL (1.8M)")
         ax.set_xscale("log")
         sizes = [r[0] for r in runs("cdl")]
