@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from cdl.spec import ActionSpec, Variable, VariableSpec
@@ -45,3 +46,20 @@ def test_input_sizes() -> None:
 def test_invalid_specs_raise(build: object, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         build()  # type: ignore[operator]
+
+
+def test_action_sample_is_uniform_within_the_bounds() -> None:
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    discrete = ActionSpec("discrete", 7).sample(rng, 7000)
+    assert discrete.shape == (7000,) and discrete.dtype == np.int64
+    assert stats.chisquare(np.bincount(discrete, minlength=7)).pvalue > 1e-3
+    continuous = ActionSpec("continuous", 3, low=-0.5, high=2.0).sample(rng, 5000)
+    assert continuous.shape == (5000, 3) and continuous.dtype == np.float32
+    assert continuous.min() >= -0.5 and continuous.max() <= 2.0
+    for column in continuous.T:  # Kolmogorov-Smirnov against U(-0.5, 2.0)
+        assert stats.kstest(column, stats.uniform(-0.5, 2.5).cdf).pvalue > 1e-3
+    # The same stream gives the same draws.
+    again = ActionSpec("discrete", 7).sample(np.random.default_rng(0), 7000)
+    np.testing.assert_array_equal(discrete, again)

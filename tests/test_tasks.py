@@ -233,9 +233,10 @@ def test_random_steps_act_uniformly_before_the_agent_plans(
     collider3: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``random_steps`` R of ``env_steps`` T: the agent plans in exactly the last T - R learning
-    steps, the random actions are uniform (chi-square), and a run stopped inside the random
-    steps resumes exactly (they come from the checkpointed stream)."""
-    from cdl.tasks.agent import TaskAgent, _uniform_actions
+    steps, and a run stopped inside the random steps resumes exactly (the actions are
+    ``ActionSpec.sample`` draws from the checkpointed stream; their uniformity is tested in
+    test_spec.py)."""
+    from cdl.tasks.agent import TaskAgent
 
     planned: list[int] = []
     act = TaskAgent.act
@@ -256,16 +257,6 @@ def test_random_steps_act_uniformly_before_the_agent_plans(
     assert (out / "checkpoint").read_text() == "step-000000008"
     learn_task(small_task(collider3, out, random_steps=10), resume=True)
     assert comparable(out) == comparable(tmp_path / "ref")
-    # Uniform draws: discrete counts by chi-square, continuous within the bounds.
-    rng = np.random.default_rng(0)
-    counts = np.bincount(_uniform_actions(ActionSpec("discrete", 5), 4000, rng), minlength=5)
-    assert ((counts - 800) ** 2 / 800).sum() < 18.47, counts  # P(chi2_4 > 18.47) = 0.001
-    box = ActionSpec("continuous", 3, low=-0.5, high=2.0)
-    values = _uniform_actions(box, 4000, rng)
-    assert values.shape == (4000, 3) and values.dtype == np.float32
-    assert values.min() >= -0.5 and values.max() <= 2.0
-    # Mean 0.75, std 2.5 / sqrt(12) per coordinate: within 4 standard errors.
-    assert np.abs(values.mean(0) - 0.75).max() < 4 * (2.5 / np.sqrt(12)) / np.sqrt(4000)
     with pytest.raises(ValueError, match=r"random_steps must be an integer in \[0, env_steps"):
         TaskConfig(model="x", env_steps=5, random_steps=6).validate()
 

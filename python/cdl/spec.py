@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 VariableKind = Literal["categorical", "continuous"]
 ActionKind = Literal["discrete", "continuous"]
 
@@ -75,6 +77,13 @@ class ActionSpec:
     def input_size(self) -> int:
         """Width of the action's encoding as a model input (one-hot size or dimension)."""
         return self.n
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        """``count`` actions drawn uniformly from ``rng``: ``[count]`` int64 choices in
+        ``[0, n)`` (discrete), or ``[count, n]`` float32 values in ``[low, high]``."""
+        if self.is_discrete:
+            return rng.integers(0, self.n, size=count, dtype=np.int64)
+        return rng.uniform(self.low, self.high, size=(count, self.n)).astype(np.float32)
 
 
 @dataclass(frozen=True)

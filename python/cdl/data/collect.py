@@ -46,10 +46,7 @@ def _policy_fn(env: Any, policy: str | Policy) -> Policy:
     spec: VariableSpec = env.variables
     b = env.num_envs
     if policy == "random":
-        if spec.action.is_discrete:
-            return lambda obs, rng: rng.integers(0, spec.action.n, size=b, dtype=np.int64)
-        lo, hi = spec.action.low, spec.action.high
-        return lambda obs, rng: rng.uniform(lo, hi, size=(b, spec.action.n)).astype(np.float32)
+        return lambda obs, rng: spec.action.sample(rng, b)
     if hasattr(env, "policy_actions"):
         return lambda obs, rng: np.asarray(env.policy_actions(policy))
     raise ValueError(f"policy must be 'random', a callable, or a policy of the env; got {policy!r}")

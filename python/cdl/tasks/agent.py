@@ -47,7 +47,7 @@ from cdl._io import DirLock, atomic_json
 from cdl._progress import progress
 from cdl.envs.registry import load_params
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, plan
-from cdl.spec import ActionSpec, VariableSpec
+from cdl.spec import VariableSpec
 from cdl.tasks.config import TaskConfig
 from cdl.tasks.reward import RewardPredictor
 
@@ -218,14 +218,6 @@ def _true_reward_agent(task: Any, env: Any, agent: TaskAgent) -> TaskAgent | Non
     if any(int(r) not in where for r in reads):
         return None
     return _TrueRewardAgent(agent, torch.tensor([where[int(r)] for r in reads]), reward)
-
-
-def _uniform_actions(action: ActionSpec, n: int, rng: np.random.Generator) -> Any:
-    """``n`` actions drawn uniformly: discrete ``[n]`` integers in ``[0, action.n)``, continuous
-    ``[n, action.n]`` float32 values within the bounds."""
-    if action.is_discrete:
-        return rng.integers(0, action.n, n)
-    return rng.uniform(action.low, action.high, (n, action.n)).astype(np.float32)
 
 
 class _PerBatch:
@@ -418,7 +410,7 @@ def _learn(
             episode[:] = 0.0
         goal = env.goal
         if step < config.random_steps:
-            actions = _uniform_actions(spec.action, config.num_envs, rng)
+            actions = spec.action.sample(rng, config.num_envs)
         else:
             actions = agent.act(obs, goal)
         next_obs, reward, terminated, truncated, _ = env.step(actions)
@@ -502,7 +494,7 @@ def _learn(
     random_rng = np.random.default_rng(config.seed + 2)
 
     def random_actions(env_: Any, o: Any, g: Any) -> Any:
-        return _uniform_actions(spec.action, len(o), random_rng)
+        return spec.action.sample(random_rng, len(o))
 
     reference = _true_reward_agent(task, env, agent)
     summary["true_reward"] = (
