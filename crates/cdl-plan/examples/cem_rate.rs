@@ -74,6 +74,17 @@ fn raw_uniforms() -> f64 {
     start.elapsed().as_secs_f64() / (50.0 * 65536.0)
 }
 
+fn bulk_normals() -> f64 {
+    let mut rng = cdl_plan::random::SplitMix64::new(1);
+    let mut out = vec![0f32; 1 << 16];
+    let start = Instant::now();
+    for _ in 0..50 {
+        cdl_plan::random::fill_standard_normal(&mut rng, &mut out);
+    }
+    std::hint::black_box(&out);
+    start.elapsed().as_secs_f64() / (50.0 * 65536.0)
+}
+
 fn main() {
     println!(
         "raw Pcg64Mcg + StandardNormal: {:.1} ns a value",
@@ -82,6 +93,10 @@ fn main() {
     println!(
         "raw Pcg64Mcg uniform f32: {:.1} ns a value",
         1e9 * raw_uniforms()
+    );
+    println!(
+        "the planner's bulk normals (cdl_plan::random, SplitMix64 + Box-Muller): {:.1} ns a value",
+        1e9 * bulk_normals()
     );
     let chem = CemConfig::new(3, 64, 32);
     let manip = CemConfig::new(1, 128, 32);

@@ -19,9 +19,11 @@
 //! every belief on to the next environment step: back to the initial belief (the paper), or
 //! shifted by one step with the initial belief appended (`warm_start`).
 //!
-//! Every problem has its own `Pcg64Mcg` stream, seeded from `(seed, problem index)`, and the
-//! work is split over problems with rayon, so results do not depend on the thread count or on
-//! how problems are split into calls.
+//! Every problem has its own SplitMix64 stream ([`random`]), seeded from `(seed, problem
+//! index)`, and the work is split over problems with rayon, so results do not depend on the
+//! thread count or on how problems are split into calls. The draws are made in bulk by
+//! vectorised loops: Gaussian candidates by a Box-Muller transform ([`random`] says why),
+//! categorical ones as a uniform pick among the belief's atoms (the `K` elites' actions).
 //!
 //! The planner knows nothing of causal graphs; planning in the abstract state of a learned
 //! model keeps only the variables that `cdl-graph`'s abstraction keeps (graphs there are
@@ -60,9 +62,10 @@
 
 #![warn(missing_docs)]
 
-use rand::{Rng, RngExt};
-use rand_distr::StandardNormal;
-use rand_pcg::Pcg64Mcg;
+pub mod random;
+
+use rand::RngExt;
+use random::SplitMix64;
 use rayon::prelude::*;
 use thiserror::Error;
 
@@ -250,31 +253,38 @@ fn check_len(
     }
 }
 
-/// The seed of problem `index`'s stream: a SplitMix64 finaliser of both halves, so that
-/// neighbouring seeds and indices give unrelated streams and no `(seed, index)` pair wraps onto
-/// another.
-fn stream_seed(seed: u64, index: u64) -> u128 {
-    fn mix(mut z: u64) -> u64 {
-        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    let hi = mix(seed ^ mix(index));
-    let lo = mix(hi ^ index.rotate_left(32) ^ 0xD1B5_4A32_D192_ED03);
-    ((hi as u128) << 64) | lo as u128
+/// The starting state of problem `index`'s stream: SplitMix64's output function of the seed,
+/// then of that and the index. The function is a bijection, so problems of one seed never
+/// start at the same state, and neighbouring seeds and indices give unrelated states.
+fn stream_seed(seed: u64, index: u64) -> u64 {
+    random::mix(random::mix(seed ^ 0xD1B5_4A32_D192_ED03) ^ index)
 }
+
+/// The least block of candidate values the continuous sampling pass works on (see
+/// [`Cem::sample`]): a few vectors' worth.
+const TILE: usize = 64;
 
 /// One problem's belief and stream.
 #[derive(Debug, Clone)]
 struct Problem {
-    rng: Pcg64Mcg,
+    rng: SplitMix64,
     /// Continuous: `[L, dim]` means; discrete: `[L, n]` probabilities.
     first: Vec<f32>,
     /// Continuous: `[L, dim]` standard deviations; discrete: unused.
     second: Vec<f32>,
-    /// Discrete: the alias-table construction's work lists.
-    scratch: AliasScratch,
+    /// Discrete: the belief as equally likely atoms, `[L, max(n, K)]` actions of which the
+    /// first `atom_len[t]` count at step `t` (see [`Cem::sample`]).
+    atoms: Vec<u32>,
+    /// Discrete: the number of atoms of each step, `[L]`.
+    atom_len: Vec<u32>,
+    /// Discrete: the generator's outputs behind the draws of one sample.
+    bits: Vec<u64>,
+    /// Continuous: the exploration noise of one action.
+    noise: Vec<f32>,
+    /// The candidates' sort keys in [`Cem::tell`].
+    keys: Vec<u64>,
+    /// Continuous: the belief's means, then standard deviations, tiled (see [`Cem::sample`]).
+    tiled: Vec<f32>,
 }
 
 /// The batched CEM planner (see the crate documentation).
@@ -292,8 +302,6 @@ pub struct Cem {
     sampled: bool,
     /// Scratch: candidate order per problem `[B, J]`.
     order: Vec<u32>,
-    /// Scratch: alias tables of discrete beliefs `[B, L, n]`.
-    alias: Vec<AliasEntry>,
 }
 
 impl Cem {
@@ -402,11 +410,11 @@ impl Cem {
             ),
         };
         let order = filled("candidate order", &[num_problems, j], 0)?;
-        let alias = filled(
-            "alias tables",
-            &[num_problems, l, n_or_0],
-            AliasEntry::default(),
-        )?;
+        let atoms_per_step = if n_or_0 == 0 {
+            0
+        } else {
+            n_or_0.max(config.elites)
+        };
         let mut problems = Vec::new();
         problems
             .try_reserve_exact(num_problems)
@@ -417,15 +425,19 @@ impl Cem {
             })?;
         for i in 0..num_problems {
             problems.push(Problem {
-                rng: Pcg64Mcg::new(stream_seed(seed, first_index + i as u64)),
+                rng: SplitMix64::new(stream_seed(seed, first_index + i as u64)),
                 first: filled("beliefs", &[first_len], 0.0)?,
                 second: filled("beliefs", &[second_len], 0.0)?,
-                scratch: AliasScratch::default(),
+                atoms: filled("beliefs", &[l, atoms_per_step], 0)?,
+                atom_len: filled("beliefs", &[if n_or_0 == 0 { 0 } else { l }], 0)?,
+                bits: Vec::new(),
+                noise: vec![0.0; width],
+                keys: Vec::new(),
+                tiled: Vec::new(),
             });
         }
         let mut cem = Cem {
             order,
-            alias,
             space,
             config,
             init_mean,
@@ -493,38 +505,48 @@ impl Cem {
         );
         match &self.space {
             ActionSpace::Continuous { low, high } => {
+                // The belief and the bounds repeat every `L x dim` values of a problem's
+                // candidates; tiled to a block of at least `TILE` values, the scale, shift and
+                // clip pass is a straight loop over whole blocks that the compiler vectorises.
+                let period = l * w;
+                let tile = period * TILE.div_ceil(period);
+                let lo: Vec<f32> = low.iter().cycle().take(tile).copied().collect();
+                let hi: Vec<f32> = high.iter().cycle().take(tile).copied().collect();
                 self.problems
                     .par_iter_mut()
                     .zip(self.cand_f32.par_chunks_mut(j * l * w))
                     .for_each(|(p, out)| {
-                        // Draw all unit normals first (the random stream in a tight loop), then
-                        // scale, shift and clip in a second pass the compiler vectorises.
-                        for x in out.iter_mut() {
-                            *x = p.rng.sample(StandardNormal);
-                        }
-                        for cand in out.chunks_mut(l * w) {
-                            let steps = cand.chunks_mut(w).zip(p.first.chunks(w));
-                            for ((x, mean), std) in steps.zip(p.second.chunks(w)) {
-                                for d in 0..w {
-                                    x[d] = (mean[d] + std[d] * x[d]).clamp(low[d], high[d]);
-                                }
+                        random::fill_standard_normal(&mut p.rng, out);
+                        p.tiled.clear();
+                        p.tiled.extend(p.first.iter().cycle().take(tile));
+                        p.tiled.extend(p.second.iter().cycle().take(tile));
+                        let (mean, std) = p.tiled.split_at(tile);
+                        for block in out.chunks_mut(tile) {
+                            let k = block.len();
+                            let bounds = lo[..k].iter().zip(&hi[..k]);
+                            let belief = mean[..k].iter().zip(&std[..k]);
+                            for (x, ((m, s), (a, b))) in block.iter_mut().zip(belief.zip(bounds)) {
+                                *x = (m + s * *x).max(*a).min(*b);
                             }
                         }
                     });
             }
-            ActionSpace::Discrete { n } => {
-                let n = *n;
+            ActionSpace::Discrete { .. } => {
+                // Every belief of this planner is uniform over a list of atoms: all `n`
+                // actions at first, the `K` elites' actions after a refit (so their frequencies
+                // are the refitted probabilities). A draw picks an atom by one multiply.
                 self.problems
                     .par_iter_mut()
                     .zip(self.cand_i64.par_chunks_mut(j * l))
-                    .zip(self.alias.par_chunks_mut(l * n))
-                    .for_each(|((p, out), table)| {
-                        for (t, row) in table.chunks_mut(n).enumerate() {
-                            build_alias(&p.first[t * n..(t + 1) * n], row, &mut p.scratch);
-                        }
-                        for cand in out.chunks_mut(l) {
-                            for (a, row) in cand.iter_mut().zip(table.chunks(n)) {
-                                *a = draw_alias(row, p.rng.next_u64()) as i64;
+                    .for_each(|(p, out)| {
+                        // The random words in bulk (a vectorised loop), then the lookups.
+                        p.bits.resize(out.len(), 0);
+                        p.rng.fill_u64(&mut p.bits);
+                        let cap = p.atoms.len() / l;
+                        for (cand, words) in out.chunks_mut(l).zip(p.bits.chunks(l)) {
+                            for (t, (a, &w)) in cand.iter_mut().zip(words).enumerate() {
+                                let pick = ((w >> 32) * u64::from(p.atom_len[t])) >> 32;
+                                *a = i64::from(p.atoms[t * cap + pick as usize]);
                             }
                         }
                     });
@@ -567,7 +589,7 @@ impl Cem {
             .enumerate()
             .for_each(|(i, (p, order))| {
                 let r = &returns[i * j..(i + 1) * j];
-                top_k(r, k, order);
+                top_k(r, k, order, &mut p.keys);
                 let elites = &order[..k];
                 match space {
                     ActionSpace::Continuous { .. } => {
@@ -602,11 +624,13 @@ impl Cem {
             .par_iter_mut()
             .zip(out.par_chunks_mut(w))
             .for_each(|(p, a)| {
+                if noise > 0.0 {
+                    random::fill_standard_normal(&mut p.rng, &mut p.noise);
+                }
                 for d in 0..w {
                     let mut x = p.first[d];
                     if noise > 0.0 {
-                        let z: f32 = p.rng.sample(StandardNormal);
-                        x += noise * z;
+                        x += noise * p.noise[d];
                     }
                     a[d] = x.clamp(low[d], high[d]);
                 }
@@ -664,6 +688,11 @@ impl Cem {
             if !p.second.is_empty() {
                 p.second.copy_within(per.., 0);
             }
+            if !p.atom_len.is_empty() {
+                let cap = p.atoms.len() / l;
+                p.atoms.copy_within(cap.., 0);
+                p.atom_len.copy_within(1.., 0);
+            }
             init_step(space, mean, std, p, l - 1);
         }
         self.sampled = false;
@@ -681,6 +710,11 @@ fn init_step(space: &ActionSpace, mean: &[f32], std: &[f32], p: &mut Problem, t:
     match space {
         ActionSpace::Discrete { n } => {
             p.first[t * n..(t + 1) * n].fill(1.0 / *n as f32);
+            let cap = p.atoms.len() / p.atom_len.len();
+            for (a, i) in p.atoms[t * cap..t * cap + n].iter_mut().zip(0..) {
+                *a = i;
+            }
+            p.atom_len[t] = *n as u32;
         }
         ActionSpace::Continuous { low, .. } => {
             let w = low.len();
@@ -690,94 +724,21 @@ fn init_step(space: &ActionSpace, mean: &[f32], std: &[f32], p: &mut Problem, t:
     }
 }
 
-/// One entry of a Walker / Vose alias table: action `i` is drawn with probability
-/// `threshold / n` directly and otherwise through `alias`.
-#[derive(Debug, Clone, Copy, Default)]
-struct AliasEntry {
-    threshold: u32,
-    alias: u32,
-}
-
-/// Work lists of [`build_alias`], kept between calls so that building allocates nothing.
-#[derive(Debug, Clone, Default)]
-struct AliasScratch {
-    scaled: Vec<f64>,
-    small: Vec<usize>,
-    large: Vec<usize>,
-}
-
-/// The alias table of `probs` (they sum to 1 up to rounding) in `table`, so that a draw costs
-/// one random number whatever the number of actions. Actions of probability 0 are never drawn:
-/// their threshold is 0 and their alias has a positive probability.
-fn build_alias(probs: &[f32], table: &mut [AliasEntry], scratch: &mut AliasScratch) {
-    let n = probs.len();
-    let total: f64 = probs.iter().map(|&p| f64::from(p)).sum();
-    let AliasScratch {
-        scaled,
-        small,
-        large,
-    } = scratch;
-    scaled.clear();
-    scaled.extend(probs.iter().map(|&p| f64::from(p) * n as f64 / total));
-    small.clear();
-    large.clear();
-    for (i, &q) in scaled.iter().enumerate() {
-        if q < 1.0 {
-            small.push(i)
-        } else {
-            large.push(i)
-        }
-    }
-    let last_positive = probs.iter().rposition(|&p| p > 0.0).unwrap_or(0);
-    while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
-        table[s] = AliasEntry {
-            threshold: (scaled[s] * 4_294_967_296.0).min(4_294_967_295.0) as u32,
-            alias: l as u32,
-        };
-        scaled[l] -= 1.0 - scaled[s];
-        if scaled[l] < 1.0 {
-            large.pop();
-            small.push(l);
-        }
-    }
-    // What rounding leaves: a full entry if it has probability, else a pointer to one that has.
-    for &i in large.iter().chain(small.iter()) {
-        let positive = probs[i] > 0.0;
-        table[i] = AliasEntry {
-            threshold: if positive { u32::MAX } else { 0 },
-            alias: if positive {
-                i as u32
-            } else {
-                last_positive as u32
-            },
-        };
-    }
-}
-
-/// An action from an alias table and 64 random bits (the high half picks the entry, the low
-/// half decides between it and its alias).
-fn draw_alias(table: &[AliasEntry], bits: u64) -> usize {
-    let i = (((bits >> 32) * table.len() as u64) >> 32) as usize;
-    let e = table[i];
-    if (bits as u32) < e.threshold {
-        i
-    } else {
-        e.alias as usize
-    }
-}
-
 /// The indices of the `k` largest `returns` (ties to the lower index) in `order[..k]`, sorted
-/// by index.
-fn top_k(returns: &[f32], k: usize, order: &mut [u32]) {
-    for (c, o) in order.iter_mut().enumerate() {
-        *o = c as u32;
+/// by index. Each candidate is one integer key, its return's bits in `f32::total_cmp` order
+/// above its inverted index, so the selection compares plain integers; `keys` is scratch.
+fn top_k(returns: &[f32], k: usize, order: &mut [u32], keys: &mut Vec<u64>) {
+    keys.clear();
+    keys.extend(returns.iter().enumerate().map(|(c, r)| {
+        let b = r.to_bits() as i32;
+        let ordered = (b ^ (((b >> 31) as u32) >> 1) as i32) as u32 ^ 0x8000_0000;
+        (u64::from(ordered) << 32) | u64::from(u32::MAX - c as u32)
+    }));
+    if k < keys.len() {
+        keys.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
     }
-    let better = |a: &u32, b: &u32| {
-        let (ra, rb) = (returns[*a as usize], returns[*b as usize]);
-        rb.total_cmp(&ra).then(a.cmp(b))
-    };
-    if k < order.len() {
-        order.select_nth_unstable_by(k - 1, better);
+    for (o, key) in order.iter_mut().zip(&keys[..k]) {
+        *o = u32::MAX - *key as u32;
     }
     order[..k].sort_unstable();
 }
@@ -804,14 +765,18 @@ fn refit_gaussian(cand: &[f32], elites: &[u32], len: usize, min_std: f32, p: &mu
         .for_each(|v| *v = (*v / k).sqrt().max(min_std));
 }
 
+/// The elites' action frequencies per step, and the elites' actions as the atoms of the belief.
 fn refit_categorical(cand: &[i64], elites: &[u32], l: usize, n: usize, p: &mut Problem) {
     p.first.fill(0.0);
-    for &e in elites {
+    let cap = p.atoms.len() / l;
+    for (i, &e) in elites.iter().enumerate() {
         let seq = &cand[e as usize * l..(e as usize + 1) * l];
         for (t, &a) in seq.iter().enumerate() {
             p.first[t * n + a as usize] += 1.0;
+            p.atoms[t * cap + i] = a as u32;
         }
     }
+    p.atom_len.fill(elites.len() as u32);
     let k = elites.len() as f32;
     p.first.iter_mut().for_each(|c| *c /= k);
 }
@@ -847,13 +812,19 @@ mod tests {
 
     #[test]
     fn top_k_breaks_ties_to_the_lower_index() {
-        let mut order = vec![0; 6];
-        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 3, &mut order);
+        let (mut order, mut keys) = (vec![0; 6], Vec::new());
+        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 3, &mut order, &mut keys);
         assert_eq!(&order[..3], &[1, 2, 4]);
-        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 2, &mut order);
+        top_k(&[1.0, 3.0, 3.0, 0.0, 3.0, 2.0], 2, &mut order, &mut keys);
         assert_eq!(&order[..2], &[1, 2]);
-        top_k(&[5.0, 1.0], 2, &mut order[..2]);
+        top_k(&[5.0, 1.0], 2, &mut order[..2], &mut keys);
         assert_eq!(&order[..2], &[0, 1]);
+        // Negative returns, infinities and signed zeros in `total_cmp` order.
+        let r = [-1.0, f32::NEG_INFINITY, -0.0, 0.0, -3.5, f32::INFINITY];
+        top_k(&r, 3, &mut order, &mut keys);
+        assert_eq!(&order[..3], &[2, 3, 5]);
+        top_k(&r, 4, &mut order, &mut keys);
+        assert_eq!(&order[..4], &[0, 2, 3, 5]);
     }
 
     #[test]

@@ -118,6 +118,79 @@ fn first_round_samples_follow_the_initial_belief() {
 }
 
 #[test]
+fn later_rounds_sample_the_refitted_belief() {
+    // After a tell, each problem's step-t draws follow its belief's probabilities: a chi-square
+    // statistic per problem and step over the actions of positive probability, summed over the
+    // 100 problems and 2 steps (independent), against its mean D (the degrees of freedom) plus
+    // 4.5 standard deviations sqrt(2 D).
+    let (b, n, j) = (100, 6, 600);
+    let mut cem = Cem::new(
+        ActionSpace::Discrete { n },
+        CemConfig::new(2, j, 7),
+        b,
+        5,
+        0,
+    )
+    .unwrap();
+    cem.sample();
+    // Returns unrelated to the actions: the elites are 7 arbitrary candidates of each problem,
+    // so the refitted beliefs are mixtures of several actions that differ between problems.
+    let r: Vec<f32> = (0..b * j)
+        .map(|c| ((c * 7919 + 13) % 1009) as f32)
+        .collect();
+    cem.tell(&r).unwrap();
+    cem.sample();
+    let cand = cem.discrete_candidates();
+    let (mut chi2, mut dof) = (0.0f64, 0usize);
+    for i in 0..b {
+        for t in 0..2 {
+            let probs = &cem.belief(i).0[t * n..(t + 1) * n];
+            let mut observed = vec![0f64; n];
+            for c in 0..j {
+                let a = cand[(i * j + c) * 2 + t] as usize;
+                assert!(probs[a] > 0.0, "an action of probability 0 was drawn");
+                observed[a] += 1.0;
+            }
+            let positive: Vec<usize> = (0..n).filter(|&a| probs[a] > 0.0).collect();
+            dof += positive.len() - 1;
+            for a in positive {
+                let e = j as f64 * probs[a] as f64;
+                chi2 += (observed[a] - e).powi(2) / e;
+            }
+        }
+    }
+    let bound = dof as f64 + 4.5 * (2.0 * dof as f64).sqrt();
+    assert!(
+        dof > 100 && chi2 < bound,
+        "chi-square {chi2} over {dof} degrees of freedom"
+    );
+    // Gaussian: the next round's values have the refitted mean and standard deviation.
+    let mut cem = Cem::new(box_space(1, 100.0), CemConfig::new(1, 400, 100), b, 5, 0).unwrap();
+    cem.sample();
+    let r: Vec<f32> = cem
+        .continuous_candidates()
+        .iter()
+        .map(|&x| -(x - 0.5).abs())
+        .collect();
+    cem.tell(&r).unwrap();
+    cem.sample();
+    let x = cem.continuous_candidates();
+    let z: Vec<f64> = (0..b)
+        .flat_map(|i| {
+            let (m, s) = (cem.belief(i).0[0] as f64, cem.belief(i).1[0] as f64);
+            x[i * 400..(i + 1) * 400]
+                .iter()
+                .map(move |&v| (v as f64 - m) / s)
+        })
+        .collect();
+    let k = z.len() as f64;
+    let mean = z.iter().sum::<f64>() / k;
+    let var = z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / k;
+    assert!(mean.abs() < 4.0 / k.sqrt(), "{mean}");
+    assert!((var - 1.0).abs() < 4.0 * (2.0 / k).sqrt(), "{var}");
+}
+
+#[test]
 fn exploration_rules_have_the_stated_rates() {
     // Discrete: with probability 0.2 a uniform action (which is the planned one 1 time in 5),
     // so 0.16 of the actions differ from the argmax. 20,000 draws: 4 standard errors.
