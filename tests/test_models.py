@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 
 import numpy as np
 import pytest
 import torch
+
+from conftest import run_in_fork
 
 from cdl.data import make_env
 from cdl.models import CDL, METHODS, CDLConfig, DynamicsModel

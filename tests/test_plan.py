@@ -3,9 +3,12 @@ the true-simulator planner on the chemical Match task (statistically against ran
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
+from conftest import run_in_fork
 
 from cdl.envs import ChemicalEnv, get_family
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM, plan
@@ -72,6 +75,32 @@ def test_cem_is_deterministic_and_split_independent() -> None:
     np.testing.assert_array_equal(whole, actions(6, 0))
     np.testing.assert_array_equal(whole, np.concatenate([actions(2, 0), actions(4, 2)]))
     assert not np.array_equal(whole, actions(6, 0, seed=4))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_cem_plans_after_fork(fresh_process: bool) -> None:
+    """rayon's global pool has no threads in a forked child: a planner used before the fork
+    (the pool is up) and a new one must plan there on the calling thread, with the same
+    actions, instead of waiting forever. Sizes large enough to be split over the pool."""
+    if not fresh_process:
+        return
+    config = CEMConfig(horizon=3, candidates=64, elites=8, iterations=3)
+    target = np.array([0.3, -0.2], dtype=np.float32)
+
+    def actions(cem: CEM) -> np.ndarray:
+        return cem.optimize(lambda c: quadratic(c, target)).copy()
+
+    before = CEM(BOX, 512, config, seed=5)
+    actions(before)
+
+    def child() -> bytes:
+        return np.stack([actions(before), actions(CEM(BOX, 512, config, seed=5))]).tobytes()
+
+    data = run_in_fork(child, "planning")
+    expected = actions(CEM(BOX, 512, config, seed=5))
+    got = np.frombuffer(data, dtype=expected.dtype).reshape(2, *expected.shape)
+    np.testing.assert_array_equal(got[0], actions(before))
+    np.testing.assert_array_equal(got[1], expected)
 
 
 def test_cem_errors_name_the_argument() -> None:

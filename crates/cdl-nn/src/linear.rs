@@ -18,7 +18,7 @@
 //! (weight gradient), so every output element is written by one thread in a fixed order and
 //! results are identical for any number of threads.
 
-use rayon::prelude::*;
+use cdl_parallel::Pool;
 
 use crate::error::{NnError, check};
 use crate::isa::{Isa, Simd, Stage};
@@ -304,10 +304,14 @@ impl PerInputLinear<'_> {
             n,
         };
         // One thread per output variable: its weights stay in cache across the samples.
-        out.par_chunks_mut(n * f)
-            .zip(arg.par_chunks_mut(n * f))
+        let items: Vec<_> = out
+            .chunks_mut(n * f)
+            .zip(arg.chunks_mut(n * f))
             .enumerate()
-            .for_each(|(jj, (out_j, arg_j))| pool.run(jj, out_j, arg_j, None));
+            .collect();
+        Pool::global().for_each(items, |(jj, (out_j, arg_j))| {
+            pool.run(jj, out_j, arg_j, None)
+        });
         Ok((out, arg))
     }
 
@@ -346,13 +350,15 @@ impl PerInputLinear<'_> {
             mask,
             n,
         };
-        out.par_chunks_mut(n * f)
-            .zip(arg.par_chunks_mut(n * f))
-            .zip(second.par_chunks_mut(n * f))
+        let items: Vec<_> = out
+            .chunks_mut(n * f)
+            .zip(arg.chunks_mut(n * f))
+            .zip(second.chunks_mut(n * f))
             .enumerate()
-            .for_each(|(jj, ((out_j, arg_j), second_j))| {
-                pool.run(jj, out_j, arg_j, Some(second_j))
-            });
+            .collect();
+        Pool::global().for_each(items, |(jj, ((out_j, arg_j), second_j))| {
+            pool.run(jj, out_j, arg_j, Some(second_j))
+        });
         Ok((out, arg, second))
     }
 
@@ -372,20 +378,21 @@ impl PerInputLinear<'_> {
         if block == 0 {
             return Ok(out);
         }
-        out.par_chunks_mut((s + 1) * block)
-            .zip(top.par_chunks(block))
-            .zip(arg.par_chunks(block).zip(second.par_chunks(block)))
-            .for_each(|((out_j, top_j), (arg_j, second_j))| {
-                let (full, rest) = out_j.split_at_mut(block);
-                full.copy_from_slice(top_j);
-                for (slot, dst) in rest.chunks_exact_mut(block).enumerate() {
-                    let slot = slot as i32;
-                    for (((d, &t), &a), &sec) in dst.iter_mut().zip(top_j).zip(arg_j).zip(second_j)
-                    {
-                        *d = if a == slot { sec } else { t };
-                    }
+        let items: Vec<_> = out
+            .chunks_mut((s + 1) * block)
+            .zip(top.chunks(block))
+            .zip(arg.chunks(block).zip(second.chunks(block)))
+            .collect();
+        Pool::global().for_each(items, |((out_j, top_j), (arg_j, second_j))| {
+            let (full, rest) = out_j.split_at_mut(block);
+            full.copy_from_slice(top_j);
+            for (slot, dst) in rest.chunks_exact_mut(block).enumerate() {
+                let slot = slot as i32;
+                for (((d, &t), &a), &sec) in dst.iter_mut().zip(top_j).zip(arg_j).zip(second_j) {
+                    *d = if a == slot { sec } else { t };
                 }
-            });
+            }
+        });
         Ok(out)
     }
 
@@ -432,40 +439,43 @@ impl PerInputLinear<'_> {
         let mut gw = filled("weight gradients", &[j, k, f], 0.0f32)?;
         let mut gb = filled("bias gradients", &[j, s, f], 0.0f32)?;
         if j * f > 0 {
-            gw.par_chunks_mut(k * f)
-                .zip(gb.par_chunks_mut(s * f))
+            let items: Vec<_> = gw
+                .chunks_mut(k * f)
+                .zip(gb.chunks_mut(s * f))
                 .enumerate()
-                .for_each(|(jj, (gw_j, gb_j))| {
-                    // Per sample, each slot's single non-zero input `(column, value)` (the
-                    // common case: one-hot or one real value), or `None` for the general path.
-                    let mut single: Vec<Option<(usize, f32)>> = vec![None; s];
-                    for sample in 0..n {
-                        for (slot, one) in single.iter_mut().enumerate() {
-                            *one = match sparse.get(sample, slot, s) {
-                                &[(col, v)] => Some((col as usize, v)),
-                                _ => None,
-                            };
-                        }
-                        let base = (jj * n + sample) * f;
-                        let (g, a) = (&grad[base..base + f], &arg[base..base + f]);
-                        for t in 0..f {
-                            let slot = a[t] as usize;
-                            gb_j[slot * f + t] += g[t];
-                            match single[slot] {
-                                Some((col, v)) => gw_j[col * f + t] += g[t] * v,
-                                None => {
-                                    for &(col, v) in sparse.get(sample, slot, s) {
-                                        gw_j[col as usize * f + t] += g[t] * v;
-                                    }
+                .collect();
+            Pool::global().for_each(items, |(jj, (gw_j, gb_j))| {
+                // Per sample, each slot's single non-zero input `(column, value)` (the
+                // common case: one-hot or one real value), or `None` for the general path.
+                let mut single: Vec<Option<(usize, f32)>> = vec![None; s];
+                for sample in 0..n {
+                    for (slot, one) in single.iter_mut().enumerate() {
+                        *one = match sparse.get(sample, slot, s) {
+                            &[(col, v)] => Some((col as usize, v)),
+                            _ => None,
+                        };
+                    }
+                    let base = (jj * n + sample) * f;
+                    let (g, a) = (&grad[base..base + f], &arg[base..base + f]);
+                    for t in 0..f {
+                        let slot = a[t] as usize;
+                        gb_j[slot * f + t] += g[t];
+                        match single[slot] {
+                            Some((col, v)) => gw_j[col * f + t] += g[t] * v,
+                            None => {
+                                for &(col, v) in sparse.get(sample, slot, s) {
+                                    gw_j[col as usize * f + t] += g[t] * v;
                                 }
                             }
                         }
                     }
-                });
+                }
+            });
         }
         let mut gx = filled("input gradients", &[n, k], 0.0f32)?;
         if input_grad.iter().any(|&b| b) && k > 0 {
-            gx.par_chunks_mut(k).enumerate().for_each(|(sample, gx_n)| {
+            let items: Vec<_> = gx.chunks_mut(k).enumerate().collect();
+            Pool::global().for_each(items, |(sample, gx_n)| {
                 for jj in 0..j {
                     let base = (jj * n + sample) * f;
                     let (g, a) = (&grad[base..base + f], &arg[base..base + f]);

@@ -20,8 +20,10 @@
 //! shifted by one step with the initial belief appended (`warm_start`).
 //!
 //! Every problem has its own SplitMix64 stream ([`random`]), seeded from `(seed, problem
-//! index)`, and the work is split over problems with rayon, so results do not depend on the
-//! thread count or on how problems are split into calls. The draws are made in bulk by
+//! index)`, and the work is split over problems on rayon's pool (through `cdl-parallel`, so
+//! that a forked child, whose pool has no threads, plans on its calling thread instead of
+//! waiting), so results do not depend on the thread count or on how problems are split into
+//! calls. The draws are made in bulk by
 //! vectorised loops: Gaussian candidates by a Box-Muller transform ([`random`] says why),
 //! categorical ones as a uniform pick among the belief's atoms (the `K` elites' actions).
 //!
@@ -64,9 +66,13 @@
 
 pub mod random;
 
+/// Registers the fork handler of the pool the planner runs on (see `cdl-parallel`): call it
+/// early (e.g. at import of a binding) so that a fork before the first planning step is noticed.
+pub use cdl_parallel::install_fork_guard;
+
+use cdl_parallel::Pool;
 use rand::RngExt;
 use random::SplitMix64;
-use rayon::prelude::*;
 use thiserror::Error;
 
 /// Errors of the planner; each message names the argument at fault.
@@ -273,7 +279,7 @@ struct Problem {
     /// Continuous: `[L, dim]` standard deviations; discrete: unused.
     second: Vec<f32>,
     /// Discrete: the belief as equally likely atoms, `[L, max(n, K)]` actions of which the
-    /// first `atom_len[t]` count at step `t` (see [`Cem::sample`]).
+    /// first `atom_len[t]` count at step `t` (see [`sample_categorical`]).
     atoms: Vec<u32>,
     /// Discrete: the number of atoms of each step, `[L]`.
     atom_len: Vec<u32>,
@@ -503,6 +509,8 @@ impl Cem {
             self.config.horizon,
             self.space.width(),
         );
+        let per = j * l * w;
+        let c = problems_per_item(self.problems.len(), per);
         match &self.space {
             ActionSpace::Continuous { low, high } => {
                 // The belief and the bounds repeat every `L x dim` values of a problem's
@@ -512,44 +520,28 @@ impl Cem {
                 let tile = period * TILE.div_ceil(period);
                 let lo: Vec<f32> = low.iter().cycle().take(tile).copied().collect();
                 let hi: Vec<f32> = high.iter().cycle().take(tile).copied().collect();
-                self.problems
-                    .par_iter_mut()
-                    .zip(self.cand_f32.par_chunks_mut(j * l * w))
-                    .for_each(|(p, out)| {
-                        random::fill_standard_normal(&mut p.rng, out);
-                        p.tiled.clear();
-                        p.tiled.extend(p.first.iter().cycle().take(tile));
-                        p.tiled.extend(p.second.iter().cycle().take(tile));
-                        let (mean, std) = p.tiled.split_at(tile);
-                        for block in out.chunks_mut(tile) {
-                            let k = block.len();
-                            let bounds = lo[..k].iter().zip(&hi[..k]);
-                            let belief = mean[..k].iter().zip(&std[..k]);
-                            for (x, ((m, s), (a, b))) in block.iter_mut().zip(belief.zip(bounds)) {
-                                *x = (m + s * *x).max(*a).min(*b);
-                            }
-                        }
-                    });
+                let items: Vec<_> = self
+                    .problems
+                    .chunks_mut(c)
+                    .zip(self.cand_f32.chunks_mut(c * per))
+                    .collect();
+                Pool::global().for_each(items, |(problems, cand)| {
+                    for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
+                        sample_gaussian(p, out, period, (&lo, &hi));
+                    }
+                });
             }
             ActionSpace::Discrete { .. } => {
-                // Every belief of this planner is uniform over a list of atoms: all `n`
-                // actions at first, the `K` elites' actions after a refit (so their frequencies
-                // are the refitted probabilities). A draw picks an atom by one multiply.
-                self.problems
-                    .par_iter_mut()
-                    .zip(self.cand_i64.par_chunks_mut(j * l))
-                    .for_each(|(p, out)| {
-                        // The random words in bulk (a vectorised loop), then the lookups.
-                        p.bits.resize(out.len(), 0);
-                        p.rng.fill_u64(&mut p.bits);
-                        let cap = p.atoms.len() / l;
-                        for (cand, words) in out.chunks_mut(l).zip(p.bits.chunks(l)) {
-                            for (t, (a, &w)) in cand.iter_mut().zip(words).enumerate() {
-                                let pick = ((w >> 32) * u64::from(p.atom_len[t])) >> 32;
-                                *a = i64::from(p.atoms[t * cap + pick as usize]);
-                            }
-                        }
-                    });
+                let items: Vec<_> = self
+                    .problems
+                    .chunks_mut(c)
+                    .zip(self.cand_i64.chunks_mut(c * per))
+                    .collect();
+                Pool::global().for_each(items, |(problems, cand)| {
+                    for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
+                        sample_categorical(p, out, l);
+                    }
+                });
             }
         }
         self.sampled = true;
@@ -583,13 +575,17 @@ impl Cem {
         let min_std = self.config.min_std;
         let space = &self.space;
         let (cand_f32, cand_i64) = (&self.cand_f32, &self.cand_i64);
-        self.problems
-            .par_iter_mut()
-            .zip(self.order.par_chunks_mut(j))
+        let c = problems_per_item(b, j * l * w);
+        let items: Vec<_> = self
+            .problems
+            .chunks_mut(c)
+            .zip(self.order.chunks_mut(c * j))
             .enumerate()
-            .for_each(|(i, (p, order))| {
-                let r = &returns[i * j..(i + 1) * j];
-                top_k(r, k, order, &mut p.keys);
+            .collect();
+        Pool::global().for_each(items, |(item, (problems, orders))| {
+            for (q, (p, order)) in problems.iter_mut().zip(orders.chunks_mut(j)).enumerate() {
+                let i = item * c + q;
+                top_k(&returns[i * j..(i + 1) * j], k, order, &mut p.keys);
                 let elites = &order[..k];
                 match space {
                     ActionSpace::Continuous { .. } => {
@@ -601,7 +597,8 @@ impl Cem {
                         refit_categorical(cand, elites, l, *n, p);
                     }
                 }
-            });
+            }
+        });
         self.sampled = false;
         Ok(())
     }
@@ -620,9 +617,10 @@ impl Cem {
         let (b, w) = (self.problems.len(), low.len());
         check_len("out", format!("[{b}, {w}]"), b * w, out.len())?;
         let noise = self.config.noise_std;
+        // A few values per problem: on the calling thread.
         self.problems
-            .par_iter_mut()
-            .zip(out.par_chunks_mut(w))
+            .iter_mut()
+            .zip(out.chunks_mut(w))
             .for_each(|(p, a)| {
                 if noise > 0.0 {
                     random::fill_standard_normal(&mut p.rng, &mut p.noise);
@@ -652,8 +650,8 @@ impl Cem {
         check_len("out", format!("[{b}]"), b, out.len())?;
         let p_random = self.config.random_prob;
         self.problems
-            .par_iter_mut()
-            .zip(out.par_iter_mut())
+            .iter_mut()
+            .zip(out.iter_mut())
             .for_each(|(p, a)| {
                 let probs = &p.first[..n];
                 let mut best = 0;
@@ -706,6 +704,59 @@ impl Cem {
     }
 }
 
+/// Candidate values a work item of [`Cem::sample`] and [`Cem::tell`] holds at least (tens of
+/// microseconds of work): a step with less runs on the calling thread, since waking a pool
+/// thread costs about as much.
+const MIN_WORK: usize = 16_384;
+
+/// Problems per work item: at least [`MIN_WORK`] values, and about four items per thread of the
+/// pool for balance. Every problem has its own stream, so the split never changes a result.
+fn problems_per_item(num_problems: usize, per_problem: usize) -> usize {
+    let by_work = MIN_WORK.div_ceil(per_problem.max(1));
+    let by_balance = num_problems.div_ceil(4 * rayon::current_num_threads().max(1));
+    by_work.max(by_balance).max(1)
+}
+
+/// One problem's Gaussian candidates `out` (`[J, L, dim]`): unit normals in bulk, then scaled,
+/// shifted and clipped to `bounds` (tiled, see [`Cem::sample`]) block by block.
+fn sample_gaussian(p: &mut Problem, out: &mut [f32], period: usize, bounds: (&[f32], &[f32])) {
+    let (lo, hi) = bounds;
+    let tile = lo.len();
+    random::fill_standard_normal(&mut p.rng, out);
+    p.tiled.resize(2 * tile, 0.0);
+    let (mean, std) = p.tiled.split_at_mut(tile);
+    for (m, s) in mean
+        .chunks_exact_mut(period)
+        .zip(std.chunks_exact_mut(period))
+    {
+        m.copy_from_slice(&p.first);
+        s.copy_from_slice(&p.second);
+    }
+    for block in out.chunks_mut(tile) {
+        let k = block.len();
+        let belief = mean[..k].iter().zip(&std[..k]);
+        for (x, ((m, s), (a, b))) in block.iter_mut().zip(belief.zip(lo.iter().zip(hi))) {
+            *x = (m + s * *x).max(*a).min(*b);
+        }
+    }
+}
+
+/// One problem's categorical candidates `out` (`[J, L]`). Every belief of this planner is
+/// uniform over a list of atoms: all `n` actions at first, the `K` elites' actions after a
+/// refit (so their frequencies are the refitted probabilities), and a draw picks an atom by one
+/// multiply of a random word (the words in bulk, a vectorised loop).
+fn sample_categorical(p: &mut Problem, out: &mut [i64], l: usize) {
+    p.bits.resize(out.len(), 0);
+    p.rng.fill_u64(&mut p.bits);
+    let cap = p.atoms.len() / l;
+    for (cand, words) in out.chunks_mut(l).zip(p.bits.chunks(l)) {
+        for (t, (a, &w)) in cand.iter_mut().zip(words).enumerate() {
+            let pick = ((w >> 32) * u64::from(p.atom_len[t])) >> 32;
+            *a = i64::from(p.atoms[t * cap + pick as usize]);
+        }
+    }
+}
+
 fn init_step(space: &ActionSpace, mean: &[f32], std: &[f32], p: &mut Problem, t: usize) {
     match space {
         ActionSpace::Discrete { n } => {
@@ -726,21 +777,26 @@ fn init_step(space: &ActionSpace, mean: &[f32], std: &[f32], p: &mut Problem, t:
 
 /// The indices of the `k` largest `returns` (ties to the lower index) in `order[..k]`, sorted
 /// by index. Each candidate is one integer key, its return's bits in `f32::total_cmp` order
-/// above its inverted index, so the selection compares plain integers; `keys` is scratch.
+/// above its inverted index, so the keys are distinct and compare as plain integers: a
+/// selection finds the `k`-th largest key, and one pass in index order collects the keys at or
+/// above it (already sorted). `keys` is scratch (`2 J`).
 fn top_k(returns: &[f32], k: usize, order: &mut [u32], keys: &mut Vec<u64>) {
+    let j = returns.len();
     keys.clear();
     keys.extend(returns.iter().enumerate().map(|(c, r)| {
         let b = r.to_bits() as i32;
         let ordered = (b ^ (((b >> 31) as u32) >> 1) as i32) as u32 ^ 0x8000_0000;
         (u64::from(ordered) << 32) | u64::from(u32::MAX - c as u32)
     }));
-    if k < keys.len() {
-        keys.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+    keys.extend_from_within(..j);
+    let (by_index, selected) = keys.split_at_mut(j);
+    let threshold = *selected.select_nth_unstable_by(k - 1, |a, b| b.cmp(a)).1;
+    let mut m = 0;
+    for (c, &key) in by_index.iter().enumerate() {
+        order[m] = c as u32;
+        m += (key >= threshold) as usize;
     }
-    for (o, key) in order.iter_mut().zip(&keys[..k]) {
-        *o = u32::MAX - *key as u32;
-    }
-    order[..k].sort_unstable();
+    debug_assert_eq!(m, k);
 }
 
 fn refit_gaussian(cand: &[f32], elites: &[u32], len: usize, min_std: f32, p: &mut Problem) {

@@ -217,6 +217,8 @@ impl CemCore {
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // At import, so that planners used in a forked child avoid the (threadless) global pool.
+    cdl_plan::install_fork_guard();
     m.add_class::<CemCore>()?;
     Ok(())
 }
