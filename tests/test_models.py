@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_in_fork
-
 from cdl.data import make_env
 from cdl.models import CDL, METHODS, CDLConfig, DynamicsModel
 from cdl.models.layers import InputEncoder, PerInputFeatures, VariableHeads, masked_max
 from cdl.spec import ActionSpec, Variable, VariableSpec
+from conftest import run_in_fork
 
 
 def mixed_spec(action: str = "discrete") -> VariableSpec:
@@ -73,6 +72,37 @@ def test_fused_pool_matches_tensor_formulation(action: str, mask_kind: str) -> N
     g_ref = torch.autograd.grad((reference * weight).sum(), inputs)
     for a, b in zip(g_fused, g_ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_fused_kernels_run_after_fork(fresh_process: bool) -> None:
+    """rayon's global pool has no threads in a forked child (a data-loader worker, a
+    multiprocessing fork): the fused forward, top-2, dropped-input and backward kernels must run
+    there on the calling thread, with the same results, instead of waiting forever. (The
+    kernels are called directly: torch's own autograd engine does not survive a fork.)"""
+    if not fresh_process:
+        return
+    from cdl import _core
+
+    rng = np.random.default_rng(0)
+    j, k, f, n = 6, 12, 16, 512
+    x = rng.standard_normal((n, k)).astype(np.float32)
+    w = rng.standard_normal((j, k, f)).astype(np.float32)
+    b = rng.standard_normal((j, k // 2, f)).astype(np.float32)
+    starts = np.arange(0, k + 1, 2, dtype=np.int64)
+    mask = rng.random((n, j, k // 2)) > 0.3
+    mask[:, :, :2] = True
+    grad = rng.standard_normal((j, n, f)).astype(np.float32)
+
+    def kernels() -> bytes:
+        out, arg = _core.max_features_forward(x, w, b, starts, mask)
+        top2 = _core.max_features_top2(x, w, b, starts, mask)
+        dropped = _core.max_features_dropped(x, w, b, starts)
+        grads = _core.max_features_backward(x, w, starts, arg, grad, np.ones(k // 2, bool))
+        return b"".join(a.tobytes() for a in (out, arg, *top2, dropped, *grads))
+
+    expected = kernels()  # the global pool is up
+    assert run_in_fork(kernels, "in a fused kernel") == expected
 
 
 @pytest.mark.parametrize("action", ["discrete", "continuous"])

@@ -8,11 +8,11 @@ import os
 import numpy as np
 import pytest
 import torch
-from conftest import run_in_fork
 
 from cdl.envs import ChemicalEnv, get_family
 from cdl.plan import CEM, CEMConfig, SimulatorPlanner, TorchCEM, plan
 from cdl.spec import ActionSpec
+from conftest import run_in_fork
 
 BOX = ActionSpec("continuous", 2, -1.0, 1.0)
 FIVE = ActionSpec("discrete", 5)
