@@ -20,10 +20,9 @@
 //! shifted by one step with the initial belief appended (`warm_start`).
 //!
 //! Every problem has its own SplitMix64 stream ([`random`]), seeded from `(seed, problem
-//! index)`, and the work is split over problems on rayon's pool (through `cdl-parallel`, so
-//! that a forked child, whose pool has no threads, plans on its calling thread instead of
-//! waiting), so results do not depend on the thread count or on how problems are split into
-//! calls. The draws are made in bulk by
+//! index)`, and the work is split over problems on `cdl-parallel`'s spinning [`Team`] (in a
+//! forked child, whose workers do not exist, on the calling thread), so results do not depend
+//! on the thread count or on how problems are split into calls. The draws are made in bulk by
 //! vectorised loops: Gaussian candidates by a Box-Muller transform ([`random`] says why),
 //! categorical ones as a uniform pick among the belief's atoms (the `K` elites' actions).
 //!
@@ -70,7 +69,7 @@ pub mod random;
 /// early (e.g. at import of a binding) so that a fork before the first planning step is noticed.
 pub use cdl_parallel::install_fork_guard;
 
-use cdl_parallel::Pool;
+use cdl_parallel::Team;
 use rand::RngExt;
 use random::SplitMix64;
 use thiserror::Error;
@@ -520,24 +519,24 @@ impl Cem {
                 let tile = period * TILE.div_ceil(period);
                 let lo: Vec<f32> = low.iter().cycle().take(tile).copied().collect();
                 let hi: Vec<f32> = high.iter().cycle().take(tile).copied().collect();
-                let items: Vec<_> = self
+                let mut items: Vec<_> = self
                     .problems
                     .chunks_mut(c)
                     .zip(self.cand_f32.chunks_mut(c * per))
                     .collect();
-                Pool::global().for_each(items, |(problems, cand)| {
+                Team::current().for_each_mut(&mut items, |(problems, cand)| {
                     for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
                         sample_gaussian(p, out, period, (&lo, &hi));
                     }
                 });
             }
             ActionSpace::Discrete { .. } => {
-                let items: Vec<_> = self
+                let mut items: Vec<_> = self
                     .problems
                     .chunks_mut(c)
                     .zip(self.cand_i64.chunks_mut(c * per))
                     .collect();
-                Pool::global().for_each(items, |(problems, cand)| {
+                Team::current().for_each_mut(&mut items, |(problems, cand)| {
                     for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
                         sample_categorical(p, out, l);
                     }
@@ -576,15 +575,15 @@ impl Cem {
         let space = &self.space;
         let (cand_f32, cand_i64) = (&self.cand_f32, &self.cand_i64);
         let c = problems_per_item(b, j * l * w);
-        let items: Vec<_> = self
+        let mut items: Vec<_> = self
             .problems
             .chunks_mut(c)
             .zip(self.order.chunks_mut(c * j))
             .enumerate()
             .collect();
-        Pool::global().for_each(items, |(item, (problems, orders))| {
+        Team::current().for_each_mut(&mut items, |(item, (problems, orders))| {
             for (q, (p, order)) in problems.iter_mut().zip(orders.chunks_mut(j)).enumerate() {
-                let i = item * c + q;
+                let i = *item * c + q;
                 top_k(&returns[i * j..(i + 1) * j], k, order, &mut p.keys);
                 let elites = &order[..k];
                 match space {
@@ -704,16 +703,18 @@ impl Cem {
     }
 }
 
-/// Candidate values a work item of [`Cem::sample`] and [`Cem::tell`] holds at least (tens of
-/// microseconds of work): a step with less runs on the calling thread, since waking a pool
-/// thread costs about as much.
-const MIN_WORK: usize = 16_384;
+/// Candidate values a work item of [`Cem::sample`] and [`Cem::tell`] holds at least (a few
+/// microseconds of work): smaller items would cost more to hand out than they save.
+const MIN_WORK: usize = 4_096;
 
-/// Problems per work item: at least [`MIN_WORK`] values, and about four items per thread of the
-/// pool for balance. Every problem has its own stream, so the split never changes a result.
+/// Problems per work item: at least [`MIN_WORK`] values, and about four items per thread for
+/// balance. The items run on `cdl-parallel`'s [`Team`], whose workers spin between the short
+/// regions of a planning step instead of parking (and which runs everything on the calling
+/// thread in a forked child). Every problem has its own stream, so the split never changes a
+/// result.
 fn problems_per_item(num_problems: usize, per_problem: usize) -> usize {
     let by_work = MIN_WORK.div_ceil(per_problem.max(1));
-    let by_balance = num_problems.div_ceil(4 * rayon::current_num_threads().max(1));
+    let by_balance = num_problems.div_ceil(4 * Team::current().threads());
     by_work.max(by_balance).max(1)
 }
 

@@ -259,6 +259,7 @@ fn run(cem: &mut Cem) -> (Vec<f32>, Vec<f32>) {
 
 #[test]
 fn results_do_not_depend_on_threads_or_how_problems_are_split() {
+    // 600 problems of 64 values: several work items, so two threads do split the work.
     let mut config = CemConfig::new(2, 16, 4);
     config.noise_std = 0.1;
     let make = |n, first| Cem::new(box_space(2, 1.0), config.clone(), n, 42, first).unwrap();
@@ -270,16 +271,16 @@ fn results_do_not_depend_on_threads_or_how_problems_are_split() {
         .num_threads(2)
         .build()
         .unwrap();
-    let (a_drawn, a_out) = one.install(|| run(&mut make(6, 0)));
-    let (b_drawn, b_out) = two.install(|| run(&mut make(6, 0)));
+    let (a_drawn, a_out) = one.install(|| run(&mut make(600, 0)));
+    let (b_drawn, b_out) = two.install(|| run(&mut make(600, 0)));
     assert_eq!(a_drawn, b_drawn);
     assert_eq!(a_out, b_out);
-    // Problems 0..2 and 2..6 as two planners: the same actions.
-    let (_, head) = run(&mut make(2, 0));
-    let (_, tail) = run(&mut make(4, 2));
+    // Problems 0..200 and 200..600 as two planners: the same actions.
+    let (_, head) = run(&mut make(200, 0));
+    let (_, tail) = run(&mut make(400, 200));
     assert_eq!([head, tail].concat(), a_out);
     // Another seed draws other candidates.
-    let other = Cem::new(box_space(2, 1.0), config.clone(), 6, 43, 0).unwrap();
+    let other = Cem::new(box_space(2, 1.0), config.clone(), 600, 43, 0).unwrap();
     assert_ne!(run(&mut other.clone()).0, a_drawn);
 }
 
