@@ -1,6 +1,7 @@
 """datasize.png: graph accuracy and F1 (training threshold and best-F1) against the number of
 transitions, CDL and Reg, from the result.json files beside this script (60,000: the seed-0 runs
-of ../manipulation-60k/models; a cross: CDL's second seed at 540,000).
+of ../manipulation-60k/models; crosses: CDL's seeds 1 and 2 at 540,000, a diamond: the mean of
+the three seeds there).
 
     python docs/results/manipulation-datasize/plot.py
 """
@@ -38,10 +39,13 @@ def main() -> None:
             label = method.upper() if method == "cdl" else "Reg"
             ax.plot(n, [r[1][key] for r in rows], "o-", color=color, label=f"{label}, 0.002")
             ax.plot(n, [r[1][best] for r in rows], "s--", color=color, label=f"{label}, best-F1")
-        seed1 = HERE / "540000-seed1" / "cdl" / "result.json"
-        if seed1.exists():
-            m = json.loads(seed1.read_text())["metrics"]
-            ax.plot([540_000], [m[best]], "x", color="tab:blue", ms=9, label="CDL seed 1, best-F1")
+        seeds = [HERE / "540000" / "cdl" / "result.json"]
+        seeds += [HERE / f"540000-seed{k}" / "cdl" / "result.json" for k in (1, 2)]
+        values = [json.loads(p.read_text())["metrics"][best] for p in seeds if p.exists()]
+        ax.plot([540_000] * (len(values) - 1), values[1:], "x", color="tab:blue", ms=8,
+                label="CDL seeds 1, 2, best-F1")  # fmt: skip
+        ax.plot([540_000], [sum(values) / len(values)], "D", color="navy", ms=6,
+                label=f"CDL mean of {len(values)} seeds, best-F1")  # fmt: skip
         ax.axhline(PAPER[key], color="gray", ls=":", label="paper CDL (1.8M)")
         ax.set_xscale("log")
         sizes = [r[0] for r in runs("cdl")]
