@@ -266,7 +266,7 @@ fn stream_seed(seed: u64, index: u64) -> u64 {
 }
 
 /// The least block of candidate values the continuous sampling pass works on (see
-/// [`Cem::sample`]): a few vectors' worth.
+/// [`sample_gaussian`]): a few vectors' worth.
 const TILE: usize = 64;
 
 /// One problem's belief and stream.
@@ -288,7 +288,7 @@ struct Problem {
     noise: Vec<f32>,
     /// The candidates' sort keys in [`Cem::tell`].
     keys: Vec<u64>,
-    /// Continuous: the belief's means, then standard deviations, tiled (see [`Cem::sample`]).
+    /// Continuous: the belief's means, then standard deviations, tiled (see [`sample_gaussian`]).
     tiled: Vec<f32>,
 }
 
@@ -307,6 +307,9 @@ pub struct Cem {
     sampled: bool,
     /// Scratch: candidate order per problem `[B, J]`.
     order: Vec<u32>,
+    /// Continuous: the bounds tiled to the sampling block, `(low, high)` (see
+    /// [`sample_gaussian`]); empty for discrete actions.
+    tiled_bounds: (Vec<f32>, Vec<f32>),
 }
 
 impl Cem {
@@ -441,8 +444,19 @@ impl Cem {
                 tiled: Vec::new(),
             });
         }
+        // The bounds repeat every `L x dim` values of a problem's candidates: tiled once to a
+        // block of at least `TILE` values, the sampling pass is a straight loop over blocks.
+        let tiled_bounds = match &space {
+            ActionSpace::Continuous { low, high } => {
+                let tile = l * width * TILE.div_ceil(l * width);
+                let tiled = |v: &[f32]| v.iter().cycle().take(tile).copied().collect();
+                (tiled(low), tiled(high))
+            }
+            ActionSpace::Discrete { .. } => (Vec::new(), Vec::new()),
+        };
         let mut cem = Cem {
             order,
+            tiled_bounds,
             space,
             config,
             init_mean,
@@ -509,38 +523,25 @@ impl Cem {
             self.space.width(),
         );
         let per = j * l * w;
-        let c = problems_per_item(self.problems.len(), per);
         match &self.space {
-            ActionSpace::Continuous { low, high } => {
-                // The belief and the bounds repeat every `L x dim` values of a problem's
-                // candidates; tiled to a block of at least `TILE` values, the scale, shift and
-                // clip pass is a straight loop over whole blocks that the compiler vectorises.
-                let period = l * w;
-                let tile = period * TILE.div_ceil(period);
-                let lo: Vec<f32> = low.iter().cycle().take(tile).copied().collect();
-                let hi: Vec<f32> = high.iter().cycle().take(tile).copied().collect();
-                let mut items: Vec<_> = self
-                    .problems
-                    .chunks_mut(c)
-                    .zip(self.cand_f32.chunks_mut(c * per))
-                    .collect();
-                Team::current().for_each_mut(&mut items, |(problems, cand)| {
-                    for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
-                        sample_gaussian(p, out, period, (&lo, &hi));
-                    }
-                });
+            ActionSpace::Continuous { .. } => {
+                let (lo, hi) = &self.tiled_bounds;
+                for_each_problem(
+                    &mut self.problems,
+                    &mut self.cand_f32,
+                    per,
+                    per,
+                    |_, p, out| sample_gaussian(p, out, l * w, (lo, hi)),
+                );
             }
             ActionSpace::Discrete { .. } => {
-                let mut items: Vec<_> = self
-                    .problems
-                    .chunks_mut(c)
-                    .zip(self.cand_i64.chunks_mut(c * per))
-                    .collect();
-                Team::current().for_each_mut(&mut items, |(problems, cand)| {
-                    for (p, out) in problems.iter_mut().zip(cand.chunks_mut(per)) {
-                        sample_categorical(p, out, l);
-                    }
-                });
+                for_each_problem(
+                    &mut self.problems,
+                    &mut self.cand_i64,
+                    per,
+                    per,
+                    |_, p, out| sample_categorical(p, out, l),
+                );
             }
         }
         self.sampled = true;
@@ -574,30 +575,31 @@ impl Cem {
         let min_std = self.config.min_std;
         let space = &self.space;
         let (cand_f32, cand_i64) = (&self.cand_f32, &self.cand_i64);
-        let c = problems_per_item(b, j * l * w);
-        let mut items: Vec<_> = self
-            .problems
-            .chunks_mut(c)
-            .zip(self.order.chunks_mut(c * j))
-            .enumerate()
-            .collect();
-        Team::current().for_each_mut(&mut items, |(item, (problems, orders))| {
-            for (q, (p, order)) in problems.iter_mut().zip(orders.chunks_mut(j)).enumerate() {
-                let i = *item * c + q;
+        let per = j * l * w;
+        for_each_problem(
+            &mut self.problems,
+            &mut self.order,
+            j,
+            per,
+            |i, p, order| {
                 top_k(&returns[i * j..(i + 1) * j], k, order, &mut p.keys);
                 let elites = &order[..k];
                 match space {
                     ActionSpace::Continuous { .. } => {
-                        let cand = &cand_f32[i * j * l * w..(i + 1) * j * l * w];
-                        refit_gaussian(cand, elites, l * w, min_std, p);
+                        refit_gaussian(
+                            &cand_f32[i * per..(i + 1) * per],
+                            elites,
+                            l * w,
+                            min_std,
+                            p,
+                        );
                     }
                     ActionSpace::Discrete { n } => {
-                        let cand = &cand_i64[i * j * l..(i + 1) * j * l];
-                        refit_categorical(cand, elites, l, *n, p);
+                        refit_categorical(&cand_i64[i * per..(i + 1) * per], elites, l, *n, p);
                     }
                 }
-            }
-        });
+            },
+        );
         self.sampled = false;
         Ok(())
     }
@@ -707,19 +709,39 @@ impl Cem {
 /// microseconds of work): smaller items would cost more to hand out than they save.
 const MIN_WORK: usize = 4_096;
 
-/// Problems per work item: at least [`MIN_WORK`] values, and about four items per thread for
-/// balance. The items run on `cdl-parallel`'s [`Team`], whose workers spin between the short
-/// regions of a planning step instead of parking (and which runs everything on the calling
-/// thread in a forked child). Every problem has its own stream, so the split never changes a
-/// result.
-fn problems_per_item(num_problems: usize, per_problem: usize) -> usize {
-    let by_work = MIN_WORK.div_ceil(per_problem.max(1));
-    let by_balance = num_problems.div_ceil(4 * Team::current().threads());
-    by_work.max(by_balance).max(1)
+/// `job(i, problem, data_i)` for every problem `i`, where `data_i` is problem `i`'s `stride`
+/// values of `data`, on `cdl-parallel`'s [`Team`] (whose workers spin between the short regions
+/// of a planning step instead of parking, and which runs everything on the calling thread in a
+/// forked child). Problems are handed out in items of at least [`MIN_WORK`] values of work
+/// (`work` per problem) and about four items per thread for balance. Every problem has its own
+/// stream, so the split never changes a result.
+fn for_each_problem<T: Send>(
+    problems: &mut [Problem],
+    data: &mut [T],
+    stride: usize,
+    work: usize,
+    job: impl Fn(usize, &mut Problem, &mut [T]) + Sync,
+) {
+    let team = Team::current();
+    let by_work = MIN_WORK.div_ceil(work.max(1));
+    let by_balance = problems.len().div_ceil(4 * team.threads());
+    let c = by_work.max(by_balance).max(1);
+    let mut items: Vec<_> = problems
+        .chunks_mut(c)
+        .zip(data.chunks_mut(c * stride))
+        .enumerate()
+        .collect();
+    team.for_each_mut(&mut items, |(item, (problems, data))| {
+        for (q, (p, d)) in problems.iter_mut().zip(data.chunks_mut(stride)).enumerate() {
+            job(*item * c + q, p, d);
+        }
+    });
 }
 
 /// One problem's Gaussian candidates `out` (`[J, L, dim]`): unit normals in bulk, then scaled,
-/// shifted and clipped to `bounds` (tiled, see [`Cem::sample`]) block by block.
+/// shifted and clipped to `bounds` block by block. The belief (period `L x dim`) is tiled to
+/// the block length of `bounds` (tiled in [`Cem::new`]), so the pass is a straight loop that
+/// the compiler vectorises.
 fn sample_gaussian(p: &mut Problem, out: &mut [f32], period: usize, bounds: (&[f32], &[f32])) {
     let (lo, hi) = bounds;
     let tile = lo.len();
